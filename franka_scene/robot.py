@@ -1,0 +1,277 @@
+"""Franka Research 3 arm + a Robotiq-2F-85-sized parallel-jaw gripper, as MJCF generated in Python.
+
+The arm's body chain is built from Franka's published DH table (Craig / modified convention): body i sits
+at RotX(alpha_i) @ (a_i, 0, d_i) in body i-1 with orientation RotX(alpha_i), and rotates about its own z.
+Collision geometry is MJX-friendly: one capsule per link, boxes for the hand, the finger links and the
+pads. Inertials are explicit (solid cylinders along each link capsule, masses close to Franka's URDF).
+
+Gripper (body `fr3_hand`, mounted on the flange rotated by -pi/4 about z, Franka's hand convention):
+two mirror-coupled slide fingers (joint equality right = left); the fixed tendon `gripper_opening` =
+q_left + q_right is the distance between the inner pad faces, so the single position actuator
+`act_gripper` takes the opening in metres (0 .. 0.085). Pads are 22 mm wide x 38 mm long boxes with
+high friction and torsional friction (condim 4).
+
+TCP site `tcp`: between the pad centres, `TCP_OFFSET` = (0, 0, 0.135) m from the flange along the flange
+z axis, with orientation Rz(-pi/4) relative to the flange (`TCP_QUAT`): its z axis points out of the
+gripper (the approach direction), its y axis is the finger closing direction, x the pad-width direction.
+
+Arm links compensate gravity (`gravcomp=1`, as Franka's own controller does), so the position
+actuators only fight dynamics and payload; gains and armature are set for stability at sim_dt = 0.005.
+
+Collision bits (contype = own bit, conaffinity = what it hits): world 1; arm links contype 2,
+conaffinity 1|16; gripper contype 4, conaffinity 1|8|16; objects 8; containers 16. The arm and the
+gripper therefore never collide with themselves or each other (no self-collision pairs for MJX).
+"""
+import os
+
+import mujoco
+import numpy as np
+
+from franka_scene import kinematics as _dh
+
+JOINT_NAMES = tuple(f"fr3_joint{i}" for i in range(1, 8))
+FINGER_JOINT_NAMES = ("left_finger", "right_finger")
+ACTUATOR_NAMES = tuple(f"act_j{i}" for i in range(1, 8)) + ("act_gripper",)
+BODY_NAMES = tuple(f"fr3_link{i}" for i in range(8)) + ("fr3_hand", "left_finger", "right_finger")
+
+Q_MIN = np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159])
+Q_MAX = np.array([2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159])
+QD_MAX = np.array([2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
+TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+HOME_QPOS = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+
+GRIPPER_MAX_OPENING = 0.085
+GRIPPER_FORCE_MAX = 150.0  # N, actuator force limit (squeeze per pad)
+TCP_SITE = "tcp"
+FLANGE_SITE = "flange"
+FLANGE_D = 0.107
+HAND_YAW = -np.pi / 4
+TCP_OFFSET = np.array([0.0, 0.0, 0.135])  # m, from the flange, in the flange frame
+TCP_QUAT = np.array([np.cos(HAND_YAW / 2), 0.0, 0.0, np.sin(HAND_YAW / 2)])  # wxyz, flange -> tcp
+
+SIM_DT = 0.005
+
+# Position-actuator gains (Nm/rad, Nms/rad): over-damped with the armature below at dt = 0.005.
+KP = np.array([4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0])
+KV = np.array([450.0, 450.0, 350.0, 350.0, 100.0, 100.0, 100.0])
+# Reflected rotor inertia. The wrist's is raised to 0.2 so that kv * sim_dt / armature stays ~2.5: with
+# more damping per inertia a torque-saturated joint chatters (+-tau_max every step) under implicitfast,
+# which linearises the actuator without its force clamp.
+ARMATURE = np.array([0.1, 0.1, 0.1, 0.1, 0.2, 0.2, 0.2])
+GRIPPER_KP = 5000.0  # N/m on the opening
+GRIPPER_KV = 150.0
+
+# Link masses (kg) close to Franka's FR3 URDF; base 1.4 kg and the gripper (0.725 + 2 x 0.1) bring the
+# total to ~17.8 kg.
+LINK_MASS = np.array([1.4, 2.93, 2.94, 2.24, 2.62, 2.33, 1.82, 0.63])
+HAND_MASS = 0.725
+FINGER_MASS = 0.1
+
+# Collision capsules per link in the link frame: (from, to, radius). They follow the DH chain: e.g. link 2
+# spans towards joint 3 along its -y, link 4 bridges the elbow offset towards the forearm (link 5 -z).
+LINK_CAPSULES = (
+    ((0.0, 0.0, 0.03), (0.0, 0.0, 0.14), 0.07),
+    ((0.0, 0.0, -0.19), (0.0, 0.0, -0.03), 0.065),
+    ((0.0, 0.0, 0.0), (0.0, -0.15, 0.0), 0.065),
+    ((0.0, 0.0, -0.16), (0.0, 0.0, -0.02), 0.06),
+    ((0.0, 0.0, 0.0), (-0.0825, 0.12, 0.0), 0.06),
+    ((0.0, 0.0, -0.26), (0.0, 0.0, -0.04), 0.055),
+    ((0.0, 0.0, 0.0), (0.088, 0.0, 0.0), 0.055),
+    ((0.0, 0.0, -0.03), (0.0, 0.0, 0.07), 0.05),
+)
+
+# Gripper geometry (hand frame = flange rotated by HAND_YAW; fingers slide along hand y).
+HAND_HALF = (0.03, 0.055, 0.045)  # box, centred at z = HAND_HALF[2]
+PAD_HALF = (0.011, 0.0045, 0.019)  # 22 mm wide (x), 9 mm thick (y), 38 mm long (z)
+FINGER_LINK_HALF = (0.011, 0.005, 0.03)
+PAD_FRICTION = (1.5, 0.02, 0.002)
+# Stiffer, harder pad contacts than MuJoCo's default (0.02 s, 0.9..0.95): with the default a 130 N squeeze
+# sinks the pads ~7 mm into the object and it creeps out of the grasp at ~4 mm/s.
+PAD_SOLREF = (0.01, 1.0)  # time constant >= 2 * SIM_DT
+PAD_SOLIMP = (0.95, 0.99, 0.001)
+
+# Simulation options the gripper is tuned for; the scene should use them too (an attached spec keeps
+# the parent's options). The elliptic cone with impratio 10 cuts grasp creep ~50x versus pyramidal.
+SIM_OPTIONS = {"timestep": SIM_DT, "integrator": "implicitfast", "cone": "elliptic", "impratio": 10.0}
+
+ARM_CONTYPE, ARM_CONAFFINITY = 2, 1 | 16
+GRIPPER_CONTYPE, GRIPPER_CONAFFINITY = 4, 1 | 8 | 16
+
+MENAGERIE_ENV = "COIL_MENAGERIE_DIR"
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.10g}" for v in np.ravel(values))
+
+
+def _rotx_quat(alpha: float) -> np.ndarray:
+    return np.array([np.cos(alpha / 2), np.sin(alpha / 2), 0.0, 0.0])
+
+
+def _rotx(alpha: float) -> np.ndarray:
+    c, s = np.cos(alpha), np.sin(alpha)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _cylinder_inertial(p0, p1, radius: float, mass: float) -> str:
+    """`<inertial>` of a solid cylinder of `mass` along the segment p0-p1 (a plausible link inertia)."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    axis = p1 - p0
+    length = float(np.linalg.norm(axis))
+    axis = axis / length if length > 0 else np.array([0.0, 0.0, 1.0])
+    i_axial = 0.5 * mass * radius**2
+    i_trans = mass * (3 * radius**2 + length**2) / 12.0
+    inertia = i_trans * np.eye(3) + (i_axial - i_trans) * np.outer(axis, axis)
+    full = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
+    return f'<inertial pos="{_fmt((p0 + p1) / 2)}" mass="{mass:.6g}" fullinertia="{_fmt(full)}"/>'
+
+
+def _link_geom(i: int) -> str:
+    p0, p1, r = LINK_CAPSULES[i]
+    return (f'<geom name="fr3_link{i}_col" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" size="{r}" '
+            f'contype="{ARM_CONTYPE}" conaffinity="{ARM_CONAFFINITY}" rgba="0.92 0.92 0.95 1"/>')
+
+
+def _finger(side: str, sign: float) -> str:
+    """A slide finger; `sign` = +1 (left, +y) or -1 (right, -y). Its inner pad face sits at y = sign*q."""
+    pad_y = sign * PAD_HALF[1]
+    link_y = sign * (2 * PAD_HALF[1] + FINGER_LINK_HALF[1])
+    link_z = 2 * HAND_HALF[2] + FINGER_LINK_HALF[2]
+    return f"""
+          <body name="{side}_finger" gravcomp="1">
+            <inertial pos="0 {link_y:.6g} {link_z:.6g}" mass="{FINGER_MASS}" diaginertia="2e-5 2e-5 1e-5"/>
+            <joint name="{side}_finger" type="slide" axis="0 {sign:.0f} 0" range="0 {GRIPPER_MAX_OPENING / 2}"
+                   armature="0.05" damping="2"/>
+            <geom name="{side}_finger_link" type="box" size="{_fmt(FINGER_LINK_HALF)}"
+                  pos="0 {link_y:.6g} {link_z:.6g}" contype="{GRIPPER_CONTYPE}"
+                  conaffinity="{GRIPPER_CONAFFINITY}" rgba="0.15 0.15 0.15 1"/>
+            <geom name="{side}_pad" type="box" size="{_fmt(PAD_HALF)}" pos="0 {pad_y:.6g} {TCP_OFFSET[2]:.6g}"
+                  friction="{_fmt(PAD_FRICTION)}" condim="4" solref="{_fmt(PAD_SOLREF)}"
+                  solimp="{_fmt(PAD_SOLIMP)}" contype="{GRIPPER_CONTYPE}"
+                  conaffinity="{GRIPPER_CONAFFINITY}" rgba="0.3 0.3 0.3 1"/>
+          </body>"""
+
+
+def _arm_bodies() -> str:
+    """Nested `<body>` XML for links 1..7, the flange site and the gripper."""
+    hand = f"""
+        <body name="fr3_hand" pos="0 0 {FLANGE_D}" quat="{_fmt(TCP_QUAT)}" gravcomp="1">
+          <inertial pos="0 0 {HAND_HALF[2]}" mass="{HAND_MASS}" diaginertia="1.2e-3 8e-4 9e-4"/>
+          <geom name="hand_col" type="box" size="{_fmt(HAND_HALF)}" pos="0 0 {HAND_HALF[2]}"
+                contype="{GRIPPER_CONTYPE}" conaffinity="{GRIPPER_CONAFFINITY}" rgba="0.2 0.2 0.2 1"/>
+          <site name="{TCP_SITE}" pos="{_fmt(TCP_OFFSET)}" size="0.005" rgba="1 0 0 1"/>
+          {_finger("left", 1.0)}
+          {_finger("right", -1.0)}
+        </body>"""
+    inner = f'<site name="{FLANGE_SITE}" pos="0 0 {FLANGE_D}" size="0.005"/>' + hand
+    for i in range(7, 0, -1):
+        a, d, alpha = _dh.DH_A[i - 1], _dh.DH_D[i - 1], _dh.DH_ALPHA[i - 1]
+        pos = _rotx(alpha) @ np.array([a, 0.0, d])
+        p0, p1, r = LINK_CAPSULES[i]
+        inner = f"""
+      <body name="fr3_link{i}" pos="{_fmt(pos)}" quat="{_fmt(_rotx_quat(alpha))}" gravcomp="1">
+        {_cylinder_inertial(p0, p1, r, LINK_MASS[i])}
+        <joint name="{JOINT_NAMES[i - 1]}" axis="0 0 1" range="{Q_MIN[i - 1]} {Q_MAX[i - 1]}"
+               armature="{ARMATURE[i - 1]}" damping="1"/>
+        {_link_geom(i)}
+        {inner}
+      </body>"""
+    p0, p1, r = LINK_CAPSULES[0]
+    return f"""
+    <body name="fr3_link0">
+      {_cylinder_inertial(p0, p1, r, LINK_MASS[0])}
+      {_link_geom(0)}
+      {inner}
+    </body>"""
+
+
+def _actuators() -> str:
+    lines = []
+    for i in range(7):
+        lines.append(
+            f'<position name="{ACTUATOR_NAMES[i]}" joint="{JOINT_NAMES[i]}" kp="{KP[i]}" kv="{KV[i]}" '
+            f'ctrlrange="{Q_MIN[i]} {Q_MAX[i]}" forcerange="{-TAU_MAX[i]} {TAU_MAX[i]}"/>')
+    lines.append(
+        f'<position name="act_gripper" tendon="gripper_opening" kp="{GRIPPER_KP}" kv="{GRIPPER_KV}" '
+        f'ctrlrange="0 {GRIPPER_MAX_OPENING}" forcerange="{-GRIPPER_FORCE_MAX} {GRIPPER_FORCE_MAX}"/>')
+    return "\n    ".join(lines)
+
+
+def _mjcf(with_floor: bool) -> str:
+    floor = ('<geom name="floor" type="plane" size="2 2 0.05" contype="1" conaffinity="1" '
+             'rgba="0.6 0.6 0.6 1"/>') if with_floor else ""
+    # The standalone model carries the simulation options; an attached robot takes its scene's.
+    option = ("<option " + " ".join(f'{k}="{v}"' for k, v in SIM_OPTIONS.items()) + "/>"
+              if with_floor else "")
+    home_qpos = _fmt(np.concatenate([HOME_QPOS, [GRIPPER_MAX_OPENING / 2] * 2]))
+    home_ctrl = _fmt(np.concatenate([HOME_QPOS, [GRIPPER_MAX_OPENING]]))
+    return f"""<mujoco model="fr3_gripper">
+  <compiler angle="radian" autolimits="true"/>
+  {option}
+  <worldbody>
+    <light name="robot_light" pos="0 0 3" dir="0 0 -1" directional="true"/>
+    {floor}
+    {_arm_bodies()}
+  </worldbody>
+  <tendon>
+    <fixed name="gripper_opening">
+      <joint joint="left_finger" coef="1"/>
+      <joint joint="right_finger" coef="1"/>
+    </fixed>
+  </tendon>
+  <equality>
+    <joint name="finger_mirror" joint1="right_finger" joint2="left_finger" polycoef="0 1 0 0 0"/>
+  </equality>
+  <actuator>
+    {_actuators()}
+  </actuator>
+  <keyframe>
+    <key name="home" qpos="{home_qpos}" ctrl="{home_ctrl}"/>
+  </keyframe>
+</mujoco>
+"""
+
+
+def _check_menagerie(menagerie_path: str | None) -> str | None:
+    path = menagerie_path or os.environ.get(MENAGERIE_ENV) or None
+    if path is None:
+        return None
+    needed = [os.path.join(path, "franka_fr3", "fr3.xml"), os.path.join(path, "robotiq_2f85", "2f85.xml")]
+    missing = [p for p in needed if not os.path.isfile(p)]
+    if missing:
+        raise FileNotFoundError(
+            f"menagerie_path / ${MENAGERIE_ENV} = {path!r} lacks {missing}; coil-jax never downloads "
+            "MuJoCo Menagerie: clone it there yourself, or unset it to use the built-in robot")
+    return path
+
+
+def apply_sim_options(spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """Sets `SIM_OPTIONS` on `spec` (e.g. the scene the robot is attached to); returns it."""
+    spec.option.timestep = SIM_OPTIONS["timestep"]
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = SIM_OPTIONS["impratio"]
+    return spec
+
+
+def build_robot_spec(menagerie_path: str | None = None) -> mujoco.MjSpec:
+    """The robot alone as an MjSpec: base body `fr3_link0` at the origin, a light, nothing else.
+
+    Attach it into a scene with `frame = scene.worldbody.add_frame(pos=...)` and
+    `scene.attach(build_robot_spec(), frame=frame, prefix="")`.
+    `menagerie_path` (or $COIL_MENAGERIE_DIR) selecting Menagerie's franka_fr3 + robotiq_2f85 is
+    validated but not supported yet: the built-in model is the only one whose names, gains and TCP the
+    rest of coil-jax is tested against.
+    """
+    path = _check_menagerie(menagerie_path)
+    if path is not None:
+        raise NotImplementedError(
+            f"Menagerie models found at {path!r}, but mapping their joint/actuator names and the "
+            "2F-85's 0..255 control to coil-jax's conventions is not implemented; unset "
+            f"${MENAGERIE_ENV} to use the built-in robot")
+    return mujoco.MjSpec.from_string(_mjcf(with_floor=False))
+
+
+def robot_xml() -> str:
+    """A complete standalone MJCF of the robot on a floor plane (for tests and viewing)."""
+    return _mjcf(with_floor=True)

@@ -1,0 +1,717 @@
+"""The slot-based tabletop scene (one MJCF for every env) and the per-env scene sampler.
+
+World layout: the table top is at world z = TABLE_Z (= 0, so the world frame *is* the robot base frame;
+code should still add BASE_POS when converting), the robot base `fr3_link0` sits at BASE_POS on the
+table's back edge, x points over the table. The floor is TABLE_HEIGHT below the top.
+
+Slots (see docs/ARCHITECTURE.md): N_OBJ object slots `obj{i}` (free joint `obj{i}_free`, geoms `obj{i}_box`
+and `obj{i}_cap`) and N_CONT container slots `cont{j}` (free joint `cont{j}_free`, geoms `cont{j}_w0..w4`).
+Slot order everywhere is obj0..obj4, cont0, cont1 (S = N_SLOT = 7); slot geom order is obj0_box, obj0_cap,
+..., obj4_cap, cont0_w0..w4, cont1_w0..w4 (G = N_SLOT_GEOMS = 20). Inactive slots are parked on the floor
+behind the robot (PARK_POS) as a small cube / a flat plate.
+
+Collision bits (contype = own bit, conaffinity = what it hits): table 1 (hits 2|4|8|16), floor 0 (hit by
+8|16 only: the arm cannot reach it), arm 2,
+gripper 4, objects 8 (hit 1|4|8|16), containers 16 (hit 1|2|4|8): containers never collide with each
+other, the arm never touches objects (only the gripper does).
+
+`sample_scenes` draws per env 0-2 containers on the table, then 1-5 objects/tools (at most `max_tools`
+tools), each on the table (p = 0.6) or inside a container (p = 0.4), non-overlapping, with a random
+resting pose and yaw, dropped from `drop_height` above their support. `apply_scene` writes one env
+into a MuJoCo C model/data; `settle_check` steps it and reports penetration and residual motion.
+"""
+import copy
+import functools
+import warnings
+from dataclasses import dataclass, field, fields
+
+import mujoco
+import numpy as np
+
+from franka_scene import assets as A
+from franka_scene import cameras as C
+
+N_OBJ, N_CONT = 5, 2
+N_SLOT = N_OBJ + N_CONT
+OBJ_GEOMS, CONT_GEOMS = 2, 5
+N_SLOT_GEOMS = N_OBJ * OBJ_GEOMS + N_CONT * CONT_GEOMS
+MAX_TOOL_POINTS = 2  # functional points per tool (padded)
+TOOL_PRIMITIVES = ("push", "poke", "cut", "hook", "sweep")
+
+TABLE_Z = 0.0
+TABLE_HEIGHT = 0.75
+TABLE_X = (-0.25, 1.0)  # table top extent in the base frame
+TABLE_Y = (-0.7, 0.7)
+FLOOR_Z = TABLE_Z - TABLE_HEIGHT
+BASE_POS = np.array([0.0, 0.0, TABLE_Z])
+
+# collision bits
+WORLD_BIT, ARM_BIT, GRIPPER_BIT, OBJ_BIT, CONT_BIT = 1, 2, 4, 8, 16
+WORLD_AFFINITY = ARM_BIT | GRIPPER_BIT | OBJ_BIT | CONT_BIT
+OBJ_AFFINITY = WORLD_BIT | GRIPPER_BIT | OBJ_BIT | CONT_BIT
+CONT_AFFINITY = WORLD_BIT | ARM_BIT | GRIPPER_BIT | OBJ_BIT
+
+# parking spots on the floor behind the robot, one per slot (x, y), far apart
+PARK_XY = np.array([[-0.6, -0.6 + 0.3 * i] for i in range(N_OBJ)] + [[-1.0, -0.35 + 0.7 * j] for j in range(N_CONT)])
+PARK_CUBE_HALF = 0.02
+EXCLUDED_ARM_LINKS = ("fr3_link0", "fr3_link1", "fr3_link2")
+PARK_PLATE_HALF = (0.05, 0.05, A.WALL_HALF)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Scene build + sampling options (MJX-relevant physics options included)."""
+    timestep: float = 0.005
+    iterations: int = 10
+    ls_iterations: int = 10
+    max_contact_points: int = 64  # MJX custom numeric: contacts kept per condim group
+    max_geom_pairs: int = 40  # MJX custom numeric: pairs kept per collision function (broad phase)
+    camera_width: int = C.DEFAULT_WIDTH
+    camera_height: int = C.DEFAULT_HEIGHT
+    split: str = "train"  # asset split: "train", "eval" or "all"
+    num_containers: tuple = (0, 2)  # inclusive range
+    num_objects: tuple = (1, 5)  # inclusive range
+    max_tools: int = 2
+    p_in_container: float = 0.4
+    num_surface_points: int = 256
+    drop_height: float = 0.002  # m above the support at t = 0
+    # reachable placement regions in the base frame (x range, y range); footprints must stay inside
+    object_region: tuple = ((0.28, 0.72), (-0.35, 0.35))
+    object_radius: tuple = (0.3, 0.75)  # distance of an object centre from the base axis
+    container_region: tuple = ((0.28, 0.75), (-0.42, 0.42))
+    gap: float = 0.01  # m between footprints on the table
+
+
+# ----------------------------------------------------------------------------------------------
+# building the model
+
+# Compile-time placeholders that are neither zero nor identity: MuJoCo (and MJX) compile geoms and
+# inertial frames that coincide with their body frame as "sameframe" and then ignore geom_pos /
+# body_ipos etc., which would break per-env randomisation of these fields.
+# The geom and inertial placeholders differ too (a geom coinciding with the inertial frame is also
+# compiled as sameframe).
+_PLACEHOLDER_POS = [0.001, 0.002, 0.003]
+_PLACEHOLDER_QUAT = A.axis_angle_quat([1.0, 2.0, 3.0], 0.1)
+_PLACEHOLDER_IPOS = [-0.003, 0.001, 0.002]
+_PLACEHOLDER_IQUAT = A.axis_angle_quat([3.0, -1.0, 2.0], 0.2)
+
+
+def _slot_body(spec, name, park_xyz, geoms, material):
+    body = spec.worldbody.add_body(name=name, pos=park_xyz)
+    body.add_freejoint(name=f"{name}_free")
+    body.explicitinertial = True
+    body.mass = 0.1
+    body.ipos = _PLACEHOLDER_IPOS
+    body.iquat = _PLACEHOLDER_IQUAT
+    body.inertia = [1e-4, 1.1e-4, 1.2e-4]
+    for gname, gtype in geoms:
+        g = body.add_geom(name=gname, type=gtype, size=[0.01, 0.01, 0.01], material=material,
+                          pos=_PLACEHOLDER_POS, quat=_PLACEHOLDER_QUAT)
+        g.mass = 0.0  # the body's explicit inertial carries the mass
+        if name.startswith("obj"):
+            g.contype, g.conaffinity = OBJ_BIT, OBJ_AFFINITY
+        else:
+            g.contype, g.conaffinity = CONT_BIT, CONT_AFFINITY
+    return body
+
+
+def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mujoco.MjSpec:
+    """The scene as an MjSpec: floor, table, lights, cameras, the robot, object and container slots.
+
+    robot_spec: an MjSpec of the robot (default franka_scene.robot.build_robot_spec()).
+    Slot geoms get placeholder sizes here; their real per-env geometry comes from SceneParams.
+    """
+    if robot_spec is None:
+        from franka_scene.robot import build_robot_spec
+        robot_spec = build_robot_spec()
+    spec = mujoco.MjSpec()
+    spec.modelname = "coil_scene"
+    spec.compiler.autolimits = True
+    opt = spec.option
+    opt.timestep = config.timestep
+    opt.iterations = config.iterations
+    opt.ls_iterations = config.ls_iterations
+    opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    # MuJoCo C's mid-phase uses per-body bounding-volume trees computed at compile time from the
+    # placeholder slot geoms; with per-env geometry they are stale, so mid-phase is off (MJX has none).
+    opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
+    spec.add_numeric(name="max_contact_points", data=[float(config.max_contact_points)])
+    spec.add_numeric(name="max_geom_pairs", data=[float(config.max_geom_pairs)])
+    # mjx.ray needs every geom to carry a material; one neutral material, geom rgba gives the colour
+    spec.add_material(name="scene_mat", rgba=[1, 1, 1, 1])
+    spec.visual.global_.offwidth = max(640, config.camera_width)
+    spec.visual.global_.offheight = max(480, config.camera_height)
+
+    wb = spec.worldbody
+    wb.add_light(name="key_light", pos=[0.5, 0.0, TABLE_Z + 2.0], dir=[0, 0, -1],
+                 type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+    wb.add_light(name="fill_light", pos=[0.5, 1.5, TABLE_Z + 1.5], dir=[0, -1, -1])
+    floor = wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.05],
+                        pos=[0, 0, FLOOR_Z], rgba=[0.45, 0.45, 0.45, 1], material="scene_mat")
+    table_half = [(TABLE_X[1] - TABLE_X[0]) / 2, (TABLE_Y[1] - TABLE_Y[0]) / 2, 0.02]
+    table = wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=table_half,
+                        pos=[(TABLE_X[0] + TABLE_X[1]) / 2, 0, TABLE_Z - 0.02], rgba=[0.72, 0.6, 0.45, 1],
+                        material="scene_mat")
+    # the arm cannot reach 0.75 m below the table top, so the floor only meets slot bodies: contype 0
+    # (the arm's conaffinity has the world bit), conaffinity objects | containers
+    floor.contype, floor.conaffinity = 0, OBJ_BIT | CONT_BIT
+    table.contype, table.conaffinity = WORLD_BIT, WORLD_AFFINITY
+    C.add_mujoco_cameras(spec, C.make_cameras(config.camera_width, config.camera_height), BASE_POS)
+
+    frame = wb.add_frame(pos=BASE_POS)
+    with warnings.catch_warnings():
+        # an empty prefix keeps the robot's names (fr3_link0, tcp, act_j1, ...) as the rest of coil-jax expects
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        spec.attach(robot_spec, frame=frame, prefix="")
+
+    box_t, cap_t = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE
+    for i in range(N_OBJ):
+        park = [*PARK_XY[i], FLOOR_Z + PARK_CUBE_HALF]
+        _slot_body(spec, f"obj{i}", park, [(f"obj{i}_box", box_t), (f"obj{i}_cap", cap_t)], "scene_mat")
+    for j in range(N_CONT):
+        park = [*PARK_XY[N_OBJ + j], FLOOR_Z]
+        _slot_body(spec, f"cont{j}", park, [(f"cont{j}_w{k}", box_t) for k in range(CONT_GEOMS)], "scene_mat")
+    # the base and shoulder links stay within ~0.15 m of the base axis, where no container can stand
+    for link in EXCLUDED_ARM_LINKS:
+        for j in range(N_CONT):
+            spec.add_exclude(bodyname1=link, bodyname2=f"cont{j}")
+    for g in spec.geoms:
+        if not g.material:
+            g.material = "scene_mat"
+    return spec
+
+
+def build_scene_model(config: SceneConfig = SceneConfig(), robot_spec=None) -> mujoco.MjModel:
+    """Compiled scene with the parked default geometry written into the slots (a valid model as is)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        model = build_scene_spec(config, robot_spec).compile()
+    layout = scene_layout(model)
+    parked = _parked_params(model, layout)
+    data = mujoco.MjData(model)
+    apply_scene(model, data, parked, 0, layout)
+    model.qpos0[:] = parked.qpos[0]
+    return model
+
+
+# ----------------------------------------------------------------------------------------------
+# layout: ids and addresses of the slots in a compiled model
+
+@dataclass(frozen=True)
+class SceneLayout:
+    """Indices of the slots in a compiled scene model.
+
+    obj_geom_ids [N_OBJ, 2] (box, capsule); cont_geom_ids [N_CONT, 5] (w0..w4);
+    slot_geom_ids [G]: obj_geom_ids.ravel() then cont_geom_ids.ravel() (the geom axis of SceneParams);
+    slot_body_ids [S]; slot_qpos_adr [S] (7 free-joint qpos each: pos, wxyz quat); slot_dof_adr [S] (6 each);
+    robot_qpos_adr [9] (7 arm joints, 2 finger joints); home_qpos [nq] (robot home, slots parked);
+    home_ctrl [nu]; table_geom_id, floor_geom_id; nq, nv.
+    """
+    obj_geom_ids: np.ndarray
+    cont_geom_ids: np.ndarray
+    slot_geom_ids: np.ndarray
+    slot_body_ids: np.ndarray
+    slot_qpos_adr: np.ndarray
+    slot_dof_adr: np.ndarray
+    robot_qpos_adr: np.ndarray
+    home_qpos: np.ndarray
+    home_ctrl: np.ndarray
+    table_geom_id: int
+    floor_geom_id: int
+    nq: int
+    nv: int
+
+
+def _id(model, objtype, name) -> int:
+    i = mujoco.mj_name2id(model, objtype, name)
+    if i < 0:
+        raise KeyError(f"scene model has no {objtype.name} named {name!r}")
+    return i
+
+
+def scene_layout(model: mujoco.MjModel) -> SceneLayout:
+    """Slot ids/addresses of a model built by build_scene_spec."""
+    from franka_scene import robot as R
+    G, B, J = mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT
+    obj_geoms = np.array([[_id(model, G, f"obj{i}_box"), _id(model, G, f"obj{i}_cap")] for i in range(N_OBJ)])
+    cont_geoms = np.array([[_id(model, G, f"cont{j}_w{k}") for k in range(CONT_GEOMS)] for j in range(N_CONT)])
+    names = [f"obj{i}" for i in range(N_OBJ)] + [f"cont{j}" for j in range(N_CONT)]
+    bodies = np.array([_id(model, B, n) for n in names])
+    joints = [_id(model, J, f"{n}_free") for n in names]
+    robot_joints = [_id(model, J, n) for n in tuple(R.JOINT_NAMES) + tuple(R.FINGER_JOINT_NAMES)]
+    robot_adr = np.array([model.jnt_qposadr[j] for j in robot_joints])
+    home = model.qpos0.copy()
+    home[robot_adr] = np.concatenate([R.HOME_QPOS, [R.GRIPPER_MAX_OPENING / 2] * 2])
+    ctrl = np.zeros(model.nu)
+    ctrl[_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "act_gripper")] = R.GRIPPER_MAX_OPENING
+    for k, name in enumerate(R.ACTUATOR_NAMES[:7]):
+        ctrl[_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)] = R.HOME_QPOS[k]
+    return SceneLayout(
+        obj_geom_ids=obj_geoms, cont_geom_ids=cont_geoms,
+        slot_geom_ids=np.concatenate([obj_geoms.ravel(), cont_geoms.ravel()]), slot_body_ids=bodies,
+        slot_qpos_adr=np.array([model.jnt_qposadr[j] for j in joints]),
+        slot_dof_adr=np.array([model.jnt_dofadr[j] for j in joints]), robot_qpos_adr=robot_adr,
+        home_qpos=home, home_ctrl=ctrl, table_geom_id=_id(model, G, "table"),
+        floor_geom_id=_id(model, G, "floor"), nq=model.nq, nv=model.nv)
+
+
+def geom_pair_count(model: mujoco.MjModel) -> dict:
+    """Geom pairs MJX will consider, from mujoco.mjx's own collision driver.
+
+    Returns {'total': all candidate pairs, 'evaluated': pairs run per step after the max_geom_pairs
+    broad-phase cap (plane pairs are never capped), 'contacts': contact rows MJX allocates
+    (after max_contact_points), 'groups': {(type1, type2, condim): candidate pairs}}.
+    """
+    from mujoco.mjx._src import collision_driver
+    groups = collision_driver._geom_groups(model)
+    cap = int(collision_driver._numeric(model, "max_geom_pairs"))
+    out, evaluated = {}, 0
+    for key, pairs in groups.items():
+        t1, t2 = (mujoco.mjtGeom(int(t)).name[7:].lower() for t in key.types)
+        out[(t1, t2, int(key.condim))] = len(pairs)
+        no_cap = cap < 0 or "plane" in (t1, t2)
+        evaluated += len(pairs) if no_cap else min(len(pairs), cap)
+    contacts = len(collision_driver.make_condim(model))
+    return {"total": sum(out.values()), "evaluated": evaluated, "contacts": contacts, "groups": out}
+
+
+# ----------------------------------------------------------------------------------------------
+# per-env parameters
+
+@dataclass
+class SceneParams:
+    """Per-env scene randomisation, numpy, leading axis E. S = N_SLOT slots (obj0..4, cont0..1),
+    G = N_SLOT_GEOMS slot geoms in SceneLayout.slot_geom_ids order, P surface points, F = MAX_TOOL_POINTS.
+
+    Model fields (write into the mjx.Model at the layout's ids):
+      geom_size, geom_pos [E, G, 3]; geom_quat [E, G, 4] (wxyz); geom_rgba [E, G, 4]; geom_friction [E, G, 3];
+      geom_rbound [E, G]; geom_aabb [E, G, 6] (centre, half extents in the geom frame: MuJoCo's layout);
+      body_mass [E, S]; body_inertia [E, S, 3] (principal); body_ipos [E, S, 3]; body_iquat [E, S, 4];
+      body_invweight0 [E, S, 2]; dof_invweight0 [E, S, 6] (constraint scaling MuJoCo derives from mass).
+    Data: qpos [E, nq] (full initial qpos: robot home + slot free joints).
+    Labels: active [E, S] bool; asset_kind [E, S] int32 (assets.KIND_NAMES id, -1 inactive);
+      support [E, S] int32 (-2 inactive, -1 on the table, j = inside container slot cont{j});
+      rest_index [E, S] int32; surface_points / surface_normals [E, S, P, 3] float32 (body frame);
+      bounds [E, S, 2, 3] (body-frame AABB); is_tool [E, S] bool;
+      grasp_center, grasp_axis, grasp_close_dir [E, S, 3]; grasp_half_length, grasp_width [E, S];
+      tool_points, tool_dirs [E, S, F, 3]; tool_primitive [E, S, F] int32 (TOOL_PRIMITIVES id, -1 pad);
+      interior_center, interior_half [E, S, 3] and opening_dir [E, S, 3] (containers; zeros otherwise);
+      seed [E] int64.
+    """
+    geom_size: np.ndarray
+    geom_pos: np.ndarray
+    geom_quat: np.ndarray
+    geom_rgba: np.ndarray
+    geom_friction: np.ndarray
+    geom_rbound: np.ndarray
+    geom_aabb: np.ndarray
+    body_mass: np.ndarray
+    body_inertia: np.ndarray
+    body_ipos: np.ndarray
+    body_iquat: np.ndarray
+    body_invweight0: np.ndarray
+    dof_invweight0: np.ndarray
+    qpos: np.ndarray
+    active: np.ndarray
+    asset_kind: np.ndarray
+    support: np.ndarray
+    rest_index: np.ndarray
+    surface_points: np.ndarray
+    surface_normals: np.ndarray
+    bounds: np.ndarray
+    is_tool: np.ndarray
+    grasp_center: np.ndarray
+    grasp_axis: np.ndarray
+    grasp_close_dir: np.ndarray
+    grasp_half_length: np.ndarray
+    grasp_width: np.ndarray
+    tool_points: np.ndarray
+    tool_dirs: np.ndarray
+    tool_primitive: np.ndarray
+    interior_center: np.ndarray
+    interior_half: np.ndarray
+    opening_dir: np.ndarray
+    seed: np.ndarray
+
+    @property
+    def num_envs(self) -> int:
+        return self.qpos.shape[0]
+
+    def index(self, e) -> "SceneParams":
+        """The params of env(s) e (int -> batch of one; slice/array -> that batch)."""
+        e = [e] if isinstance(e, (int, np.integer)) else e
+        return SceneParams(**{f.name: getattr(self, f.name)[e] for f in fields(self)})
+
+
+MODEL_FIELDS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_friction", "geom_rbound", "geom_aabb",
+                "body_mass", "body_inertia", "body_ipos", "body_iquat", "body_invweight0", "dof_invweight0")
+
+
+def _empty_params(num_envs: int, nq: int, num_points: int) -> dict:
+    E, S, G, P, F = num_envs, N_SLOT, N_SLOT_GEOMS, num_points, MAX_TOOL_POINTS
+    z = np.zeros
+    return dict(
+        geom_size=z((E, G, 3)), geom_pos=z((E, G, 3)), geom_quat=np.tile([1.0, 0, 0, 0], (E, G, 1)),
+        geom_rgba=z((E, G, 4)), geom_friction=z((E, G, 3)), geom_rbound=z((E, G)), geom_aabb=z((E, G, 6)),
+        body_mass=z((E, S)), body_inertia=z((E, S, 3)), body_ipos=z((E, S, 3)),
+        body_iquat=np.tile([1.0, 0, 0, 0], (E, S, 1)), body_invweight0=z((E, S, 2)), dof_invweight0=z((E, S, 6)),
+        qpos=z((E, nq)), active=z((E, S), bool), asset_kind=np.full((E, S), -1, np.int32),
+        support=np.full((E, S), -2, np.int32), rest_index=z((E, S), np.int32),
+        surface_points=z((E, S, P, 3), np.float32), surface_normals=z((E, S, P, 3), np.float32),
+        bounds=z((E, S, 2, 3)), is_tool=z((E, S), bool), grasp_center=z((E, S, 3)), grasp_axis=z((E, S, 3)),
+        grasp_close_dir=z((E, S, 3)), grasp_half_length=z((E, S)), grasp_width=z((E, S)),
+        tool_points=z((E, S, F, 3)), tool_dirs=z((E, S, F, 3)), tool_primitive=np.full((E, S, F), -1, np.int32),
+        interior_center=z((E, S, 3)), interior_half=z((E, S, 3)), opening_dir=z((E, S, 3)), seed=z(E, np.int64))
+
+
+def _geom_bounds(g: A.Geom) -> tuple[float, np.ndarray]:
+    """MuJoCo's geom_rbound and geom_aabb (centre, half) for a box / capsule."""
+    if g.type == "box":
+        return float(np.linalg.norm(g.size)), np.concatenate([np.zeros(3), g.size])
+    r, h = g.size[0], g.size[1]
+    return float(r + h), np.array([0.0, 0.0, 0.0, r, r, r + h])
+
+
+def _write_asset(p: dict, e: int, s: int, asset: A.AssetInstance, num_points: int, rng) -> None:
+    """Fill slot s of env e with an asset's model fields and labels (pose not included)."""
+    start = s * OBJ_GEOMS if s < N_OBJ else N_OBJ * OBJ_GEOMS + (s - N_OBJ) * CONT_GEOMS
+    for k, g in enumerate(asset.geoms):
+        gi = start + k
+        p["geom_size"][e, gi] = g.size
+        p["geom_pos"][e, gi] = g.pos
+        p["geom_quat"][e, gi] = g.quat
+        p["geom_rgba"][e, gi] = g.rgba
+        p["geom_friction"][e, gi] = asset.friction
+        p["geom_rbound"][e, gi], p["geom_aabb"][e, gi] = _geom_bounds(g)
+    p["body_mass"][e, s] = asset.mass
+    p["body_inertia"][e, s] = asset.inertia
+    p["body_ipos"][e, s] = asset.com
+    p["body_iquat"][e, s] = asset.iquat
+    p["bounds"][e, s] = asset.bounds
+    pts, nrm = asset.sample_surface(num_points, rng)
+    p["surface_points"][e, s], p["surface_normals"][e, s] = pts, nrm
+    if asset.grasp is not None:
+        gr = asset.grasp
+        p["grasp_center"][e, s], p["grasp_axis"][e, s], p["grasp_close_dir"][e, s] = gr.center, gr.axis, gr.close_dir
+        p["grasp_half_length"][e, s], p["grasp_width"][e, s] = gr.half_length, gr.width
+    if asset.tool is not None:
+        f = len(asset.tool.points)
+        p["is_tool"][e, s] = True
+        p["tool_points"][e, s, :f], p["tool_dirs"][e, s, :f] = asset.tool.points, asset.tool.directions
+        p["tool_primitive"][e, s, :f] = [TOOL_PRIMITIVES.index(n) for n in asset.tool.primitives]
+    if asset.interior is not None:
+        it = asset.interior
+        p["interior_center"][e, s], p["interior_half"][e, s], p["opening_dir"][e, s] = it.center, it.half, it.opening_dir
+
+
+@functools.lru_cache(maxsize=None)
+def _parked_asset(slot: int) -> A.AssetInstance:
+    """Fixed geometry of an inactive slot: a cube (objects) or a flat plate (containers)."""
+    grey = (0.4, 0.4, 0.4, 1.0)
+    friction = np.array([1.0, 0.005, 0.0001])
+    if slot < N_OBJ:
+        geoms = [A._box([PARK_CUBE_HALF] * 3, rgba=grey), A._tiny("capsule")]
+        return A._finish("parked", "object", geoms, 0.1, friction, [A.Q_ID])
+    t = PARK_PLATE_HALF[2]
+    geoms = [A._box(PARK_PLATE_HALF, [0, 0, t], grey)] + [
+        A.Geom("box", np.full(3, A.TINY), np.array([0, 0, t]), A.Q_ID.copy(), np.zeros(4), used=False)] * 4
+    return A._finish("parked", "container", geoms, 0.2, friction, [A.Q_ID])
+
+
+def _park_pose(slot: int) -> np.ndarray:
+    z = FLOOR_Z + (PARK_CUBE_HALF if slot < N_OBJ else 0.0)
+    return np.array([*PARK_XY[slot], z, 1.0, 0.0, 0.0, 0.0])
+
+
+def _parked_params(model, layout, num_points: int = 8) -> SceneParams:
+    p = _empty_params(1, model.nq, num_points)
+    rng = np.random.default_rng(0)
+    p["qpos"][0] = layout.home_qpos
+    for s in range(N_SLOT):
+        _write_asset(p, 0, s, _parked_asset(s), num_points, rng)
+        p["qpos"][0, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s)
+    params = SceneParams(**p)
+    _fill_invweight(model, layout, params)
+    return params
+
+
+# ----------------------------------------------------------------------------------------------
+# 2-D placement geometry: rectangles (centre (2,), half (2,), yaw)
+
+def _rot2(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def _corners(center, half, yaw) -> np.ndarray:
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+    return local @ _rot2(yaw).T + center
+
+
+def _rects_overlap(a, b, gap: float) -> bool:
+    """Separating-axis test of two rectangles (center, half, yaw), each grown by gap / 2."""
+    ca, cb = _corners(a[0], np.asarray(a[1]) + gap / 2, a[2]), _corners(b[0], np.asarray(b[1]) + gap / 2, b[2])
+    for yaw in (a[2], b[2]):
+        for axis in _rot2(yaw).T:
+            pa, pb = ca @ axis, cb @ axis
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                return False
+    return True
+
+
+def _inside(corners, x_range, y_range) -> bool:
+    return bool(np.all((corners[:, 0] >= x_range[0]) & (corners[:, 0] <= x_range[1])
+                       & (corners[:, 1] >= y_range[0]) & (corners[:, 1] <= y_range[1])))
+
+
+@dataclass
+class _Placed:
+    asset: A.AssetInstance
+    rest: int
+    pos: np.ndarray  # (3,) world body origin
+    yaw: float
+    rect: tuple  # world footprint (centre, half, yaw)
+    support: int  # -1 table, j container
+
+
+def _pose_rect(asset, rest, yaw, center_xy):
+    """Body origin xy so that the footprint centre lands on center_xy, and the footprint rectangle."""
+    c, h = asset.footprint(rest)
+    origin = np.asarray(center_xy) - _rot2(yaw) @ c
+    return origin, (np.asarray(center_xy, float), h, yaw)
+
+
+def _try_place_container(asset, rng, cfg, placed) -> _Placed | None:
+    xr, yr = cfg.container_region
+    for _ in range(60):
+        yaw = rng.uniform(-np.pi, np.pi)
+        center = rng.uniform([xr[0], yr[0]], [xr[1], yr[1]])
+        origin, rect = _pose_rect(asset, 0, yaw, center)
+        if not _inside(_corners(*rect), xr, yr):
+            continue
+        if any(_rects_overlap(rect, q.rect, 2 * cfg.gap) for q in placed):
+            continue
+        pos = np.array([origin[0], origin[1], TABLE_Z + asset.rest_heights[0] + cfg.drop_height])
+        return _Placed(asset, 0, pos, yaw, rect, -1)
+    return None
+
+
+def _try_place_on_table(asset, rng, cfg, placed) -> _Placed | None:
+    (xr, yr), (rmin, rmax) = cfg.object_region, cfg.object_radius
+    for _ in range(20):
+        rest = int(rng.integers(len(asset.rest_quats)))
+        yaw = rng.uniform(-np.pi, np.pi)
+        center = rng.uniform([xr[0], yr[0]], [xr[1], yr[1]])
+        if not rmin <= np.linalg.norm(center) <= rmax:
+            continue
+        origin, rect = _pose_rect(asset, rest, yaw, center)
+        if not _inside(_corners(*rect), xr, yr):
+            continue
+        if any(_rects_overlap(rect, q.rect, cfg.gap) for q in placed if q.support == -1):
+            continue
+        pos = np.array([origin[0], origin[1], TABLE_Z + asset.rest_heights[rest] + cfg.drop_height])
+        return _Placed(asset, rest, pos, yaw, rect, -1)
+    return None
+
+
+def _try_place_in_container(asset, rng, cfg, placed, j, cont: _Placed) -> _Placed | None:
+    it = cont.asset.interior
+    margin = 0.004
+    lo, hi = it.center[:2] - it.half[:2] + margin, it.center[:2] + it.half[:2] - margin
+    if np.any(hi <= lo):
+        return None
+    for _ in range(20):
+        rest = int(rng.integers(len(asset.rest_quats)))
+        rel_yaw = rng.uniform(-np.pi, np.pi)
+        c_local = rng.uniform(lo, hi)  # footprint centre in the container frame
+        _, local_rect = _pose_rect(asset, rest, rel_yaw, c_local)
+        if not _inside(_corners(*local_rect), (lo[0], hi[0]), (lo[1], hi[1])):
+            continue
+        yaw = cont.yaw + rel_yaw
+        center = cont.pos[:2] + _rot2(cont.yaw) @ c_local
+        origin, rect = _pose_rect(asset, rest, yaw, center)
+        if any(_rects_overlap(rect, q.rect, 0.005) for q in placed if q.support == j):
+            continue
+        floor_z = cont.pos[2] + 2 * A.WALL_HALF
+        pos = np.array([origin[0], origin[1], floor_z + asset.rest_heights[rest] + cfg.drop_height])
+        return _Placed(asset, rest, pos, yaw, rect, j)
+    return None
+
+
+def _sample_env(rng, cfg: SceneConfig):
+    """Containers and objects of one env as lists of _Placed."""
+    cont_kinds = A.kinds("container", cfg.split)
+    obj_kinds, tool_kinds = A.kinds("object", cfg.split), A.kinds("tool", cfg.split)
+    conts: list[_Placed] = []
+    for _ in range(int(rng.integers(cfg.num_containers[0], cfg.num_containers[1] + 1))):
+        for _attempt in range(20):
+            q = _try_place_container(A.sample(str(rng.choice(cont_kinds)), rng, cfg.split), rng, cfg, conts)
+            if q is not None:
+                conts.append(q)
+                break
+    objs: list[_Placed] = []
+    n_tools = 0
+    for _ in range(int(rng.integers(cfg.num_objects[0], cfg.num_objects[1] + 1))):
+        want_cont = len(conts) > 0 and rng.random() < cfg.p_in_container
+        order = list(rng.permutation(len(conts))) if want_cont else []
+        result = None
+        for attempt in range(40):
+            pool = obj_kinds + (tool_kinds if n_tools < cfg.max_tools else [])
+            asset = A.sample(str(rng.choice(pool)), rng, cfg.split)
+            if order:
+                # the chosen container first; if it is full, the other one
+                j = int(order[0] if attempt < 25 else order[-1])
+                result = _try_place_in_container(asset, rng, cfg, objs, j, conts[j])
+            else:
+                result = _try_place_on_table(asset, rng, cfg, conts + objs)
+            if result is not None:
+                break
+        if result is None and order:
+            # no object fits in the containers: fall back to the table
+            for _attempt in range(40):
+                pool = obj_kinds + (tool_kinds if n_tools < cfg.max_tools else [])
+                asset = A.sample(str(rng.choice(pool)), rng, cfg.split)
+                result = _try_place_on_table(asset, rng, cfg, conts + objs)
+                if result is not None:
+                    break
+        if result is not None:
+            objs.append(result)
+            n_tools += result.asset.category == "tool"
+    if not objs:
+        raise RuntimeError("sample_scenes: could not place a single object; check SceneConfig regions")
+    return conts, objs
+
+
+def _fill_invweight(model, layout, params: SceneParams) -> None:
+    """body_invweight0 / dof_invweight0 of the slots, from MuJoCo's mj_setConst on each env's masses."""
+    m = copy.copy(model)
+    d = mujoco.MjData(m)
+    for e in range(params.num_envs):
+        _write_model_fields(m, params, e, layout, with_invweight=False)
+        m.qpos0[:] = params.qpos[e]
+        mujoco.mj_setConst(m, d)
+        params.body_invweight0[e] = m.body_invweight0[layout.slot_body_ids]
+        dofs = layout.slot_dof_adr[:, None] + np.arange(6)
+        params.dof_invweight0[e] = m.dof_invweight0[dofs]
+
+
+def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
+                  config: SceneConfig = SceneConfig()) -> SceneParams:
+    """Sample `num_envs` random scenes. model_or_layout: the compiled scene MjModel (or its SceneLayout,
+    in which case the model is rebuilt from `config` to compute the mass-dependent constants)."""
+    if num_envs <= 0:
+        raise ValueError(f"num_envs must be positive, got {num_envs}")
+    if not 0 <= config.num_containers[0] <= config.num_containers[1] <= N_CONT:
+        raise ValueError(f"config.num_containers must be a range within [0, {N_CONT}], got {config.num_containers}")
+    if not 1 <= config.num_objects[0] <= config.num_objects[1] <= N_OBJ:
+        raise ValueError(f"config.num_objects must be a range within [1, {N_OBJ}], got {config.num_objects}")
+    if isinstance(model_or_layout, mujoco.MjModel):
+        model = model_or_layout
+        layout = scene_layout(model)
+    elif isinstance(model_or_layout, SceneLayout):
+        model = build_scene_model(config)
+        layout = model_or_layout
+        if layout.nq != model.nq:
+            raise ValueError(f"layout.nq = {layout.nq} does not match a scene built from config (nq = {model.nq})")
+    else:
+        raise TypeError(f"model_or_layout must be a mujoco.MjModel or SceneLayout, got {type(model_or_layout)}")
+    P = config.num_surface_points
+    p = _empty_params(num_envs, model.nq, P)
+    for e in range(num_envs):
+        seed = int(rng.integers(2 ** 62))
+        env_rng = np.random.default_rng(seed)
+        p["seed"][e] = seed
+        p["qpos"][e] = layout.home_qpos
+        conts, objs = _sample_env(env_rng, config)
+        slots = [(i, q) for i, q in enumerate(objs)] + [(N_OBJ + j, q) for j, q in enumerate(conts)]
+        filled = set()
+        for s, q in slots:
+            _write_asset(p, e, s, q.asset, P, env_rng)
+            quat = A.quat_mul(A.axis_angle_quat([0, 0, 1], q.yaw), q.asset.rest_quats[q.rest])
+            p["qpos"][e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = np.concatenate([q.pos, quat])
+            p["active"][e, s] = True
+            p["asset_kind"][e, s] = A.kind_id(q.asset.kind)
+            p["support"][e, s] = q.support
+            p["rest_index"][e, s] = q.rest
+            filled.add(s)
+        for s in range(N_SLOT):
+            if s not in filled:
+                _write_asset(p, e, s, _parked_asset(s), P, env_rng)
+                p["qpos"][e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s)
+    params = SceneParams(**p)
+    _fill_invweight(model, layout, params)
+    return params
+
+
+# ----------------------------------------------------------------------------------------------
+# MuJoCo C helpers
+
+def _write_model_fields(m, params: SceneParams, e: int, layout: SceneLayout, with_invweight=True) -> None:
+    g, b = layout.slot_geom_ids, layout.slot_body_ids
+    m.geom_size[g] = params.geom_size[e]
+    m.geom_pos[g] = params.geom_pos[e]
+    m.geom_quat[g] = params.geom_quat[e]
+    m.geom_rgba[g] = params.geom_rgba[e]
+    m.geom_friction[g] = params.geom_friction[e]
+    m.geom_rbound[g] = params.geom_rbound[e]
+    m.geom_aabb[g] = params.geom_aabb[e]
+    m.body_mass[b] = params.body_mass[e]
+    m.body_inertia[b] = params.body_inertia[e]
+    m.body_ipos[b] = params.body_ipos[e]
+    m.body_iquat[b] = params.body_iquat[e]
+    if with_invweight:
+        m.body_invweight0[b] = params.body_invweight0[e]
+        m.dof_invweight0[layout.slot_dof_adr[:, None] + np.arange(6)] = params.dof_invweight0[e]
+
+
+def apply_scene(mj_model: mujoco.MjModel, mj_data: mujoco.MjData, params: SceneParams, env_index: int,
+                layout: SceneLayout | None = None) -> None:
+    """Write env `env_index` of params into a MuJoCo C model and data (qpos, zero qvel, home ctrl), then mj_forward."""
+    layout = scene_layout(mj_model) if layout is None else layout
+    if not 0 <= env_index < params.num_envs:
+        raise IndexError(f"env_index {env_index} out of range for {params.num_envs} envs")
+    if params.qpos.shape[1] != mj_model.nq:
+        raise ValueError(f"params.qpos has {params.qpos.shape[1]} entries per env, model nq = {mj_model.nq}")
+    _write_model_fields(mj_model, params, env_index, layout)
+    # keep the body's subtree mass consistent for anything that reads it
+    mj_model.body_subtreemass[layout.slot_body_ids] = params.body_mass[env_index]
+    mujoco.mj_resetData(mj_model, mj_data)
+    mj_data.qpos[:] = params.qpos[env_index]
+    mj_data.qvel[:] = 0.0
+    mj_data.ctrl[:] = layout.home_ctrl
+    mujoco.mj_forward(mj_model, mj_data)
+
+
+@dataclass
+class SettleReport:
+    """max_penetration (m, >= 0) over contacts involving a slot geom; max_lin_speed (m/s) and
+    max_ang_speed (rad/s) over active slots; slot_pos [S, 3] world positions after settling."""
+    max_penetration: float
+    max_lin_speed: float
+    max_ang_speed: float
+    slot_pos: np.ndarray
+    ok: bool
+
+
+def settle_check(mj_model, mj_data, params: SceneParams, env_index: int, layout: SceneLayout | None = None,
+                 duration: float = 1.0, max_penetration: float = 1e-3, max_lin_speed: float = 0.01,
+                 max_ang_speed: float = 0.1) -> SettleReport:
+    """Apply env `env_index`, step `duration` s with the arm holding home, and check penetration and rest."""
+    layout = scene_layout(mj_model) if layout is None else layout
+    apply_scene(mj_model, mj_data, params, env_index, layout)
+    for _ in range(int(round(duration / mj_model.opt.timestep))):
+        mujoco.mj_step(mj_model, mj_data)
+    slot_geoms = set(layout.slot_geom_ids.tolist())
+    pen = 0.0
+    for c in mj_data.contact[:mj_data.ncon]:
+        if c.geom1 in slot_geoms or c.geom2 in slot_geoms:
+            pen = max(pen, -float(c.dist))
+    active = params.active[env_index]
+    lin, ang = 0.0, 0.0
+    for s in np.nonzero(active)[0]:
+        v = mj_data.qvel[layout.slot_dof_adr[s]:layout.slot_dof_adr[s] + 6]
+        lin, ang = max(lin, float(np.linalg.norm(v[:3]))), max(ang, float(np.linalg.norm(v[3:])))
+    pos = np.stack([mj_data.xpos[b] for b in layout.slot_body_ids])
+    ok = pen <= max_penetration and lin <= max_lin_speed and ang <= max_ang_speed
+    return SettleReport(pen, lin, ang, pos, bool(ok))

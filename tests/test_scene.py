@@ -1,0 +1,245 @@
+"""Slot scene, sampler and cameras: structure, validity after settling, statistics, camera conventions."""
+import mujoco
+import numpy as np
+import pytest
+
+from franka_scene import assets as A
+from franka_scene import cameras as C
+from franka_scene import scene as S
+
+
+@pytest.fixture(scope="module")
+def model():
+    return S.build_scene_model()
+
+
+@pytest.fixture(scope="module")
+def layout(model):
+    return S.scene_layout(model)
+
+
+@pytest.fixture(scope="module")
+def scenes(model):
+    return S.sample_scenes(model, 20, np.random.default_rng(123))
+
+
+def test_model_structure_and_options(model, layout):
+    cfg = S.SceneConfig()
+    assert model.opt.timestep == cfg.timestep
+    assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    assert model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert model.opt.iterations == cfg.iterations and model.opt.ls_iterations == cfg.ls_iterations
+    for name, value in (("max_contact_points", cfg.max_contact_points), ("max_geom_pairs", cfg.max_geom_pairs)):
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+        assert i >= 0 and model.numeric_data[model.numeric_adr[i]] == value
+    assert (model.geom_matid >= 0).all(), "mjx.ray needs a material on every geom"
+    # the robot base sits at BASE_POS on the table top
+    d = mujoco.MjData(model)
+    mujoco.mj_forward(model, d)
+    assert np.allclose(d.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")], S.BASE_POS)
+    table = layout.table_geom_id
+    assert np.isclose(d.geom_xpos[table][2] + model.geom_size[table][2], S.TABLE_Z)
+    # slots: names, types, free joints
+    for i in range(S.N_OBJ):
+        box, cap = layout.obj_geom_ids[i]
+        assert model.geom(box).name == f"obj{i}_box" and model.geom_type[box] == mujoco.mjtGeom.mjGEOM_BOX
+        assert model.geom(cap).name == f"obj{i}_cap" and model.geom_type[cap] == mujoco.mjtGeom.mjGEOM_CAPSULE
+    for j in range(S.N_CONT):
+        assert all(model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in layout.cont_geom_ids[j])
+    for s, b in enumerate(layout.slot_body_ids):
+        jnt = model.body_jntadr[b]
+        assert model.jnt_type[jnt] == mujoco.mjtJoint.mjJNT_FREE and model.jnt_qposadr[jnt] == layout.slot_qpos_adr[s]
+    # per-env geometry must not be compiled away as "same frame as the body / inertia"
+    assert (model.geom_sameframe[layout.slot_geom_ids] == 0).all()
+    assert (model.body_sameframe[layout.slot_body_ids] == 0).all()
+
+
+def test_geom_pairs_and_exclusions(model, layout):
+    counts = S.geom_pair_count(model)
+    assert counts["evaluated"] <= counts["total"]
+    from mujoco.mjx._src import collision_driver
+    pairs = {(g1, g2) for g1, g2, _ in collision_driver.geom_pairs(model)} | \
+            {(g2, g1) for g1, g2, _ in collision_driver.geom_pairs(model)}
+    cont = set(layout.cont_geom_ids.ravel().tolist())
+    obj = set(layout.obj_geom_ids.ravel().tolist())
+    arm = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"fr3_link{i}_col") for i in range(8)}
+    assert not any(a in cont and b in cont for a, b in pairs), "containers must not collide with each other"
+    assert not any(a in arm and b in obj for a, b in pairs), "the arm links never touch objects"
+    assert not any(a == layout.floor_geom_id and b not in cont | obj for a, b in pairs)
+    # everything that matters is there: objects with the table, each other, containers and the pads
+    pad = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "left_pad")
+    for g in obj:
+        assert (g, layout.table_geom_id) in pairs and (g, pad) in pairs
+        assert all((g, c) in pairs for c in cont)
+    assert counts["total"] == len(pairs) // 2
+
+
+def test_scene_counts_and_placement(model, layout, scenes):
+    p = scenes
+    E = p.num_envs
+    assert p.qpos.shape == (E, model.nq) and p.geom_size.shape == (E, S.N_SLOT_GEOMS, 3)
+    assert p.surface_points.shape == (E, S.N_SLOT, S.SceneConfig().num_surface_points, 3)
+    for e in range(E):
+        n_obj, n_cont = p.active[e, :S.N_OBJ].sum(), p.active[e, S.N_OBJ:].sum()
+        assert 1 <= n_obj <= 5 and 0 <= n_cont <= 2
+        # slots fill in order; inactive slots are marked and parked on the floor
+        assert p.active[e, :n_obj].all() and p.active[e, S.N_OBJ:S.N_OBJ + n_cont].all()
+        assert ((p.asset_kind[e] >= 0) == p.active[e]).all()
+        assert p.is_tool[e].sum() <= S.SceneConfig().max_tools
+        for s in range(S.N_SLOT):
+            pos = p.qpos[e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 3]
+            if not p.active[e, s]:
+                assert pos[2] < S.TABLE_Z - 0.5
+                continue
+            kind = A.KIND_NAMES[p.asset_kind[e, s]]
+            assert A.KINDS[kind].split == "train"
+            assert A.KINDS[kind].category == ("container" if s >= S.N_OBJ else "object") or \
+                (s < S.N_OBJ and A.KINDS[kind].category == "tool")
+            assert S.TABLE_X[0] < pos[0] < S.TABLE_X[1] and S.TABLE_Y[0] < pos[1] < S.TABLE_Y[1]
+            assert pos[2] > S.TABLE_Z
+            sup = p.support[e, s]
+            if sup >= 0:
+                assert p.active[e, S.N_OBJ + sup]
+    # two envs get different geometry
+    assert not np.allclose(p.geom_size[0], p.geom_size[1])
+
+
+def _world_points(p, e, s, layout, qpos):
+    a = layout.slot_qpos_adr[s]
+    rot = A.quat_to_mat(qpos[a + 3:a + 7])
+    return p.surface_points[e, s] @ rot.T + qpos[a:a + 3]
+
+
+def test_scenes_settle_without_penetration(model, layout, scenes):
+    d = mujoco.MjData(model)
+    for e in range(scenes.num_envs):
+        rep = S.settle_check(model, d, scenes, e, layout)
+        assert rep.max_penetration < 1e-3, f"env {e}: penetration {rep.max_penetration:.4f} m"
+        assert rep.max_lin_speed < 0.01 and rep.max_ang_speed < 0.1, f"env {e}: still moving {rep}"
+        assert rep.ok
+        # everything active stays on the table, objects inside their container's footprint
+        for s in np.nonzero(scenes.active[e])[0]:
+            pts = _world_points(scenes, e, s, layout, d.qpos)
+            assert pts[:, 2].min() > S.TABLE_Z - 1e-3
+            assert (pts[:, 0] > S.TABLE_X[0]).all() and (pts[:, 0] < S.TABLE_X[1]).all()
+            assert (np.abs(pts[:, 1]) < S.TABLE_Y[1]).all()
+            j = scenes.support[e, s]
+            if s < S.N_OBJ and j >= 0:
+                c = S.N_OBJ + j
+                ca = layout.slot_qpos_adr[c]
+                rot = A.quat_to_mat(d.qpos[ca + 3:ca + 7])
+                local = (pts - d.qpos[ca:ca + 3]) @ rot
+                lo = scenes.interior_center[e, c] - scenes.interior_half[e, c]
+                hi = scenes.interior_center[e, c] + scenes.interior_half[e, c]
+                assert (local[:, :2] > lo[:2] - 2e-3).all() and (local[:, :2] < hi[:2] + 2e-3).all()
+                assert local[:, 2].min() > lo[2] - 1e-3
+
+
+def test_sampling_statistics(model):
+    cfg = S.SceneConfig(num_surface_points=4)
+    p = S.sample_scenes(model, 200, np.random.default_rng(7), cfg)
+    n_cont = p.active[:, S.N_OBJ:].sum(1)
+    n_obj = p.active[:, :S.N_OBJ].sum(1)
+    # uniform counts: each value appears with frequency near 1/3 (containers) and 1/5 (objects)
+    for k in range(3):
+        assert abs(np.mean(n_cont == k) - 1 / 3) < 0.09
+    for k in range(1, 6):
+        assert abs(np.mean(n_obj == k) - 1 / 5) < 0.08
+    # objects in scenes with containers: inside one with p = 0.4 (binomial sd ~0.025 for ~400 objects)
+    with_cont = n_cont > 0
+    sup = p.support[with_cont][:, :S.N_OBJ]
+    act = p.active[with_cont][:, :S.N_OBJ]
+    frac = np.mean(sup[act] >= 0)
+    assert abs(frac - 0.4) < 0.07, frac
+    assert (p.support[~with_cont][:, :S.N_OBJ][p.active[~with_cont][:, :S.N_OBJ]] == -1).all()
+    # the held-out split only draws evaluation kinds
+    ev = S.sample_scenes(model, 10, np.random.default_rng(8), S.SceneConfig(split="eval", num_surface_points=4))
+    kinds = {A.KIND_NAMES[k] for k in ev.asset_kind[ev.active]}
+    assert kinds <= set(A.EVAL_KINDS) and "carrot" in kinds
+
+
+@pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
+def test_apply_scene_writes_fields_consistently(model, layout, scenes):
+    m = S.build_scene_model()
+    d = mujoco.MjData(m)
+    e = 3
+    S.apply_scene(m, d, scenes, e, layout)
+    g, b = layout.slot_geom_ids, layout.slot_body_ids
+    assert np.allclose(m.geom_size[g], scenes.geom_size[e]) and np.allclose(m.body_mass[b], scenes.body_mass[e])
+    assert np.allclose(d.qpos, scenes.qpos[e])
+    # rbound / aabb / invweight agree with what MuJoCo's compiler derives for the same geometry and masses
+    spec = S.build_scene_spec()
+    for k, gid in enumerate(g):
+        gs = spec.geom(m.geom(gid).name)
+        gs.size, gs.pos, gs.quat = scenes.geom_size[e, k], scenes.geom_pos[e, k], scenes.geom_quat[e, k]
+    for k, bid in enumerate(b):
+        bs = spec.body(m.body(bid).name)
+        bs.mass, bs.inertia = scenes.body_mass[e, k], scenes.body_inertia[e, k]
+        bs.ipos, bs.iquat = scenes.body_ipos[e, k], scenes.body_iquat[e, k]
+        a = layout.slot_qpos_adr[k]
+        bs.pos, bs.quat = scenes.qpos[e, a:a + 3], scenes.qpos[e, a + 3:a + 7]
+    ref = spec.compile()
+    assert np.allclose(ref.geom_rbound[g], scenes.geom_rbound[e], atol=1e-9)
+    assert np.allclose(ref.geom_aabb[g], scenes.geom_aabb[e], atol=1e-9)
+    assert np.allclose(ref.body_invweight0[b], scenes.body_invweight0[e], rtol=1e-6)
+    dofs = layout.slot_dof_adr[:, None] + np.arange(6)
+    assert np.allclose(ref.dof_invweight0[dofs], scenes.dof_invweight0[e], rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------- cameras
+
+def test_camera_intrinsics_and_roundtrip():
+    for w, h in ((96, 54), (128, 72), (160, 90)):
+        cams = C.make_cameras(w, h)
+        assert len(cams) == 2
+        k = C.intrinsics(cams[0])
+        assert np.isclose(k[0, 0], 530.0 * w / 1280) and np.isclose(k[1, 1], k[0, 0])
+        assert np.allclose(k[:2, 2], [w / 2, h / 2])
+    with pytest.raises(ValueError):
+        C.make_cameras(100, 100)
+    rng = np.random.default_rng(0)
+    for cam in C.make_cameras():
+        t = C.extrinsics(cam)
+        assert np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3)) and np.isclose(np.linalg.det(t[:3, :3]), 1)
+        pts = rng.uniform([0.3, -0.3, 0.0], [0.7, 0.3, 0.2], (100, 3))
+        uv, depth = C.project(pts, cam)
+        assert (depth > 0).all()
+        assert np.allclose(C.backproject(uv, depth, cam), pts, atol=1e-9)
+        # the workspace is in view; a point on the optical axis projects to the principal point
+        centre_uv, _ = C.project(C.CAMERA_TARGET, cam)
+        assert np.allclose(centre_uv, cam.K[:2, 2])
+        assert ((uv >= 0) & (uv < [cam.width, cam.height])).all()
+    left, right = C.make_cameras()
+    assert left.T_base_cam[1, 3] > 0 > right.T_base_cam[1, 3]
+
+
+def test_mujoco_camera_convention_and_rays(model, layout, scenes):
+    d = mujoco.MjData(model)
+    S.apply_scene(model, d, scenes, 0, layout)
+    for cam in C.make_cameras():
+        cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam.name)
+        xmat = d.cam_xmat[cid].reshape(3, 3)
+        r = cam.T_base_cam[:3, :3]
+        # MuJoCo camera: x right, y up, looks along -z  <->  OpenCV: x right, y down, z forward
+        assert np.allclose(xmat[:, 0], r[:, 0], atol=1e-9)
+        assert np.allclose(xmat[:, 1], -r[:, 1], atol=1e-9)
+        assert np.allclose(xmat[:, 2], -r[:, 2], atol=1e-9)
+        assert np.allclose(d.cam_xpos[cid], cam.T_base_cam[:3, 3] + S.BASE_POS)
+        assert np.isclose(model.cam_fovy[cid], np.degrees(2 * np.arctan(cam.height / 2 / cam.K[1, 1])))
+        origins, dirs = C.pixel_rays(cam, S.BASE_POS)
+        assert origins.shape == (cam.width * cam.height, 3) and np.allclose(np.linalg.norm(dirs, axis=1), 1)
+        factor = C.ray_depth_factor(cam)
+        uv_centres = C.pixel_uv(cam)
+        geomid = np.zeros(1, np.int32)
+        hits = 0
+        for i in range(0, len(dirs), 7):
+            dist = mujoco.mj_ray(model, d, origins[i], dirs[i], None, 1, -1, geomid)
+            if dist < 0:
+                continue
+            hits += 1
+            hit = origins[i] + dist * dirs[i] - S.BASE_POS
+            uv, depth = C.project(hit, cam)
+            assert np.allclose(uv, uv_centres[i], atol=1e-6)
+            assert np.isclose(depth, dist * factor[i])
+        # the wide Zed view (68 deg vertically) also sees above the table edge; most rays hit the scene
+        assert hits > 0.5 * len(range(0, len(dirs), 7))
