@@ -191,8 +191,15 @@ def build_scene_model(config: SceneConfig = SceneConfig(), robot_spec=None) -> m
     parked = _parked_params(model, layout)
     data = mujoco.MjData(model)
     apply_scene(model, data, parked, 0, layout)
-    model.qpos0[:] = parked.qpos[0]
+    _set_free_qpos0(model, layout, parked.qpos[0])
     return model
+
+
+def _set_free_qpos0(model, layout, qpos) -> None:
+    """Default pose of the slots' free joints only. MuJoCo measures hinge and slide angles from qpos0
+    (the reference configuration), so the robot's entries must stay 0: home lives in the keyframe."""
+    adr = layout.slot_qpos_adr[:, None] + np.arange(7)
+    model.qpos0[adr] = qpos[adr]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -589,7 +596,7 @@ def _fill_invweight(model, layout, params: SceneParams) -> None:
     d = mujoco.MjData(m)
     for e in range(params.num_envs):
         _write_model_fields(m, params, e, layout, with_invweight=False)
-        m.qpos0[:] = params.qpos[e]
+        _set_free_qpos0(m, layout, params.qpos[e])
         mujoco.mj_setConst(m, d)
         params.body_invweight0[e] = m.body_invweight0[layout.slot_body_ids]
         dofs = layout.slot_dof_adr[:, None] + np.arange(6)

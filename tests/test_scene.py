@@ -243,3 +243,19 @@ def test_mujoco_camera_convention_and_rays(model, layout, scenes):
             assert np.isclose(depth, dist * factor[i])
         # the wide Zed view (68 deg vertically) also sees above the table edge; most rays hit the scene
         assert hits > 0.5 * len(range(0, len(dirs), 7))
+
+
+def test_robot_kinematics_in_scene_match_dh(model, layout, scenes):
+    """The attached robot keeps the DH kinematics: qpos0 of its joints must stay 0 (MuJoCo measures hinge
+    angles from qpos0), whatever the scene writes for the slots' default poses."""
+    from franka_scene import kinematics, robot
+
+    assert np.all(model.qpos0[layout.robot_qpos_adr] == 0.0)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(3)
+    for e in range(3):
+        S.apply_scene(model, data, scenes, e, layout)
+        q = rng.uniform(robot.Q_MIN, robot.Q_MAX)
+        data.qpos[layout.robot_qpos_adr[:7]] = q
+        mujoco.mj_forward(model, data)
+        np.testing.assert_allclose(data.site("tcp").xpos, kinematics.fk_tcp(q)[:3, 3], atol=1e-6)

@@ -1,0 +1,114 @@
+"""Model configuration of the COIL policy (sizes, ablation switches, input limits).
+
+`model_config()` is the H100 default; `model_config("tiny")` is a few-thousand-parameter model for CPU tests.
+Training-data switches (flow randomisation, tracked-keypoint noise) belong to the trainer's config, not here.
+"""
+import json
+
+import ml_collections
+
+PRESETS = ("default", "tiny")
+POSITIONAL_ENCODINGS = ("normalized", "absolute")
+DTYPES = ("float32", "bfloat16")
+
+
+def model_config(preset: str = "default") -> ml_collections.ConfigDict:
+    """Returns the model ConfigDict for `preset` in {"default", "tiny"}."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
+    c = ml_collections.ConfigDict()
+
+    # Input / output spaces.
+    c.proprio_dim = 17  # 7 joints, gripper, tcp pos (3), tcp rot6d (6)
+    c.action_dim = 10  # [x, y, z, r6, g] (docs/ARCHITECTURE.md "Action space")
+    c.action_horizon = 16  # T_a
+
+    # Encoders and the spatio-temporal transformer.
+    c.embed_dim = 256  # D
+    c.encoder_hidden = 128  # hidden width of the per-point coordinate MLPs
+    c.num_layers = 4
+    c.num_heads = 8
+    c.mlp_ratio = 4
+    c.num_context_tokens = 64  # point-cloud tokens after farthest-point sampling
+    c.knn_k = 16  # neighbours max-pooled into each point-cloud token
+    c.pe_num_freqs = 8  # normalised PE: sin/cos(2^i * pi * s), i < pe_num_freqs (2^7 pi separates 1/63)
+
+    # Ablations (evaluation issue).
+    c.spatio_temporal = True  # False: separate temporal / spatial encoders + pooled point encoder, no cross-attn
+    c.positional_encoding = "normalized"  # or "absolute": raw step index j with the Vaswani encoding
+
+    # Flow-matching UNet head (Diffusion Policy's ConditionalUnet1D).
+    c.unet_down_dims = (256, 512, 1024)
+    c.unet_kernel_size = 5
+    c.unet_n_groups = 8
+    c.time_embed_dim = 128
+
+    # Flow matching.
+    c.num_sampling_steps = 16  # Euler steps, d tau = 1/16
+    c.tau_beta_a = 1.5  # tau ~ Beta(1.5, 1.0)
+    c.tau_beta_b = 1.0
+
+    # Compute dtype of activations; parameters stay float32.
+    c.dtype = "float32"
+
+    # Limits for `infer` (padding buckets and validation; base frame, metres).
+    c.h_max = 32
+    c.k_max = 32
+    c.h_buckets = (8, 16, 32, 64)
+    c.k_buckets = (8, 16, 32, 64)
+    c.n_min_bucket = 256  # point clouds are padded to the next power of two >= this
+    c.n_max = 8192
+    c.workspace_low = (-0.6, -1.0, -0.5)
+    c.workspace_high = (1.4, 1.0, 1.5)
+
+    if preset == "tiny":
+        c.embed_dim = 16
+        c.encoder_hidden = 16
+        c.num_layers = 1
+        c.num_heads = 2
+        c.mlp_ratio = 2
+        c.num_context_tokens = 8
+        c.knn_k = 4
+        c.pe_num_freqs = 4
+        c.action_horizon = 8
+        c.unet_down_dims = (16, 32)
+        c.unet_kernel_size = 3
+        c.unet_n_groups = 4
+        c.time_embed_dim = 16
+        c.h_buckets = (4, 8, 16, 32)
+        c.k_buckets = (4, 8, 16, 32)
+        c.n_min_bucket = 64
+        c.n_max = 1024
+    validate(c)
+    return c
+
+
+def validate(c: ml_collections.ConfigDict) -> None:
+    """Raises ValueError for inconsistent model configs."""
+    if c.positional_encoding not in POSITIONAL_ENCODINGS:
+        raise ValueError(f"positional_encoding must be one of {POSITIONAL_ENCODINGS}, got {c.positional_encoding!r}")
+    if c.dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {DTYPES}, got {c.dtype!r}")
+    if c.embed_dim % c.num_heads:
+        raise ValueError(f"embed_dim ({c.embed_dim}) must be divisible by num_heads ({c.num_heads})")
+    factor = 2 ** (len(c.unet_down_dims) - 1)
+    if c.action_horizon % factor:
+        raise ValueError(f"action_horizon ({c.action_horizon}) must be divisible by "
+                         f"2**(len(unet_down_dims)-1) = {factor}")
+    for d in c.unet_down_dims:
+        if d % c.unet_n_groups:
+            raise ValueError(f"unet_down_dims entry {d} must be divisible by unet_n_groups ({c.unet_n_groups})")
+    if c.h_max < 2 or c.k_max < 1:
+        raise ValueError(f"need h_max >= 2 and k_max >= 1, got h_max={c.h_max}, k_max={c.k_max}")
+
+
+def config_to_json(c: ml_collections.ConfigDict) -> str:
+    """Canonical JSON of a model config (hashable: used as static pytree data of PolicyParams)."""
+    return json.dumps(c.to_dict(), sort_keys=True, default=list)
+
+
+def config_from_json(s: str) -> ml_collections.ConfigDict:
+    d = json.loads(s)
+    # JSON turns tuples into lists; the model wants tuples (hashable, as module attributes).
+    d = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return ml_collections.ConfigDict(d)

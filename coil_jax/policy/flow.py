@@ -1,0 +1,79 @@
+"""Rectified flow (paper appendix "Flow-Matching Head"), tau = 0 is noise and tau = 1 is data:
+
+    A^tau = (1 - tau) A^0 + tau A^1,   A^0 ~ N(0, I),   target velocity A^1 - A^0,   tau ~ Beta(1.5, 1.0).
+
+Sampling integrates dA/dtau = v(A, tau) with Euler steps of 1/num_steps from tau = 0 to 1. The encoder
+(transformer) runs once per call; only the head runs inside the loop.
+"""
+import jax
+import jax.numpy as jnp
+
+
+def sample_tau(rng, shape, a: float = 1.5, b: float = 1.0):
+    return jax.random.beta(rng, a, b, shape, dtype=jnp.float32)
+
+
+def flow_matching_loss(velocity_fn, actions, rng, action_mask=None, tau_beta=(1.5, 1.0)):
+    """Generic rectified-flow loss. velocity_fn(x_tau [B, ...], tau [B]) -> [B, ...]; actions A^1 [B, ...].
+
+    action_mask: broadcastable to actions' leading dims (e.g. [B, Ta] for chunk padding); masked entries
+    contribute nothing. Returns (loss scalar, aux dict).
+    """
+    actions = actions.astype(jnp.float32)
+    B = actions.shape[0]
+    r_noise, r_tau = jax.random.split(rng)
+    noise = jax.random.normal(r_noise, actions.shape, jnp.float32)
+    tau = sample_tau(r_tau, (B,), *tau_beta)
+    t = tau.reshape((B,) + (1,) * (actions.ndim - 1))
+    x_tau = (1.0 - t) * noise + t * actions
+    target = actions - noise
+    err = (velocity_fn(x_tau, tau).astype(jnp.float32) - target) ** 2
+    if action_mask is None:
+        loss = jnp.mean(err)
+    else:
+        m = action_mask.astype(jnp.float32)
+        m = m.reshape(m.shape + (1,) * (err.ndim - m.ndim))
+        m = jnp.broadcast_to(m, err.shape)
+        loss = jnp.sum(err * m) / jnp.maximum(jnp.sum(m), 1.0)
+    return loss, {"tau_mean": jnp.mean(tau), "target_sq": jnp.mean(target ** 2)}
+
+
+def euler_integrate(velocity_fn, x0, num_steps: int):
+    """x(1) from x(0) = x0 by Euler steps: x += dt v(x, tau), tau = i dt, dt = 1/num_steps.
+
+    velocity_fn(x [B, ...], tau [B]) -> [B, ...]. Works in x0's dtype (float64 when x64 is enabled).
+    """
+    dt = 1.0 / num_steps
+    B = x0.shape[0]
+
+    def body(i, x):
+        tau = jnp.full((B,), i * dt, x.dtype)
+        return x + dt * velocity_fn(x, tau).astype(x.dtype)
+
+    return jax.lax.fori_loop(0, num_steps, body, x0)
+
+
+def loss(model, params, obs, spec, actions, rng, action_mask=None):
+    """Flow-matching loss of a COILPolicy. actions: normalised A^1 [B, Ta, A]; action_mask: [B, Ta] or None.
+
+    Returns (loss scalar, aux dict).
+    """
+    c = model.config
+    cond = model.apply(params, obs, spec, True, method="encode")
+    return flow_matching_loss(
+        lambda x, tau: model.apply(params, cond, x, tau, method="velocity"),
+        actions, rng, action_mask, (c.tau_beta_a, c.tau_beta_b))
+
+
+def sample(model, params, obs, spec, rng, num_steps: int | None = None):
+    """Normalised action chunks [B, Ta, A] by Euler integration from A^0 ~ N(0, I); encoder runs once."""
+    c = model.config
+    x0 = jax.random.normal(rng, (obs.points.shape[0], c.action_horizon, c.action_dim), jnp.float32)
+    return sample_from_noise(model, params, obs, spec, x0, num_steps)
+
+
+def sample_from_noise(model, params, obs, spec, x0, num_steps: int | None = None):
+    """As `sample`, from given A^0 = x0 [B, Ta, A] (lets `infer` draw per-sample noise)."""
+    num_steps = model.config.num_sampling_steps if num_steps is None else num_steps
+    cond = model.apply(params, obs, spec, False, method="encode")
+    return euler_integrate(lambda x, tau: model.apply(params, cond, x, tau, method="velocity"), x0, num_steps)

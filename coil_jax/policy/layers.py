@@ -1,0 +1,145 @@
+"""Building blocks: coordinate encoders, positional encodings, pre-LayerNorm attention blocks.
+
+All modules are Flax linen. `dtype` is the activation dtype; parameters are always float32.
+Masks are boolean, True = valid; masked keys get the most negative logit (never attended to).
+"""
+from typing import Any
+
+import flax.linen as nn
+import jax.numpy as jnp
+import numpy as np
+
+Dtype = Any
+
+
+def mish(x):
+    return x * jnp.tanh(nn.softplus(x))
+
+
+def normalized_step_positions(step_mask):
+    """Step j of H valid steps -> j / (H - 1) in [0, 1].
+
+    step_mask: [B, H] bool (valid steps need not be a prefix). Returns [B, H] float32; padded steps get 0.
+    """
+    m = step_mask.astype(jnp.float32)
+    j = jnp.cumsum(m, axis=-1) - 1.0  # index among valid steps
+    n = jnp.sum(m, axis=-1, keepdims=True)
+    return jnp.where(step_mask, j / jnp.maximum(n - 1.0, 1.0), 0.0)
+
+
+def absolute_step_positions(step_mask):
+    """Ablation "absolute": the raw integer index j of each valid step. [B, H] -> [B, H] float32."""
+    m = step_mask.astype(jnp.float32)
+    return jnp.where(step_mask, jnp.cumsum(m, axis=-1) - 1.0, 0.0)
+
+
+def nerf_encoding(s, num_freqs: int):
+    """High-frequency encoding of s in [0, 1]: [sin(2^i pi s), cos(2^i pi s)], i < num_freqs.
+
+    s: [...] -> [..., 2 * num_freqs]. Frequencies grow geometrically so nearby steps (1/(H-1) apart) separate.
+    """
+    freqs = (2.0 ** jnp.arange(num_freqs, dtype=s.dtype)) * jnp.pi
+    ang = s[..., None] * freqs
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+def vaswani_encoding(pos, dim: int, max_period: float = 10000.0):
+    """Standard transformer encoding of (integer) positions: [sin(pos w_i), cos(pos w_i)], w_i = P^(-2i/dim).
+
+    pos: [...] -> [..., dim] (dim even).
+    """
+    half = dim // 2
+    w = max_period ** (-jnp.arange(half, dtype=pos.dtype) * 2.0 / dim)
+    ang = pos[..., None] * w
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+def time_embedding(tau, dim: int, min_period: float = 4e-3, max_period: float = 4.0):
+    """Sinusoidal embedding of flow time tau in [0, 1], periods log-spaced in [min, max] (openpi). [B] -> [B, dim]."""
+    frac = jnp.linspace(0.0, 1.0, dim // 2, dtype=jnp.float32)
+    period = min_period * (max_period / min_period) ** frac
+    ang = tau.astype(jnp.float32)[:, None] * (2 * jnp.pi / period)[None]
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+def numpy_nerf_encoding(s, num_freqs: int):
+    """float64 numpy reference of `nerf_encoding` (used by tests)."""
+    s = np.asarray(s, np.float64)
+    ang = s[..., None] * (2.0 ** np.arange(num_freqs)) * np.pi
+    return np.concatenate([np.sin(ang), np.cos(ang)], axis=-1)
+
+
+class CoordEncoder(nn.Module):
+    """Shared per-point MLP on 3D coordinates: [..., 3] -> [..., out_dim] (same weights for every point)."""
+    hidden: int
+    out_dim: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, xyz):
+        h = nn.Dense(self.hidden, dtype=self.dtype, name="fc0")(xyz.astype(self.dtype))
+        h = nn.gelu(nn.LayerNorm(dtype=self.dtype, name="ln0")(h))
+        h = nn.Dense(self.hidden, dtype=self.dtype, name="fc1")(h)
+        h = nn.gelu(nn.LayerNorm(dtype=self.dtype, name="ln1")(h))
+        return nn.Dense(self.out_dim, dtype=self.dtype, name="out")(h)
+
+
+class Mlp(nn.Module):
+    hidden: int
+    out_dim: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        h = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype, name="fc0")(x))
+        return nn.Dense(self.out_dim, dtype=self.dtype, name="fc1")(h)
+
+
+def _key_mask(kv_mask):
+    """[..., Lk] bool -> attention mask [..., 1 (heads), 1 (queries), Lk]."""
+    return kv_mask[..., None, None, :]
+
+
+class SelfAttentionBlock(nn.Module):
+    """x + MHA(LN(x)) over axis -2, keys masked by `mask`. x: [..., L, D], mask: [..., L]."""
+    num_heads: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask):
+        h = nn.LayerNorm(dtype=self.dtype, name="ln")(x)
+        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype, name="attn")(
+            h, h, mask=_key_mask(mask))
+        return x + h
+
+
+class CrossAttentionBlock(nn.Module):
+    """x + MHA(LN(x), LN(ctx)), ctx keys masked. x: [B, L, D], ctx: [B, M, D], ctx_mask: [B, M]."""
+    num_heads: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, ctx, ctx_mask):
+        q = nn.LayerNorm(dtype=self.dtype, name="ln_q")(x)
+        kv = nn.LayerNorm(dtype=self.dtype, name="ln_kv")(ctx)
+        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype, name="attn")(
+            q, kv, mask=_key_mask(ctx_mask))
+        return x + h
+
+
+class MlpBlock(nn.Module):
+    """x + MLP(LN(x))."""
+    mlp_ratio: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        d = x.shape[-1]
+        h = nn.LayerNorm(dtype=self.dtype, name="ln")(x)
+        return x + Mlp(d * self.mlp_ratio, d, dtype=self.dtype, name="mlp")(h)
+
+
+def masked_mean(x, mask, axes):
+    """Mean of x [..., D] over `axes` where mask [...] (same leading shape, no D) is True; 0 if none valid."""
+    m = mask.astype(x.dtype)[..., None]
+    return jnp.sum(x * m, axis=axes) / jnp.maximum(jnp.sum(m, axis=axes), 1.0)

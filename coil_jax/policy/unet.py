@@ -1,0 +1,88 @@
+"""1D convolutional UNet velocity head, after Diffusion Policy's ConditionalUnet1D (Chi et al. 2023).
+
+Layout is feature-last: x [B, T, C]. Every residual block is Conv1d-GroupNorm-Mish x2 with FiLM
+(per-channel scale and bias) from the global condition = [flow-time embedding, policy condition].
+"""
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from coil_jax.policy.layers import mish, time_embedding
+
+Dtype = Any
+
+
+class Conv1dBlock(nn.Module):
+    features: int
+    kernel_size: int
+    n_groups: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.Conv(self.features, (self.kernel_size,), padding="SAME", dtype=self.dtype, name="conv")(x)
+        x = nn.GroupNorm(num_groups=self.n_groups, dtype=self.dtype, name="gn")(x)
+        return mish(x)
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    features: int
+    kernel_size: int
+    n_groups: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, cond):
+        """x: [B, T, Cin], cond: [B, Dc] -> [B, T, features]."""
+        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block0")(x)
+        film = nn.Dense(2 * self.features, dtype=self.dtype, name="film")(mish(cond))
+        scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
+        h = scale * h + bias
+        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block1")(h)
+        res = x if x.shape[-1] == self.features else nn.Conv(
+            self.features, (1,), dtype=self.dtype, name="residual")(x)
+        return h + res
+
+
+class ConditionalUnet1D(nn.Module):
+    """Velocity of an action chunk. __call__(x [B, T, A], tau [B], cond [B, C]) -> [B, T, A] (float32)."""
+    out_dim: int
+    down_dims: Sequence[int] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    time_embed_dim: int = 128
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, tau, cond):
+        t = time_embedding(tau, self.time_embed_dim)
+        t = nn.Dense(4 * self.time_embed_dim, dtype=self.dtype, name="time_fc0")(t)
+        t = nn.Dense(self.time_embed_dim, dtype=self.dtype, name="time_fc1")(mish(t))
+        g = jnp.concatenate([t, cond.astype(t.dtype)], axis=-1)
+
+        block = lambda f, name: ConditionalResidualBlock1D(  # noqa: E731
+            f, self.kernel_size, self.n_groups, self.dtype, name=name)
+        h = x.astype(self.dtype)
+        skips = []
+        n = len(self.down_dims)
+        for i, f in enumerate(self.down_dims):
+            h = block(f, f"down{i}_res0")(h, g)
+            h = block(f, f"down{i}_res1")(h, g)
+            skips.append(h)
+            if i < n - 1:  # stride-2 conv halves T
+                h = nn.Conv(f, (3,), strides=(2,), padding=((1, 1),), dtype=self.dtype, name=f"down{i}_pool")(h)
+        mid = self.down_dims[-1]
+        h = block(mid, "mid_res0")(h, g)
+        h = block(mid, "mid_res1")(h, g)
+        for i in reversed(range(n - 1)):
+            f = self.down_dims[i]
+            # Upsample back to the resolution of level i, then merge its skip.
+            h = nn.ConvTranspose(self.down_dims[i + 1], (4,), strides=(2,), padding="SAME", dtype=self.dtype,
+                                 name=f"up{i}_upsample")(h)
+            h = jnp.concatenate([h, skips[i]], axis=-1)
+            h = block(f, f"up{i}_res0")(h, g)
+            h = block(f, f"up{i}_res1")(h, g)
+        h = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, name="final_block")(h)
+        out = nn.Conv(self.out_dim, (1,), dtype=self.dtype, name="final_conv")(h)
+        return out.astype(jnp.float32)

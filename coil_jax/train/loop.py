@@ -1,0 +1,279 @@
+"""Train state, the jitted data-parallel train step, and the training loop.
+
+The state is a dict pytree (what orbax saves)::
+
+    {"step": int32 [], "params": flax variables, "ema_params": same, "opt_state": optax state,
+     "rng": uint32 [2] (the run's base key; never advanced)}
+
+Randomness: the step's key is fold_in(rng, step) -> (augmentation key, flow-matching key), and the host batch
+of step s is a function of (seed, s, process) (`coil_jax.train.sampler`). So step s computes the same thing
+whether or not the run was interrupted before it: resume is exact.
+
+A step whose loss or gradient norm is not finite leaves the state unchanged (on device, by a select), and
+the loop raises `FloatingPointError` naming that step before it saves anything, so no checkpoint ever holds
+NaNs.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from coil_jax.data.dataset import Dataset
+from coil_jax.policy import flow
+from coil_jax.policy.model import COILPolicy, example_batch, init_params
+from coil_jax.policy.types import Observation, SpecBatch
+from coil_jax.train import augment, checkpoints, normalize, sharding
+from coil_jax.train.optim import apply_lr, lr_at, make_optimizer
+from coil_jax.train.sampler import FIELDS, Sampler
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------------------------- state
+
+def create_train_state(config, model_config, tx, mesh) -> dict:
+    """Fresh state from config.seed, replicated over `mesh` (every process computes the same values)."""
+    def init():
+        root = jax.random.PRNGKey(config.seed)
+        k_init, k_run = jax.random.split(root)
+        params = init_params(model_config, k_init, example_batch(model_config, B=1))
+        return {"step": jnp.zeros((), jnp.int32), "params": params,
+                "ema_params": jax.tree.map(jnp.copy, params), "opt_state": tx.init(params), "rng": k_run}
+
+    return jax.jit(init, out_shardings=sharding.replicated(mesh))()
+
+
+def abstract_train_state(config, model_config, tx, mesh):
+    """Shapes / dtypes / shardings of the state without computing it (the restore target)."""
+    def init():
+        root = jax.random.PRNGKey(config.seed)
+        k_init, k_run = jax.random.split(root)
+        params = init_params(model_config, k_init, example_batch(model_config, B=1))
+        return {"step": jnp.zeros((), jnp.int32), "params": params, "ema_params": params,
+                "opt_state": tx.init(params), "rng": k_run}
+
+    shapes = jax.eval_shape(init)
+    repl = sharding.replicated(mesh)
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=repl), shapes)
+
+
+# ------------------------------------------------------------------------------------------------ step
+
+def make_policy_batch(batch, key, norm, aug_config):
+    """Host batch (sampler.py) on device -> (Observation, SpecBatch, normalised actions [B,Ta,A], mask)."""
+    obs_d, spec_d = augment.augment_batch(key, batch, aug_config)
+    obs = Observation(points=obs_d["points"], points_mask=obs_d["points_mask"], keypoints=obs_d["keypoints"],
+                      proprio=normalize.normalize(obs_d["proprio"], norm["proprio_mean"], norm["proprio_std"]))
+    spec = SpecBatch(**spec_d)
+    actions = normalize.normalize(batch["actions"], norm["action_mean"], norm["action_std"])
+    return obs, spec, actions, batch["action_mask"]
+
+
+def make_train_step(config, model, tx, mesh):
+    """jit(step)(state, batch, norm, lr) -> (state, metrics); state/norm/lr replicated, batch sharded on 'data'.
+
+    batch: the sampler's dict with a global leading axis; norm: normalize.NORM_KEYS -> arrays;
+    lr: float32 scalar (optim.lr_at of this step).
+    metrics: scalars 'loss', 'grad_norm', 'lr', 'finite' (bool), 'param_norm'.
+    """
+    aug_config = config.augment
+    use_mask = config.mask_padded_actions
+
+    def step_fn(state, batch, norm, lr):
+        key = jax.random.fold_in(state["rng"], state["step"])
+        k_aug, k_loss = jax.random.split(key)
+        obs, spec, actions, mask = make_policy_batch(batch, k_aug, norm, aug_config)
+
+        def loss_fn(params):
+            return flow.loss(model, params, obs, spec, actions, k_loss, mask if use_mask else None)
+
+        (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+        grad_norm = optax.tree.norm(grads)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], apply_lr(updates, lr))
+        # EMA with the usual warm-up so the average is not dominated by the random init early on.
+        step = state["step"]
+        decay = jnp.minimum(config.ema_decay, (1.0 + step) / (10.0 + step)).astype(jnp.float32)
+        ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state["ema_params"], params)
+        new = {"step": step + 1, "params": params, "ema_params": ema, "opt_state": opt_state,
+               "rng": state["rng"]}
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        new = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, state)
+        metrics = {"loss": loss, "grad_norm": grad_norm, "lr": lr, "finite": finite,
+                   "param_norm": optax.tree.norm(params)}
+        return new, metrics
+
+    repl, data = sharding.replicated(mesh), sharding.data_sharded(mesh)
+    return jax.jit(step_fn, in_shardings=(repl, data, repl, repl), out_shardings=(repl, repl),
+                   donate_argnums=(0,) if config.get("donate_state", True) else ())
+
+
+# Compiled steps shared by every `train` call of this process with the same config and mesh (tests and
+# resume-in-process reuse them instead of recompiling).
+_STEP_CACHE: dict = {}
+
+
+PROGRAM_KEYS = ("model", "augment", "optim.b1", "optim.b2", "optim.eps", "optim.weight_decay",
+                "optim.grad_clip_norm", "ema_decay", "mask_padded_actions", "donate_state")
+
+
+def _program_key(config):
+    """The config entries the compiled step depends on (not num_steps, lr, paths, logging, ...)."""
+    out = {}
+    for k in PROGRAM_KEYS:
+        v = config
+        for part in k.split("."):
+            v = v.get(part) if hasattr(v, "get") else None
+        out[k] = v.to_dict() if hasattr(v, "to_dict") else v
+    return repr(sorted(out.items()))
+
+
+def _cached_step(config, model, tx, mesh):
+    key = (_program_key(config), tuple(d.id for d in mesh.devices.flat))
+    if key not in _STEP_CACHE:
+        _STEP_CACHE[key] = make_train_step(config, model, tx, mesh)
+    return _STEP_CACHE[key]
+
+
+# ------------------------------------------------------------------------------------------------ loop
+
+def workspace_box(points, points_mask, margin: float = 0.0):
+    """Bounding box of all valid points (the collector's crop box, unless the scene never fills it)."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for e in range(points.shape[0]):
+        p = np.asarray(points[e], np.float32)[np.asarray(points_mask[e], bool)]
+        if p.size:
+            lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
+    return tuple(float(x) for x in lo - margin), tuple(float(x) for x in hi + margin)
+
+
+def resolve_config(config, arrays) -> ml_collections.ConfigDict:
+    """A copy of `config` with the data-dependent defaults filled in (saved with the checkpoint)."""
+    config = ml_collections.ConfigDict(config.to_dict())
+    if not config.augment.workspace_lo or not config.augment.workspace_hi:
+        lo, hi = workspace_box(arrays["points"], arrays["points_mask"])
+        config.augment.workspace_lo, config.augment.workspace_hi = lo, hi
+    return config
+
+
+def _check_finite(step, metrics):
+    if not bool(metrics["finite"]):
+        raise FloatingPointError(f"non-finite loss or gradient at step {step} (loss={float(metrics['loss'])}, "
+                                 f"grad_norm={float(metrics['grad_norm'])}); the state was not updated and "
+                                 "nothing after the last good checkpoint was saved")
+
+
+def train(config, workdir: str | None = None, stop_at: int | None = None) -> dict:
+    """Trains (or resumes) per `config`; returns {'state', 'history', 'norm_stats', 'config'}.
+
+    workdir: checkpoints go to <workdir>/checkpoints (+ config.json, norm_stats.json), TensorBoard events to
+      <workdir>/tb. Resumes from the latest checkpoint there when config.resume.
+    stop_at: stop (after checkpointing) once this step is reached, as if killed there (for tests).
+    history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
+    """
+    workdir = workdir or config.workdir
+    ckpt_dir = os.path.join(workdir, "checkpoints")
+    is_main = jax.process_index() == 0
+    mesh = sharding.make_mesh()
+    local_bs = sharding.local_batch_size(config.per_device_batch_size)
+    global_bs = sharding.global_batch_size(config.per_device_batch_size)
+
+    dataset = Dataset(config.data_dir)
+    arrays = dataset.load_all(FIELDS)
+    config = resolve_config(config, arrays)
+    sampler = Sampler(arrays, batch_size=local_bs, action_horizon=config.model.action_horizon,
+                      seed=config.seed, process_index=jax.process_index())
+    del arrays
+
+    model = COILPolicy(config.model)
+    tx = make_optimizer(config)
+    ckpt = checkpoints.Checkpointer(ckpt_dir, max_to_keep=config.max_to_keep,
+                                    async_save=config.async_checkpoint)
+    latest = ckpt.latest_step() if config.resume else None
+    if latest is not None:
+        # Resume with the statistics the run started with (recomputing could differ if data were added).
+        norm_stats = checkpoints.load_norm_stats(ckpt_dir)
+        state, sampler_state = ckpt.restore(latest, abstract_train_state(config, config.model, tx, mesh))
+        if sampler_state["seed"] != config.seed:
+            raise ValueError(f"{ckpt_dir}: checkpoint seed {sampler_state['seed']} != config.seed {config.seed}")
+        start = int(sampler_state["next_step"])
+        assert start == int(state["step"]) == latest, (start, int(state["step"]), latest)
+        log.info("resumed from %s step %d", ckpt_dir, start)
+    else:
+        norm_stats = normalize.compute_norm_stats(
+            [{"length": sampler.length, "actions": sampler.actions, "proprio": sampler.proprio}])
+        state = create_train_state(config, config.model, tx, mesh)
+        start = 0
+    if is_main:
+        # Rewritten on resume too (e.g. a longer num_steps), with the run's original norm stats.
+        checkpoints.write_sidecars(ckpt_dir, config, norm_stats)
+    norm = sharding.replicate({k: jnp.asarray(v) for k, v in norm_stats.items()}, mesh)
+    step_fn = _cached_step(config, model, tx, mesh)
+
+    writer = None
+    if is_main and config.tensorboard:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(os.path.join(workdir, "tb"))
+    end = config.num_steps if stop_at is None else min(stop_at, config.num_steps)
+    bar = None
+    if is_main and config.progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.num_steps, initial=start, desc="train", dynamic_ncols=True)
+
+    history, pending = [], None
+    t_log, n_log = time.perf_counter(), 0
+    try:
+        for step in range(start, end):
+            batch = sharding.shard_batch(sampler.batch(step), mesh)
+            lr = sharding.replicate(np.float32(lr_at(config, step)), mesh)
+            state, metrics = step_fn(state, batch, norm, lr)
+            # Check the previous step while this one runs (no pipeline stall).
+            if pending is not None:
+                _check_finite(*pending)
+            pending = (step, metrics)
+            if step == start:
+                # Leave the first step (compilation) out of the throughput.
+                jax.block_until_ready(metrics)
+                t_log, n_log = time.perf_counter(), -1
+            n_log += 1
+            done = step + 1
+            if done % config.log_every == 0 or done == end:
+                _check_finite(*pending)
+                m = jax.device_get(metrics)
+                dt = time.perf_counter() - t_log
+                rec = {"step": done, "loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]),
+                       "lr": float(m["lr"]), "param_norm": float(m["param_norm"]),
+                       "samples_per_s": n_log * global_bs / dt if n_log > 0 else float("nan")}
+                history.append(rec)
+                if writer is not None:
+                    for k in ("loss", "grad_norm", "lr", "param_norm", "samples_per_s"):
+                        if np.isfinite(rec[k]):
+                            writer.add_scalar(f"train/{k}", rec[k], done)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rec['samples_per_s']:.1f}")
+                t_log, n_log = time.perf_counter(), 0
+            if bar is not None:
+                bar.update(1)
+            if done % config.checkpoint_every == 0 or done == end:
+                _check_finite(*pending)
+                ckpt.save(done, state, sampler.state(done))
+        if pending is not None:
+            _check_finite(*pending)
+    finally:
+        ckpt.close()  # waits for the async save in flight
+        if writer is not None:
+            writer.close()
+        if bar is not None:
+            bar.close()
+    return {"state": state, "history": history, "norm_stats": norm_stats, "config": config}
+

@@ -1,0 +1,98 @@
+"""Host-side training batches from a schema-v1 dataset.
+
+A batch is a dict of numpy arrays (leading axis B = this host's share of the global batch):
+
+| key | shape | dtype | meaning |
+|---|---|---|---|
+| `points` | [B, N, 3] | float32 | point cloud at t |
+| `points_mask` | [B, N] | bool | valid points at t |
+| `keypoints` | [B, M, 3] | float32 | all M tracks at t (u before selection / noise) |
+| `visible` | [B, M] | bool | any camera sees the keypoint at t |
+| `keypoint_valid` | [B, M] | bool | the track exists (all True in schema v1) |
+| `tracks` | [B, T, M, 3] | float32 | the episode's dense tracks (spec source, frames >= length are padding) |
+| `length` | [B] | int32 | valid frames of the episode |
+| `proprio` | [B, 17] | float32 | raw proprioception at t (normalised on device) |
+| `actions` | [B, Ta, 10] | float32 | raw actions a[t : t+Ta], padded with the episode's last action |
+| `action_mask` | [B, Ta] | bool | False past the episode end |
+
+(episode, t) is drawn uniformly over all valid frames of the dataset. The batch of step `s` on host `p` is a
+pure function of (seed, s, p): resuming at step s gives exactly the batches an uninterrupted run would
+have seen, whatever happened before. The correspondence / noise augmentation is not done here but on the
+device (`coil_jax.train.augment`), from these raw arrays.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from coil_jax.data.dataset import Dataset
+from coil_jax.train.normalize import proprio_features
+
+FIELDS = ("length", "points", "points_mask", "keypoints", "visibility", "joint_pos", "gripper", "tcp_pose",
+          "actions")
+
+
+class Sampler:
+    """Uniform (episode, frame) sampler over a dataset held in host memory.
+
+    arrays: dict with the schema-v1 fields in FIELDS, concatenated over shards (see `from_dataset`).
+    batch_size: examples per call on this host; action_horizon: Ta.
+    """
+
+    def __init__(self, arrays: dict, batch_size: int, action_horizon: int, seed: int, process_index: int = 0):
+        self.batch_size = int(batch_size)
+        self.action_horizon = int(action_horizon)
+        self.seed = int(seed)
+        self.process_index = int(process_index)
+        self.length = np.asarray(arrays["length"], np.int32)
+        if self.length.shape[0] == 0:
+            raise ValueError("dataset has no episodes")
+        self.points = arrays["points"]  # float16 in memory; cast per batch
+        self.points_mask = arrays["points_mask"]
+        self.keypoints = np.asarray(arrays["keypoints"], np.float32)
+        self.visible = np.asarray(arrays["visibility"]).any(axis=-1)  # [E, T, M]
+        self.actions = np.asarray(arrays["actions"], np.float32)
+        self.proprio = proprio_features(arrays["joint_pos"], arrays["gripper"], arrays["tcp_pose"])
+        self.num_frames = int(self.keypoints.shape[1])
+        # Frame f of the concatenation of all valid frames belongs to episode searchsorted(ends, f, 'right').
+        self.ends = np.cumsum(self.length.astype(np.int64))
+        self.total_frames = int(self.ends[-1])
+
+    @classmethod
+    def from_dataset(cls, root: str, **kw) -> "Sampler":
+        return cls(Dataset(root).load_all(FIELDS), **kw)
+
+    def indices(self, step: int):
+        """(episode [B], t [B]) of step `step` on this host; deterministic in (seed, step, process)."""
+        rng = np.random.default_rng([self.seed, int(step), self.process_index])
+        f = rng.integers(0, self.total_frames, size=self.batch_size)
+        ep = np.searchsorted(self.ends, f, side="right")
+        t = f - (self.ends[ep] - self.length[ep])
+        return ep.astype(np.int64), t.astype(np.int64)
+
+    def gather(self, ep, t) -> dict:
+        """The batch dict (module docstring) of the given (episode, frame) pairs."""
+        length = self.length[ep]
+        steps = t[:, None] + np.arange(self.action_horizon)[None, :]
+        action_mask = steps < length[:, None]
+        steps = np.minimum(steps, (length - 1)[:, None])  # pad with the last action
+        M = self.keypoints.shape[2]
+        return {
+            "points": self.points[ep, t].astype(np.float32),
+            "points_mask": np.asarray(self.points_mask[ep, t], bool),
+            "keypoints": self.keypoints[ep, t],
+            "visible": self.visible[ep, t],
+            "keypoint_valid": np.ones((ep.shape[0], M), bool),
+            "tracks": self.keypoints[ep],
+            "length": length.astype(np.int32),
+            "proprio": self.proprio[ep, t],
+            "actions": self.actions[ep[:, None], steps],
+            "action_mask": action_mask,
+        }
+
+    def batch(self, step: int) -> dict:
+        return self.gather(*self.indices(step))
+
+    def state(self, next_step: int) -> dict:
+        """JSON-able position, saved with each checkpoint (the step is the whole position)."""
+        return {"seed": self.seed, "next_step": int(next_step), "batch_size": self.batch_size,
+                "process_index": self.process_index}

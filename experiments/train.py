@@ -1,0 +1,40 @@
+"""Train the COIL policy.
+
+    python -m experiments.train --config=experiments/configs/train_default.py \
+        [--config.data_dir=data/default --config.workdir=runs/default --config.num_steps=3000 ...]
+
+Checkpoints (orbax, async, keep-last-N) + config.json + norm_stats.json go to <workdir>/checkpoints,
+TensorBoard events to <workdir>/tb. Re-running the same command resumes from the latest checkpoint.
+Multi-host: add --config.distributed=True on every host (coil_jax/train/sharding.py).
+"""
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from coil_jax.train import sharding
+
+_CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/train_default.py", "training config")
+_STOP_AT = flags.DEFINE_integer("stop_at", None, "stop (after a checkpoint) at this step, as if killed")
+
+
+def main(argv):
+    del argv
+    config = _CONFIG.value
+    sharding.maybe_initialize_distributed(config)  # before anything else touches JAX
+
+    import jax
+
+    import coil_jax
+    from coil_jax.train.loop import train
+
+    coil_jax.enable_compilation_cache()
+    logging.info("devices: %s (%d processes)", jax.devices(), jax.process_count())
+    out = train(config, config.workdir, stop_at=_STOP_AT.value)
+    if out["history"]:
+        last = out["history"][-1]
+        logging.info("done: step %d loss %.5f (%.1f samples/s)", last["step"], last["loss"],
+                     last["samples_per_s"])
+        print(f"final step {last['step']} loss {last['loss']:.5f} samples/s {last['samples_per_s']:.1f}")
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,179 @@
+"""infer / load_policy: validation errors, bucketing without recompilation, batching, un-normalisation."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import coil_jax
+from coil_jax.policy import init_params, model_config
+from coil_jax.policy.config import config_from_json, config_to_json
+from coil_jax.policy.inference import InferFn, infer, load_policy, make_bundle, make_infer
+
+REST = np.array([0.5, 0.0, 0.3, 1, 0, 0, 0, 1, 0, 0.5], np.float32)  # a valid action: identity r6, g = 0.5
+
+
+def _norm_stats(config, action_std=0.1):
+    return {"action_mean": REST, "action_std": np.full(10, action_std, np.float32),
+            "proprio_mean": np.linspace(-1, 1, config.proprio_dim).astype(np.float32),
+            "proprio_std": np.full(config.proprio_dim, 2.0, np.float32)}
+
+
+@pytest.fixture(scope="module")
+def policy():
+    config = model_config("tiny")
+    model_params = init_params(config, jax.random.PRNGKey(0))
+    return config, make_bundle(model_params, config, _norm_stats(config))
+
+
+def _inputs(config, N=100, H=5, K=3, seed=0):
+    """Unbatched raw inputs as a deployment loop would pass them (dicts, masks omitted)."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([0.2, -0.3, 0.0], [0.7, 0.3, 0.2], size=(N, 3)).astype(np.float32)
+    kp = pts[:K].copy()
+    targets = kp[None] + np.linspace(0, 0.2, H)[:, None, None].astype(np.float32) * np.array([1, 0, 0], np.float32)
+    obs = {"points": pts, "keypoints": kp, "proprio": rng.normal(size=config.proprio_dim).astype(np.float32)}
+    return obs, {"targets": targets}
+
+
+def test_unbatched_output_is_a_valid_action_chunk(policy):
+    config, params = policy
+    obs, spec = _inputs(config)
+    a = np.asarray(infer(params, obs, spec, jax.random.PRNGKey(0)))
+    assert a.shape == (config.action_horizon, 10)
+    np.testing.assert_allclose(np.linalg.norm(a[:, 3:6], axis=-1), 1, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(a[:, 6:9], axis=-1), 1, atol=1e-5)
+    np.testing.assert_allclose(np.sum(a[:, 3:6] * a[:, 6:9], -1), 0, atol=1e-5)
+    assert np.all((a[:, 9] >= 0) & (a[:, 9] <= 1))
+    # Actions are un-normalised: with a tiny action std they collapse onto the mean.
+    tight = make_bundle(params.model, config, _norm_stats(config, action_std=1e-4))
+    b = np.asarray(infer(tight, obs, spec, jax.random.PRNGKey(0)))
+    np.testing.assert_allclose(b, np.broadcast_to(REST, b.shape), atol=2e-3)
+    # Raw params + config + norm_stats is the same call.
+    c = infer(params.model, obs, spec, jax.random.PRNGKey(0), config=config, norm_stats=_norm_stats(config))
+    np.testing.assert_allclose(c, a, atol=1e-6)
+
+
+def test_batched_matches_unbatched_with_per_sample_keys(policy):
+    config, params = policy
+    (o1, s1), (o2, s2) = _inputs(config, H=5, K=3, seed=1), _inputs(config, H=5, K=3, seed=2)
+    # Sample 2 uses only 4 of its 5 steps and 2 of its 3 keypoints, through the masks.
+    obs = {k: np.stack([o1[k], o2[k]]) for k in o1}
+    spec = {"targets": np.stack([s1["targets"], s2["targets"]]),
+            "step_mask": np.array([[1, 1, 1, 1, 1], [1, 1, 1, 1, 0]], bool),
+            "keypoint_mask": np.array([[1, 1, 1], [1, 1, 0]], bool)}
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    batched = np.asarray(infer(params, obs, spec, keys))
+    a1 = infer(params, o1, s1, keys[0])
+    o2_small = dict(o2, keypoints=o2["keypoints"][:2])
+    a2 = infer(params, o2_small, {"targets": s2["targets"][:4, :2]}, keys[1])
+    np.testing.assert_allclose(batched[0], a1, atol=1e-4)
+    np.testing.assert_allclose(batched[1], a2, atol=1e-4)
+    assert np.max(np.abs(batched[0] - batched[1])) > 1e-3
+
+
+def test_same_bucket_never_recompiles(policy):
+    config, params = policy
+    fn = InferFn(config)  # fresh, so the trace count starts at zero
+    rng = jax.random.PRNGKey(0)
+    # tiny buckets: H in (4, 8, ...), K in (4, 8, ...), N a power of two >= 64.
+    for N, H, K in [(100, 5, 3), (120, 8, 4), (65, 6, 1), (128, 2 + 3, 2)]:
+        obs, spec = _inputs(config, N=N, H=H, K=K)
+        a = fn(params, obs, spec, rng)
+        assert a.shape == (config.action_horizon, 10)
+    assert fn.num_traces == 1
+    obs, spec = _inputs(config, N=100, H=9, K=3)  # next H bucket: one new program
+    fn(params, obs, spec, rng)
+    assert fn.num_traces == 2
+    # make_infer shares one compiled function per config; infer goes through the same cache.
+    assert make_infer(config) is make_infer(config_from_json(config_to_json(config)))
+
+
+def _bad(config, **overrides):
+    obs, spec = _inputs(config)
+    for k, v in overrides.items():
+        (spec if k in ("targets", "step_mask", "keypoint_mask") else obs)[k] = v
+    return obs, spec
+
+
+def _nan_at(x, idx):
+    x = np.array(x)
+    x[idx] = np.nan
+    return x
+
+
+CASES = {
+    "points_shape": (dict(points=np.zeros((100, 2), np.float32)), "points"),
+    "keypoints_K": (dict(keypoints=np.zeros((4, 3), np.float32) + 0.3), "keypoints"),
+    "proprio_dim": (dict(proprio=np.zeros(5, np.float32)), "proprio"),
+    "targets_rank": (dict(targets=np.zeros((5, 3), np.float32)), "targets"),
+    "step_mask_shape": (dict(step_mask=np.ones(4, bool)), "step_mask"),
+    "H_lt_2": (dict(targets=np.full((1, 3, 3), 0.3, np.float32)), "H >= 2"),
+    "valid_H_lt_2": (dict(step_mask=np.array([1, 0, 0, 0, 0], bool)), "step_mask"),
+    "K_lt_1": (dict(targets=np.zeros((5, 0, 3), np.float32), keypoints=np.zeros((0, 3), np.float32)), "K >= 1"),
+    "no_valid_keypoint": (dict(keypoint_mask=np.zeros(3, bool)), "keypoint_mask"),
+    "H_gt_max": (dict(targets=np.full((33, 3, 3), 0.3, np.float32)), "h_max"),
+    "nan_keypoints": (dict(keypoints=_nan_at(np.full((3, 3), 0.3, np.float32), (1, 2))), "keypoints: contains NaN"),
+    "nan_targets": (dict(targets=_nan_at(np.full((5, 3, 3), 0.3, np.float32), (2, 0, 1))), "targets: contains NaN"),
+    "nan_proprio": (dict(proprio=_nan_at(np.zeros(17, np.float32), 3)), "proprio: contains NaN"),
+    "points_outside": (dict(points=np.full((100, 3), 3.0, np.float32)), "points: coordinates outside"),
+    "targets_outside": (dict(targets=np.full((5, 3, 3), -2.0, np.float32)), "targets: coordinates outside"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_bad_inputs_raise_value_error_naming_the_field(policy, case):
+    config, params = policy
+    overrides, message = CASES[case]
+    obs, spec = _bad(config, **overrides)
+    with pytest.raises(ValueError, match=message):
+        infer(params, obs, spec, jax.random.PRNGKey(0))
+
+
+def test_masked_entries_are_not_validated(policy):
+    # NaN / out-of-workspace values in masked padding are fine: they never reach the output.
+    config, params = policy
+    obs, spec = _inputs(config, H=5, K=3)
+    obs["points"] = np.concatenate([obs["points"], np.full((4, 3), np.nan, np.float32)])
+    obs["points_mask"] = np.arange(104) < 100
+    spec["targets"] = spec["targets"].copy()
+    spec["targets"][4] = 9.0
+    spec["step_mask"] = np.arange(5) < 4
+    a = np.asarray(infer(params, obs, spec, jax.random.PRNGKey(0)))
+    ref_obs, ref_spec = _inputs(config, H=5, K=3)
+    ref = np.asarray(infer(params, ref_obs, {"targets": ref_spec["targets"][:4]}, jax.random.PRNGKey(0)))
+    np.testing.assert_allclose(a, ref, atol=1e-4)
+
+
+def test_load_policy_from_a_trainer_checkpoint(policy, tmp_path):
+    """Round trip through the trainer's checkpoint format (coil_jax.train.checkpoints)."""
+    import ml_collections
+
+    from coil_jax.train import checkpoints
+
+    config, params = policy
+    stats = _norm_stats(config)
+    full = ml_collections.ConfigDict({"model": config.to_dict(), "seed": 0})
+    ckpt = checkpoints.Checkpointer(str(tmp_path), async_save=False)
+    # Only the EMA weights are used for inference; make the raw weights different to check which is read.
+    raw = jax.tree.map(lambda x: x + 1.0, params.model)
+    ckpt.save(7, {"params": raw, "ema_params": params.model}, {"seed": 0, "next_step": 8})
+    ckpt.close()
+    checkpoints.write_sidecars(str(tmp_path), full, stats)
+
+    loaded = load_policy(str(tmp_path))
+    obs, spec = _inputs(config)
+    a = loaded(obs, spec, jax.random.PRNGKey(1))
+    np.testing.assert_allclose(a, infer(params, obs, spec, jax.random.PRNGKey(1)), atol=1e-6)
+    assert loaded.model_config.embed_dim == config.embed_dim and set(loaded.norm_stats) == set(stats)
+    np.testing.assert_allclose(loaded.params.action_mean, stats["action_mean"])
+    # The package-level entry points are these functions.
+    assert coil_jax.infer is infer and coil_jax.load_policy is load_policy
+
+
+def test_infer_core_is_jittable_end_to_end(policy):
+    """Under an outer jit only static checks run; the result matches the eager-validated path."""
+    config, params = policy
+    obs, spec = _inputs(config, N=64, H=4, K=4)
+    eager = infer(params, obs, spec, jax.random.PRNGKey(2))
+    jitted = jax.jit(lambda p, o, s, r: infer(p, o, s, r))(params, obs, spec, jax.random.PRNGKey(2))
+    np.testing.assert_allclose(jitted, eager, atol=1e-5)

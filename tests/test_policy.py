@@ -1,0 +1,187 @@
+"""COIL model: padding invariance, keypoint permutation equivariance, tokenisation, encodings, ablations."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from coil_jax.policy import COILPolicy, Observation, SpecBatch, example_batch, flow, init_params, model_config
+from coil_jax.policy import layers
+from coil_jax.policy.config import validate
+from coil_jax.policy.pointcloud_tokens import farthest_point_sampling, tokenize
+
+
+def _ablation_config():
+    c = model_config("tiny")
+    c.spatio_temporal = False
+    c.positional_encoding = "absolute"
+    return c
+
+
+CONFIGS = {"full": lambda: model_config("tiny"), "ablation": _ablation_config}
+
+
+@pytest.fixture(scope="module", params=sorted(CONFIGS))
+def setup(request):
+    config = CONFIGS[request.param]()
+    batch = example_batch(config, B=2, N=96, H=5, K=3)
+    params = init_params(config, jax.random.PRNGKey(0), batch)
+    model = COILPolicy(config)
+    return config, model, params, batch
+
+
+def _pad(obs, spec, N, H, K, seed=1, mask_value=False):
+    """Pad to N points, H steps, K keypoints with random in-workspace garbage; masks set to mask_value."""
+    rng = np.random.default_rng(seed)
+    B, N0 = obs.points_mask.shape
+    H0, K0 = spec.targets.shape[1:3]
+    junk = lambda *s: rng.uniform(0.0, 0.5, size=s).astype(np.float32)  # noqa: E731
+    points = np.concatenate([obs.points, junk(B, N - N0, 3)], 1)
+    pmask = np.concatenate([obs.points_mask, np.full((B, N - N0), mask_value)], 1)
+    kps = np.concatenate([obs.keypoints, junk(B, K - K0, 3)], 1)
+    targets = np.concatenate([spec.targets, junk(B, H0, K - K0, 3)], 2)
+    targets = np.concatenate([targets, junk(B, H - H0, K, 3)], 1)
+    smask = np.concatenate([spec.step_mask, np.full((B, H - H0), mask_value)], 1)
+    kmask = np.concatenate([spec.keypoint_mask, np.full((B, K - K0), mask_value)], 1)
+    o = Observation(points=jnp.asarray(points), points_mask=jnp.asarray(pmask), keypoints=jnp.asarray(kps),
+                    proprio=obs.proprio)
+    s = SpecBatch(targets=jnp.asarray(targets), step_mask=jnp.asarray(smask), keypoint_mask=jnp.asarray(kmask))
+    return o, s
+
+
+@jax.jit
+def _noise_tau(key):
+    return jax.random.normal(key, (2, 8, 10)), jnp.array([0.3, 0.8])
+
+
+def test_padding_never_changes_output(setup):
+    config, model, params, (obs, spec, _) = setup
+    x, tau = _noise_tau(jax.random.PRNGKey(3))
+    vel = jax.jit(model.apply)
+    v0 = vel(params, obs, spec, x, tau)
+    obs_p, spec_p = _pad(obs, spec, N=128, H=8, K=8)
+    v1 = vel(params, obs_p, spec_p, x, tau)
+    np.testing.assert_allclose(v1, v0, atol=1e-5, rtol=1e-5)
+    # The same padding, unmasked, must change the output (the check above is not vacuous).
+    obs_u, spec_u = _pad(obs, spec, N=128, H=8, K=8, mask_value=True)
+    assert np.max(np.abs(vel(params, obs_u, spec_u, x, tau) - v0)) > 1e-3
+
+    # Sampled actions too (the noise depends only on B and the rng).
+    sample = jax.jit(lambda p, o, s, r: flow.sample(model, p, o, s, r, num_steps=4))
+    a0 = sample(params, obs, spec, jax.random.PRNGKey(5))
+    a1 = sample(params, obs_p, spec_p, jax.random.PRNGKey(5))
+    np.testing.assert_allclose(a1, a0, atol=1e-4, rtol=1e-4)
+
+
+def test_keypoint_permutation_equivariance(setup):
+    config, model, params, (obs, spec, _) = setup
+    # Give the keypoints distinct masks so a wrong permutation of any one field would show.
+    spec = spec.replace(keypoint_mask=jnp.array([[True, True, True], [True, False, True]]))
+    perm = np.array([2, 0, 1])
+    obs_p = obs.replace(keypoints=obs.keypoints[:, perm])
+    spec_p = spec.replace(targets=spec.targets[:, :, perm], keypoint_mask=spec.keypoint_mask[:, perm])
+    sample = jax.jit(lambda p, o, s, r: flow.sample(model, p, o, s, r, num_steps=4))
+    a0 = sample(params, obs, spec, jax.random.PRNGKey(7))
+    a1 = sample(params, obs_p, spec_p, jax.random.PRNGKey(7))
+    np.testing.assert_allclose(a1, a0, atol=1e-4, rtol=1e-4)
+    # Permuting u alone (breaking the u <-> c correspondence) must change the actions.
+    a2 = sample(params, obs_p, spec, jax.random.PRNGKey(7))
+    assert np.max(np.abs(a2 - a0)) > 1e-4
+
+
+def test_shapes_and_ablation_structure(setup):
+    config, model, params, (obs, spec, _) = setup
+    cond = jax.jit(lambda p, o, s: model.apply(p, o, s, method="encode"))(params, obs, spec)
+    n_parts = 3 if config.spatio_temporal else 4
+    assert cond.shape == (2, n_parts * config.embed_dim) and cond.dtype == jnp.float32
+    names = set(params["params"])
+    if config.spatio_temporal:
+        assert {"st_layers_0", "ctx_norm"} <= names and "temporal_layers_0" not in names
+    else:  # no cross-attention anywhere: separate temporal / spatial encoders and a point encoder
+        assert {"temporal_layers_0", "spatial_layers_0", "point_mlp"} <= names
+        assert not any("cross" in "/".join(map(str, k)) for k, _ in
+                       jax.tree_util.tree_flatten_with_path(params)[0])
+
+
+def test_bad_batch_shapes_raise(setup):
+    config, model, params, (obs, spec, _) = setup
+    x, tau = _noise_tau(jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="keypoints"):
+        model.apply(params, obs.replace(keypoints=obs.keypoints[:, :2]), spec, x, tau)
+    cond = jnp.zeros((2, 4 * config.embed_dim))
+    with pytest.raises(ValueError, match="noisy_actions"):
+        model.apply(params, cond, x[:, :4], tau, method="velocity")
+    with pytest.raises(ValueError, match="tau"):
+        model.apply(params, cond, x, tau[:1], method="velocity")
+
+
+def test_bfloat16_compute_keeps_float32_params():
+    c = model_config("tiny")
+    c.dtype = "bfloat16"
+    obs, spec, _ = example_batch(c, B=2, N=64, H=4, K=2)
+    params = init_params(c, jax.random.PRNGKey(0), (obs, spec))
+    assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(params))
+    x, tau = _noise_tau(jax.random.PRNGKey(1))
+    v16 = jax.jit(COILPolicy(c).apply)(params, obs, spec, x, tau)
+    c32 = model_config("tiny")
+    v32 = jax.jit(COILPolicy(c32).apply)(params, obs, spec, x, tau)
+    assert v16.dtype == jnp.float32
+    assert 0 < np.max(np.abs(v16 - v32)) < 0.1 * np.max(np.abs(v32))  # bf16 rounding, same function
+
+
+def test_fps_skips_masked_points_and_spreads():
+    # Points on a line; the valid ones are 0, 0.1, ..., 1.0 interleaved with masked points far away.
+    xs = np.linspace(0.0, 1.0, 11)
+    pts = np.zeros((1, 22, 3), np.float32)
+    pts[0, 0::2, 0] = xs
+    pts[0, 1::2, 0] = 5.0  # masked, would be the farthest if ever considered
+    mask = np.zeros((1, 22), bool)
+    mask[0, 0::2] = True
+    idx, tmask = jax.jit(farthest_point_sampling, static_argnums=2)(jnp.asarray(pts), jnp.asarray(mask), 3)
+    picked = pts[0, np.asarray(idx[0]), 0]
+    np.testing.assert_allclose(picked, [0.0, 1.0, 0.5])  # first valid, the far end, the middle
+    assert bool(tmask.all())
+    # Fewer valid points than tokens: only n_valid tokens are valid, all centres valid points.
+    idx, tmask = farthest_point_sampling(jnp.asarray(pts), jnp.asarray(mask), 16)
+    assert int(tmask.sum()) == 11 and mask[0, np.asarray(idx[0])].all()
+    assert len(set(np.asarray(idx[0])[:11].tolist())) == 11
+
+
+def test_tokens_max_pool_nearest_valid_neighbours():
+    pts = jnp.asarray([[[0.0, 0, 0], [0.1, 0, 0], [1.0, 0, 0], [0.05, 0, 0]]])
+    mask = jnp.asarray([[True, True, True, False]])
+    feats = jnp.asarray([[[1.0], [2.0], [3.0], [100.0]]])  # the masked point has the largest feature
+    tok, tmask, centres = tokenize(pts, mask, feats, num_tokens=2, k=2)
+    np.testing.assert_allclose(centres[0, :, 0], [0.0, 1.0])
+    np.testing.assert_allclose(tok[0, :, 0], [2.0, 3.0])  # max over {pt0, pt1} and {pt2, pt1}
+    assert bool(tmask.all())
+
+
+def test_normalized_positions_and_encodings():
+    mask = jnp.asarray([[True, True, True, False, False], [True, False, True, True, True]])
+    np.testing.assert_allclose(layers.normalized_step_positions(mask),
+                               [[0, 0.5, 1, 0, 0], [0, 0, 1 / 3, 2 / 3, 1]], atol=1e-7)
+    np.testing.assert_allclose(layers.absolute_step_positions(mask), [[0, 1, 2, 0, 0], [0, 0, 1, 2, 3]])
+    # float64 reference: the sinusoidal encoding against numpy.
+    with jax.enable_x64(True):
+        s = jnp.asarray(np.linspace(0.0, 1.0, 33), jnp.float64)
+        enc = layers.nerf_encoding(s, 8)
+        assert enc.dtype == jnp.float64
+        np.testing.assert_allclose(np.asarray(enc), layers.numpy_nerf_encoding(np.linspace(0, 1, 33), 8),
+                                   rtol=0, atol=1e-12)
+        pos = jnp.arange(6, dtype=jnp.float64)
+        w = 10000.0 ** (-np.arange(4) * 2.0 / 8)
+        ref = np.concatenate([np.sin(np.arange(6)[:, None] * w), np.cos(np.arange(6)[:, None] * w)], -1)
+        np.testing.assert_allclose(np.asarray(layers.vaswani_encoding(pos, 8)), ref, atol=1e-12)
+
+
+def test_config_validation():
+    c = model_config("tiny")
+    c.action_horizon = 7
+    with pytest.raises(ValueError, match="action_horizon"):
+        validate(c)
+    c = model_config("tiny")
+    c.positional_encoding = "relative"
+    with pytest.raises(ValueError, match="positional_encoding"):
+        validate(c)
+    with pytest.raises(ValueError, match="preset"):
+        model_config("huge")

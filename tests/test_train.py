@@ -1,0 +1,454 @@
+"""Trainer tests: augmentation invariants, normalisation, sampler, loss goes down, exact resume,
+2-device == 1-device, NaN stop, inference bundle, and the CLI end to end (tiny model, synthetic data, CPU).
+
+One compiled train step is shared by every in-process test (same program config, `loop._STEP_CACHE`); the
+CLI subprocess gets the same program from the persistent compilation cache.
+"""
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import pytest
+
+from coil_jax.data.dataset import Dataset
+from coil_jax.data.synthetic import GRASP_HEIGHT, _rot_to_quat, make_synthetic_dataset
+from coil_jax.train import augment, checkpoints, loop, normalize, optim
+from coil_jax.train.sampler import Sampler
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# Applied to experiments/configs/train_default.py, in-process and as CLI flags (same compiled program).
+OVERRIDES = {
+    "per_device_batch_size": 4,
+    "model.embed_dim": 16, "model.encoder_hidden": 16, "model.num_layers": 1, "model.num_heads": 2,
+    "model.num_context_tokens": 8, "model.knn_k": 4, "model.action_horizon": 8,
+    "model.unet_down_dims": (16, 32), "model.time_embed_dim": 16,
+    "augment.h_max": 6, "augment.k_max": 4,
+    "optim.lr": 3e-3, "optim.warmup_steps": 3,
+    "log_every": 1, "checkpoint_every": 6, "max_to_keep": 20, "progress_bar": False,
+}
+
+
+def _set(config, key, value):
+    *path, last = key.split(".")
+    for p in path:
+        config = config[p]
+    config[last] = value
+
+
+def tiny_config(data_dir, **extra):
+    from experiments.configs.train_default import get_config
+
+    c = get_config()
+    c.data_dir = data_dir
+    c.num_steps = 30
+    for k, v in {**OVERRIDES, **extra}.items():
+        _set(c, k, v)
+    return c
+
+
+def _flags(d):
+    return [f"--config.{k}={v}" for k, v in d.items()]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return make_synthetic_dataset(str(tmp_path_factory.mktemp("synthetic")), num_episodes=8, episodes_per_shard=3,
+                                  T=16, N=48, M=6, seed=3)
+
+
+@pytest.fixture(scope="module")
+def run_a(data_dir, tmp_path_factory):
+    """The uninterrupted reference run: 30 steps, checkpoints every 6."""
+    workdir = str(tmp_path_factory.mktemp("run_a"))
+    out = loop.train(tiny_config(data_dir), workdir)
+    return workdir, out
+
+
+def _restore_state(workdir, step):
+    """Checkpointed state as numpy (the way a fresh process would read it)."""
+    import orbax.checkpoint as ocp
+
+    mngr = ocp.CheckpointManager(os.path.join(workdir, "checkpoints"),
+                                 item_handlers={"state": ocp.PyTreeCheckpointHandler()})
+    meta = mngr.item_metadata(step)["state"]
+    args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), meta)
+    out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(restore_args=args)))["state"]
+    mngr.close()
+    return out
+
+
+def _max_diff(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) for x, y in zip(la, lb))
+
+
+# ------------------------------------------------------------------------------- data / normalisation
+
+def test_synthetic_actions_follow_keypoints(data_dir):
+    arrays = Dataset(data_dir).load_all()
+    assert arrays["length"].shape == (8,) and arrays["points"].dtype == np.float16
+    for e in range(8):
+        L = int(arrays["length"][e])
+        kp = arrays["keypoints"][e]
+        nxt = np.minimum(np.arange(L) + 1, L - 1)
+        want = kp[nxt].mean(1) + np.array([0, 0, GRASP_HEIGHT])
+        np.testing.assert_allclose(arrays["actions"][e, :L, :3], want, atol=1e-6)
+        assert np.all(arrays["actions"][e, :L - 1, 9] == 1) and arrays["actions"][e, L - 1, 9] == 0
+        # The object actually moves (else the spec would carry no information).
+        assert np.linalg.norm(kp[L - 1].mean(0) - kp[0].mean(0)) > 1e-3
+
+
+def test_proprio_rot6d_is_first_two_columns():
+    rng = np.random.default_rng(0)
+    A = np.linalg.qr(rng.normal(size=(5, 3, 3)))[0]
+    R = A * np.sign(np.linalg.det(A))[:, None, None]
+    q = _rot_to_quat(R) * rng.uniform(0.5, 2.0, (5, 1))  # not unit length
+    r6 = normalize.quat_to_rot6d(q)
+    np.testing.assert_allclose(r6, np.concatenate([R[:, :, 0], R[:, :, 1]], -1), atol=1e-12)
+    p = normalize.proprio_features(rng.normal(size=(5, 7)), rng.normal(size=(5, 1)),
+                                   np.concatenate([rng.normal(size=(5, 3)), q], -1))
+    assert p.shape == (5, 17) and p.dtype == np.float32
+
+
+def test_norm_stats_match_float64_reference(data_dir):
+    ds = Dataset(data_dir)
+    stats = normalize.compute_norm_stats(ds.load_shard(i) for i in range(len(ds.shards)))
+    a = ds.load_all()
+    valid = np.arange(a["actions"].shape[1])[None] < a["length"][:, None]
+    acts = a["actions"][valid].astype(np.float64)
+    tcp = a["tcp_pose"][valid].astype(np.float64)
+    R6 = normalize.quat_to_rot6d(tcp[:, 3:])
+    prop = np.concatenate([a["joint_pos"][valid], a["gripper"][valid], tcp[:, :3], R6], -1).astype(np.float64)
+    for name, x in (("action", acts), ("proprio", prop)):
+        np.testing.assert_allclose(stats[f"{name}_mean"], x.mean(0), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(stats[f"{name}_std"], np.maximum(x.std(0), normalize.MIN_STD), rtol=1e-5,
+                                   atol=1e-7)
+    # Large offsets do not cancel (shift every action by 1e3); a constant dimension gets the std floor.
+    s2 = normalize.compute_norm_stats([{"length": a["length"], "actions": a["actions"] + np.float32(1000.0),
+                                        "proprio": np.zeros(a["actions"].shape[:2] + (17,))}])
+    ref = (a["actions"] + np.float32(1000.0))[valid].astype(np.float64)
+    np.testing.assert_allclose(s2["action_std"], np.maximum(ref.std(0), normalize.MIN_STD), rtol=1e-4)
+    np.testing.assert_array_equal(s2["proprio_std"], np.float32(normalize.MIN_STD))
+    # Round trip through JSON is exact.
+    path = os.path.join(data_dir, "..", "norm.json")
+    normalize.save_norm_stats(path, stats)
+    back = normalize.load_norm_stats(path)
+    for k in normalize.NORM_KEYS:
+        np.testing.assert_array_equal(back[k], stats[k])
+
+
+def test_sampler_deterministic_and_padded(data_dir):
+    arrays = Dataset(data_dir).load_all()
+    s = Sampler(arrays, batch_size=64, action_horizon=8, seed=5)
+    b1, b2, b3 = s.batch(7), s.batch(7), s.batch(8)
+    for k in b1:
+        np.testing.assert_array_equal(b1[k], b2[k])
+    assert not np.array_equal(b1["points"], b3["points"])
+    ep, t = s.indices(7)
+    L = arrays["length"][ep]
+    assert np.all(t >= 0) and np.all(t < L)
+    for i in range(64):
+        n_valid = min(8, L[i] - t[i])
+        assert b1["action_mask"][i].sum() == n_valid
+        np.testing.assert_array_equal(b1["actions"][i, :n_valid], arrays["actions"][ep[i], t[i]:t[i] + n_valid])
+        np.testing.assert_array_equal(b1["actions"][i, n_valid:],
+                                      np.broadcast_to(arrays["actions"][ep[i], L[i] - 1], (8 - n_valid, 10)))
+        np.testing.assert_array_equal(b1["visible"][i], arrays["visibility"][ep[i], t[i]].any(-1))
+        np.testing.assert_array_equal(b1["tracks"][i], arrays["keypoints"][ep[i]])
+    # Another host draws other examples.
+    other = Sampler(arrays, batch_size=64, action_horizon=8, seed=5, process_index=1)
+    assert not np.array_equal(other.indices(7)[1], t)
+    # Uniform over valid frames: every episode is drawn in proportion to its length.
+    counts = np.bincount(np.concatenate([s.indices(k)[0] for k in range(200)]), minlength=8)
+    np.testing.assert_allclose(counts / counts.sum(), arrays["length"] / arrays["length"].sum(), atol=0.02)
+
+
+# ----------------------------------------------------------------------------------------- augmentation
+
+@pytest.fixture(scope="module")
+def frame_samples():
+    T, h_max = 20, 7
+    lengths = jnp.asarray(np.random.default_rng(0).integers(1, T + 1, 4000), jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(0), lengths.shape[0])
+    f = jax.jit(jax.vmap(lambda k, L: augment.select_frames(k, L, T, h_max, True)))
+    frames, mask = f(keys, lengths)
+    return np.asarray(lengths), np.asarray(frames), np.asarray(mask), h_max
+
+
+def test_select_frames_invariants(frame_samples):
+    lengths, frames, mask, h_max = frame_samples
+    H = mask.sum(1)
+    assert np.all(mask[:, :2])  # H >= 2
+    assert np.all(np.diff(mask.astype(int), axis=1) <= 0)  # valid steps form a prefix
+    for L, fr, h in zip(lengths, frames, H):
+        assert 2 <= h <= h_max
+        sel = fr[:h]
+        assert sel[0] == 0 and sel[-1] == L - 1 and np.all(fr[h:] == L - 1)
+        if L >= 2:
+            assert np.all(np.diff(sel) > 0) and h <= L  # ordered, no repeats
+        else:
+            assert np.all(sel == 0)
+    # H is spread over its whole range where the episode is long enough.
+    long = lengths >= h_max
+    assert set(H[long]) == set(range(2, h_max + 1))
+    # Interior frames are all used: the subset is not always the same.
+    L20 = frames[lengths == 20]
+    assert len(np.unique(L20[:, 1])) > 10
+
+
+def test_select_frames_fixed_for_ablation():
+    frames, mask = jax.vmap(lambda L: augment.select_frames(jax.random.PRNGKey(0), L, 20, 5, False))(
+        jnp.asarray([1, 2, 3, 9, 20]))
+    frames, mask = np.asarray(frames), np.asarray(mask)
+    np.testing.assert_array_equal(mask.sum(1), [2, 2, 3, 5, 5])
+    np.testing.assert_array_equal(frames[3], [0, 2, 4, 6, 8])
+    np.testing.assert_array_equal(frames[4], [0, 5, 10, 14, 19])
+    np.testing.assert_array_equal(frames[1, :2], [0, 1])
+
+
+def test_select_keypoints_invariants():
+    M, k_min, k_max = 10, 2, 6
+    rng = np.random.default_rng(1)
+    valid = rng.random((3000, M)) < 0.7
+    valid[:, 0] = True
+    keys = jax.random.split(jax.random.PRNGKey(1), valid.shape[0])
+    idx, mask = jax.jit(jax.vmap(lambda k, v: augment.select_keypoints(k, v, k_min, k_max, True)))(
+        keys, jnp.asarray(valid))
+    idx, mask = np.asarray(idx), np.asarray(mask)
+    K = mask.sum(1)
+    assert np.all(np.diff(mask.astype(int), axis=1) <= 0)
+    for v, ix, k in zip(valid, idx, K):
+        n = v.sum()
+        assert min(k_min, n) <= k <= min(k_max, n)
+        chosen = ix[:k]
+        assert len(set(chosen)) == k and np.all(v[chosen])
+    assert set(K[valid.sum(1) >= k_max]) == set(range(k_min, k_max + 1))
+    # Each valid keypoint is picked: the first slot is roughly uniform over the valid ones.
+    assert len(np.unique(idx[:, 0])) == M
+    # Fewer tracks than the bucket (M < k_max) pads with masked entries; ablation = first K_max in order.
+    ix, m = augment.select_keypoints(jax.random.PRNGKey(0), jnp.ones(3, bool), 1, 5, False)
+    np.testing.assert_array_equal(np.asarray(m), [1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(np.asarray(ix)[:3], [0, 1, 2])
+
+
+def test_keypoint_noise_scales_with_visibility():
+    n = 20000
+    visible = jnp.asarray(np.arange(n) % 3 == 0)
+    u = jnp.zeros((n, 3))
+    noisy = np.asarray(augment.keypoint_noise(jax.random.PRNGKey(2), u, visible, 0.005, 0.03))
+    vis = np.asarray(visible)
+    assert np.std(noisy[vis]) == pytest.approx(0.005, rel=0.03)
+    assert np.std(noisy[~vis]) == pytest.approx(0.03, rel=0.03)
+    assert abs(np.mean(noisy[~vis])) < 1e-3
+
+
+def test_point_cloud_noise():
+    n = 20000
+    pts = jnp.tile(jnp.asarray([[0.5, 0.0, 0.1]]), (n, 1))
+    mask = jnp.asarray(np.arange(n) % 4 != 0)
+    lo, hi = (0.0, -0.5, 0.0), (1.0, 0.5, 0.4)
+    out = np.asarray(augment.point_cloud_noise(jax.random.PRNGKey(3), pts, mask, 0.003, 0.05, lo, hi))
+    m = np.asarray(mask)
+    np.testing.assert_array_equal(out[~m], np.asarray(pts)[~m])  # padding untouched
+    d = np.linalg.norm(out[m] - np.asarray(pts)[m], axis=1)
+    spurious = d > 0.05
+    assert spurious.mean() == pytest.approx(0.05, abs=0.006)
+    assert np.all(out[m][spurious] >= lo) and np.all(out[m][spurious] <= hi)
+    assert np.std(out[m][~spurious] - np.asarray(pts)[m][~spurious]) == pytest.approx(0.003, rel=0.03)
+
+
+def test_augment_batch_builds_consistent_spec(data_dir):
+    arrays = Dataset(data_dir).load_all()
+    batch = Sampler(arrays, batch_size=32, action_horizon=8, seed=0).batch(0)
+    cfg = tiny_config(data_dir).augment
+    cfg.workspace_lo, cfg.workspace_hi = (0.0, -1.0, 0.0), (1.0, 1.0, 0.5)
+    obs, spec = jax.jit(lambda k, b: augment.augment_batch(k, b, cfg))(jax.random.PRNGKey(0), batch)
+    H = np.asarray(spec["step_mask"]).sum(1)
+    K = np.asarray(spec["keypoint_mask"]).sum(1)
+    assert spec["targets"].shape == (32, cfg.h_max, cfg.k_max, 3)
+    assert np.all((H >= 2) & (H <= cfg.h_max)) and np.all((K >= cfg.k_min) & (K <= cfg.k_max))
+    tg = np.asarray(spec["targets"])
+    for i in range(32):
+        L = batch["length"][i]
+        tracks = batch["tracks"][i]
+        # Locate the chosen keypoints via c[0] (initial positions) and check c[H-1] is their final position.
+        kp = [int(np.argmin(np.linalg.norm(tracks[0] - tg[i, 0, j], axis=-1))) for j in range(K[i])]
+        assert len(set(kp)) == K[i]
+        np.testing.assert_array_equal(tg[i, 0, :K[i]], tracks[0, kp])
+        np.testing.assert_array_equal(tg[i, H[i] - 1, :K[i]], tracks[L - 1, kp])
+        # u_t = the same keypoints at t, plus noise of ~cm scale at most.
+        assert np.max(np.abs(np.asarray(obs["keypoints"])[i, :K[i]] - batch["keypoints"][i, kp])) < 0.2
+    # Ablation switches: no randomisation and no noise -> u is exact and the spec deterministic.
+    cfg2 = ml_collections.ConfigDict(cfg.to_dict())
+    cfg2.flow_randomization, cfg2.keypoint_noise = False, False
+    f2 = jax.jit(lambda k, b: augment.augment_batch(k, b, cfg2))
+    o1, s1 = f2(jax.random.PRNGKey(0), batch)
+    o2, s2 = f2(jax.random.PRNGKey(1), batch)
+    np.testing.assert_array_equal(np.asarray(s1["targets"]), np.asarray(s2["targets"]))
+    np.testing.assert_array_equal(np.asarray(o1["keypoints"]), batch["keypoints"][:, :cfg.k_max])
+    assert np.all(np.asarray(s1["keypoint_mask"]).sum(1) == cfg.k_max)
+    assert np.all(np.asarray(s1["step_mask"]).sum(1) == np.minimum(cfg.h_max, batch["length"]))
+
+
+def test_lr_schedule_matches_optax():
+    c = ml_collections.ConfigDict({"num_steps": 100, "optim": {"lr": 2e-3, "warmup_steps": 10,
+                                                                "final_lr_ratio": 0.1}})
+    ref = optax.warmup_cosine_decay_schedule(0.0, 2e-3, 10, 100, 2e-4)
+    for s in (0, 1, 5, 10, 11, 50, 99, 100, 150):
+        assert optim.lr_at(c, s) == pytest.approx(float(ref(s)), rel=1e-5, abs=1e-12)
+
+
+# ------------------------------------------------------------------------------------------- training
+
+def test_training_lowers_loss(run_a):
+    _, out = run_a
+    losses = np.array([h["loss"] for h in out["history"]])
+    assert len(losses) == 30 and np.all(np.isfinite(losses))
+    first, last = losses[:5].mean(), losses[-5:].mean()
+    assert last < 0.8 * first, (first, last)
+    assert out["history"][-1]["samples_per_s"] > 0
+
+
+def test_resume_is_exact(run_a, data_dir, tmp_path):
+    workdir_a, _ = run_a
+    workdir = str(tmp_path / "run_b")
+    cfg = tiny_config(data_dir)
+    loop.train(cfg, workdir, stop_at=3)  # "killed" after step 3 (its checkpoint is on disk)
+    assert checkpoints.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps() == [3]
+    out = loop.train(tiny_config(data_dir), workdir, stop_at=6)  # fresh objects, state from disk
+    assert int(out["state"]["step"]) == 6
+    ref = _restore_state(workdir_a, 6)
+    got = _restore_state(workdir, 6)
+    assert _max_diff(ref, got) == 0.0  # params, EMA, optimiser state, step, rng: bitwise
+    assert _max_diff(ref["params"], jax.device_get(out["state"]["params"])) == 0.0
+    # The 6-step state really differs from the 3-step one (the comparison can fail).
+    assert _max_diff(_restore_state(workdir, 3)["params"], got["params"]) > 1e-4
+
+
+def test_two_devices_match_one(data_dir, tmp_path):
+    one = str(tmp_path / "one")
+    two = str(tmp_path / "two")
+    loop.train(tiny_config(data_dir, **{"optim.warmup_steps": 0}), one, stop_at=1)
+    script = (
+        "import sys, jax; sys.path.insert(0, %r); assert jax.device_count() == 2, jax.devices();"
+        "import coil_jax, os; coil_jax.enable_compilation_cache(os.environ['COIL_JAX_CACHE']);"
+        "from tests.test_train import tiny_config; from coil_jax.train import loop;"
+        "loop.train(tiny_config(%r, **{'optim.warmup_steps': 0, 'per_device_batch_size': 2}), %r, stop_at=1)"
+    ) % (REPO, data_dir, two)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env.setdefault("COIL_JAX_CACHE", os.path.join(REPO, ".jax_cache"))
+    r = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-4000:]
+    a, b = _restore_state(one, 1), _restore_state(two, 1)
+    # The all-reduced gradient equals the 1-device one up to float32 summation order (Adam's first moment
+    # after one step is (1 - b1) * grad).
+    b1 = tiny_config(data_dir).optim.b1
+    ga = jax.tree.map(lambda m: m / (1 - b1), a["opt_state"][1]["mu"])
+    gb = jax.tree.map(lambda m: m / (1 - b1), b["opt_state"][1]["mu"])
+    assert _max_diff(ga, gb) < 1e-6
+    assert max(float(np.abs(x).max()) for x in jax.tree.leaves(ga)) > 1e-3  # gradients are not ~0
+    # Parameters after the step agree within 1e-5 wherever the gradient is above float noise. (Where it is
+    # ~1e-10 -- e.g. attention key biases, whose true gradient is exactly 0 -- Adam's first step
+    # g / (|g| + eps) amplifies summation-order noise to O(lr); those entries are covered by the check above.)
+    for name in ("params", "ema_params"):
+        for pa, pb, g in zip(jax.tree.leaves(a[name]), jax.tree.leaves(b[name]), jax.tree.leaves(ga)):
+            sel = np.abs(g) > 1e-5
+            assert np.all(np.abs(pa - pb)[sel] < 1e-5), name
+    n_checked = sum(int((np.abs(g) > 1e-5).sum()) for g in jax.tree.leaves(ga))
+    assert n_checked > 0.8 * sum(g.size for g in jax.tree.leaves(ga))
+    init = jax.device_get(loop.create_train_state(
+        tiny_config(data_dir), tiny_config(data_dir).model, optim.make_optimizer(tiny_config(data_dir)),
+        loop.sharding.make_mesh())["params"])
+    assert _max_diff(init, a["params"]) > 1e-4  # the step moved the parameters
+
+
+def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):
+    orig = Sampler.batch
+
+    def bad_batch(self, step):
+        b = orig(self, step)
+        if step == 1:
+            b["actions"] = np.full_like(b["actions"], np.nan)
+        return b
+
+    monkeypatch.setattr(Sampler, "batch", bad_batch)
+    workdir = str(tmp_path / "nan")
+    with pytest.raises(FloatingPointError, match="step 1"):
+        loop.train(tiny_config(data_dir, checkpoint_every=1), workdir, stop_at=4)
+    ck = checkpoints.Checkpointer(os.path.join(workdir, "checkpoints"))
+    assert ck.all_steps() == [1]
+    st = _restore_state(workdir, 1)
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(st["params"]))
+
+
+def test_load_inference_bundle(run_a):
+    workdir, out = run_a
+    ema, cfg, stats = checkpoints.load_inference_bundle(os.path.join(workdir, "checkpoints"))
+    assert jax.tree.structure(ema) == jax.tree.structure(out["state"]["ema_params"])
+    assert _max_diff(ema, jax.device_get(out["state"]["ema_params"])) == 0.0
+    assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(ema))
+    assert cfg.model.embed_dim == 16 and tuple(cfg.model.unet_down_dims) == (16, 32)
+    assert len(cfg.augment.workspace_lo) == 3  # resolved from the data
+    assert set(stats) == set(normalize.NORM_KEYS) and stats["action_mean"].shape == (10,)
+    for k in normalize.NORM_KEYS:
+        np.testing.assert_array_equal(stats[k], out["norm_stats"][k])
+    # The EMA differs from the raw params, and is usable by the model.
+    assert _max_diff(ema, jax.device_get(out["state"]["params"])) > 0
+    from coil_jax.policy import flow
+    from coil_jax.policy.model import COILPolicy, example_batch
+
+    obs, spec, _ = example_batch(cfg.model, B=2, N=32, H=3, K=2)
+    a = flow.sample(COILPolicy(cfg.model), ema, obs, spec, jax.random.PRNGKey(0), num_steps=2)
+    assert a.shape == (2, 8, 10) and np.all(np.isfinite(np.asarray(a)))
+
+
+def test_cli_end_to_end(data_dir, run_a, tmp_path):
+    workdir = str(tmp_path / "cli")
+    flags = {**OVERRIDES, "data_dir": data_dir, "workdir": workdir, "num_steps": 4, "log_every": 2,
+             "checkpoint_every": 2}
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.setdefault("COIL_JAX_CACHE", os.path.join(REPO, ".jax_cache"))
+    r = subprocess.run([sys.executable, "-m", "experiments.train",
+                        "--config=experiments/configs/train_default.py", *_flags(flags)],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert "final step 4" in r.stdout
+    ck = os.path.join(workdir, "checkpoints")
+    assert checkpoints.Checkpointer(ck).all_steps() == [2, 4]
+    with open(os.path.join(ck, "config.json")) as f:
+        assert json.load(f)["num_steps"] == 4
+    events = glob.glob(os.path.join(workdir, "tb", "events.out.tfevents.*"))
+    assert events and os.path.getsize(events[0]) > 0
+    tags = _event_tags(events[0])
+    assert {"train/loss", "train/lr", "train/grad_norm", "train/samples_per_s"} <= tags
+
+
+def _event_tags(path):
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    tags = set()
+    with open(path, "rb") as f:
+        while True:
+            head = f.read(12)
+            if len(head) < 12:
+                break
+            (n,) = struct.unpack("Q", head[:8])
+            data = f.read(n)
+            f.read(4)
+            ev = event_pb2.Event()
+            ev.ParseFromString(data)
+            for v in ev.summary.value:
+                tags.add(v.tag)
+    return tags
