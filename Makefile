@@ -10,7 +10,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export JAX_PLATFORMS ?= cpu
-export COIL_JAX_CACHE ?= $(CURDIR)/.jax_cache
+# compiled XLA programs persist in $COIL_JAX_CACHE (default ~/.cache/coil_jax/xla)
 
 help:
 	@echo "make install      create .venv and install coil-jax (+ test extras)"
@@ -36,7 +36,7 @@ train: install
 	$(PY) -m experiments.train --config=experiments/configs/train_default.py $(ARGS)
 
 test: install
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q -n 2 --dist loadfile $(ARGS)
 
 bench-sim: install
 	$(PY) -m benchmarks.bench_sim $(ARGS)

@@ -127,6 +127,7 @@ def bench_infer(mcfg, repeats: int, num_points: int = 1024, num_steps: int = 16)
         jax.block_until_ready(call())
         first = time.perf_counter() - t0
         rows[name] = {"K": K, "H": H, "first_call_s": first, "latency_ms": 1e3 * _median_time(call, repeats)}
+        print(f"infer {name}: {rows[name]}", flush=True)
     return rows
 
 
@@ -149,7 +150,9 @@ def main():
     repeats = a.repeats or (50 if preset == "gpu" else 5)
     device = jax.devices()[0].device_kind
     peak = matmul_rate(8192 if backend == "gpu" else 1024, repeats=10 if backend == "gpu" else 3)
+    print(f"device {device}: measured bf16 matmul {peak / 1e12:.1f} TFLOP/s", flush=True)
     train_row = bench_training(config, steps, num_points=1024, num_keypoints=64, num_frames=200, peak=peak)
+    print("train:", json.dumps(train_row), flush=True)
     infer_rows = bench_infer(model_config(a.infer_model or "default"), repeats)
     result = {"device": device, "backend": backend, "preset": preset, "measured_bf16_matmul_flops": peak,
               "model_dtype": config.model.dtype, "train": train_row, "infer": infer_rows}

@@ -1,0 +1,198 @@
+"""Physics throughput of the full randomised scene vs the reference scene (`make bench-sim`).
+
+    python -m benchmarks.bench_sim [--batch-sizes=1,8,64] [--steps=20] [--out=bench_sim.json] [--cache]
+
+For each scene (reference = arm + one cube with Playground PandaPickCube settings; full = the slot scene
+with per-env randomised models) and batch size E: one jitted program runs `--steps` control steps
+(lax.scan, ctrl_dt / sim_dt physics substeps each, a sinusoidal arm target) for E envs. Reported:
+compile time of that program (the persistent cache is off unless --cache, so it is a real compile),
+physics steps per second (E * steps * substeps / wall time, after a warm-up call, block_until_ready),
+and the full / reference ratio. Also the MJX cost drivers per scene: candidate geom pairs, pairs kept
+by max_geom_pairs, contact slots (ncon) and constraint rows (nefc).
+Defaults: --batch-sizes=1,8,64 on the CPU, 1,64,512,4096,8192 on a GPU.
+"""
+import argparse
+import json
+import platform
+import time
+
+import coil_jax  # noqa: E402  (platform flags before jax initialises)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco.mjx._src import collision_driver  # noqa: E402
+
+from coil_jax.sim import Env, default_config, reference_config  # noqa: E402
+
+CPU_BATCHES = "1,8,64"
+GPU_BATCHES = "1,64,512,4096,8192"
+
+
+def cost_drivers(env: Env) -> dict:
+    """Geom pairs / contacts / constraint rows MJX allocates for this scene."""
+    m = env.mj_model
+    groups = collision_driver._geom_groups(m)
+    mgp = collision_driver._numeric(m, "max_geom_pairs")
+    mcp = collision_driver._numeric(m, "max_contact_points")
+    kept = sum(len(v) if (mgp < 0 or set(k.types) & {mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD})
+               else min(len(v), mgp) for k, v in groups.items())
+    d = env._data0
+    return {"geom_pairs": sum(len(v) for v in groups.values()), "geom_pairs_kept": kept,
+            "max_geom_pairs": mgp, "max_contact_points": mcp,
+            "ncon": int(d._impl.ncon), "nefc": int(d._impl.nefc), "nq": m.nq, "nv": m.nv, "ngeom": m.ngeom}
+
+
+def c_active_contacts(env: Env, state, scene) -> int:
+    """Contacts MuJoCo C finds in env 0's settled state (how many of MJX's slots are really in use)."""
+    from coil_jax.sim import batch_model
+    import copy
+
+    m = batch_model.apply_fields_to_mjmodel(copy.deepcopy(env.mj_model), env.rows,
+                                            {k: np.asarray(v[0]) for k, v in scene.fields.items()})
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(state.data.qpos[0])
+    mujoco.mj_forward(m, d)
+    return int(d.ncon)
+
+
+def make_rollout(env: Env, steps: int):
+    """jit(state -> state): `steps` control steps of all envs, arm target = home + a slow sinusoid."""
+    home = jnp.asarray(env.home_ctrl)
+    amp = jnp.array([0.2, 0.15, 0.0, -0.15, 0.0, 0.1, 0.0, 0.0])
+    step = jax.vmap(env.step_one)
+
+    def rollout(state):
+        def body(st, k):
+            ctrl = home + amp * jnp.sin(2 * jnp.pi * k / steps)
+            return step(st, jnp.broadcast_to(ctrl, st.data.ctrl.shape)), None
+
+        state, _ = jax.lax.scan(body, state, jnp.arange(steps))
+        return state
+
+    return jax.jit(rollout)
+
+
+def max_drift_mm(env: Env, before, after, scene) -> float:
+    """Largest displacement (mm) of an active object/container over the timed run (the arm never reaches
+    them, so anything above ~1 mm means the contact budget is too small to hold resting objects)."""
+    if env.layout is None:
+        adr, active = [env.mj_model.jnt_qposadr[env.mj_model.joint("cube_free").id]], None
+    else:
+        adr, active = env.layout.slot_qpos_adr, np.asarray(scene.active)
+    q0, q1 = np.asarray(before.data.qpos), np.asarray(after.data.qpos)
+    d = np.stack([np.linalg.norm(q1[:, a:a + 3] - q0[:, a:a + 3], axis=-1) for a in adr], axis=1)
+    if active is not None:
+        d = np.where(active, d, 0.0)
+    return float(d.max() * 1e3)
+
+
+def scene_config(name: str, max_contact_points=None, max_geom_pairs=None):
+    cfg = default_config() if name == "full" else reference_config()
+    if name == "full":  # the sweep knobs apply to the full scene only; the reference stays Playground's
+        if max_contact_points is not None:
+            cfg.solver.max_contact_points = max_contact_points
+        if max_geom_pairs is not None:
+            cfg.solver.max_geom_pairs = max_geom_pairs
+    return cfg
+
+
+def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg) -> list:
+    env = Env(cfg)
+    drivers = cost_drivers(env)
+    print(f"[{name}] {drivers}", flush=True)
+    rows = []
+    t0 = time.perf_counter()
+    pool = env.sample_scenes(0, min(max(batch_sizes), max_distinct))  # host sampling is slow: once
+    sample_s = time.perf_counter() - t0
+    n_pool = pool.qpos.shape[0]
+    for E in batch_sizes:
+        n_distinct = min(E, n_pool)
+        reps = -(-E // n_distinct)  # tile distinct scenes (the physics cost does not depend on it)
+        scene = jax.tree_util.tree_map(lambda x: jnp.concatenate([x[:n_distinct]] * reps)[:E], pool)
+        rollout = make_rollout(env, steps)
+        state = env._init(jax.random.split(jax.random.key(0), E), scene)
+        t0 = time.perf_counter()
+        compiled = rollout.lower(state).compile()
+        compile_s = time.perf_counter() - t0
+        state = jax.block_until_ready(compiled(state))  # warm-up; also settles the scene
+        settled = state
+        run_s = float("inf")
+        for _ in range(2):  # best of two timed calls
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(compiled(state))
+            run_s = min(run_s, time.perf_counter() - t0)
+        phys = E * steps * env.n_substeps
+        row = {"scene": name, "batch": E, "distinct_scenes": n_distinct, "compile_s": compile_s,
+               "run_s": run_s, "physics_steps": phys, "steps_per_s": phys / run_s,
+               "nan_envs": int(np.asarray(out.nan).sum()), "sample_s": sample_s,
+               "max_drift_mm": max_drift_mm(env, settled, out, scene), **drivers}
+        if E == batch_sizes[0]:
+            row["c_active_contacts_env0"] = c_active_contacts(env, state, scene)
+        rows.append(row)
+        print(f"[{name}] E={E:5d} compile {compile_s:7.1f} s  {row['steps_per_s']:10.0f} physics steps/s"
+              f"  (nan envs {row['nan_envs']}, max object drift {row['max_drift_mm']:.2f} mm)", flush=True)
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch-sizes", default=None, help=f"comma list (default CPU {CPU_BATCHES}, GPU {GPU_BATCHES})")
+    p.add_argument("--steps", type=int, default=20, help="control steps per timed call")
+    p.add_argument("--scenes", default="reference,full")
+    p.add_argument("--max-distinct", type=int, default=256, help="distinct scenes sampled per batch (tiled)")
+    p.add_argument("--out", default="bench_sim.json")
+    p.add_argument("--cache", action="store_true", help="use the persistent compilation cache")
+    p.add_argument("--sweep", default="", help="extra full-scene runs, 'mcp:mgp,...' (max_contact_points:"
+                   "max_geom_pairs; -1 = unlimited), e.g. 32:16,24:12")
+    args = p.parse_args(argv)
+    if args.cache:
+        coil_jax.enable_compilation_cache()
+    backend = jax.default_backend()
+    batches = [int(b) for b in (args.batch_sizes or (CPU_BATCHES if backend == "cpu" else GPU_BATCHES)).split(",")]
+    rows = []
+    for name in args.scenes.split(","):
+        rows += bench_scene(name, batches, args.steps, args.max_distinct, scene_config(name))
+    sweep = []
+    for item in filter(None, args.sweep.split(",")):
+        mcp, mgp = (int(v) for v in item.split(":"))
+        for r in bench_scene("full", batches, args.steps, args.max_distinct, scene_config("full", mcp, mgp)):
+            r["scene"] = f"full[mcp={mcp},mgp={mgp}]"
+            sweep.append(r)
+
+    by = {(r["scene"], r["batch"]): r for r in rows}
+    print(f"\ndevice: {jax.devices()[0].device_kind} ({backend}), jax {jax.__version__}, "
+          f"mujoco {mujoco.__version__}, steps {args.steps} x {Env(reference_config()).n_substeps} substeps")
+    print(f"{'E':>6} | {'ref steps/s':>12} {'ref compile':>11} | {'full steps/s':>12} {'full compile':>12} | "
+          f"{'full/ref':>8}")
+    for E in batches:
+        ref, full = by.get(("reference", E)), by.get(("full", E))
+        ratio = full["steps_per_s"] / ref["steps_per_s"] if ref and full else float("nan")
+        fmt = lambda r: (f"{r['steps_per_s']:12.0f} {r['compile_s']:10.1f}s" if r else f"{'-':>12} {'-':>11}")
+        print(f"{E:>6} | {fmt(ref)} | {fmt(full)}  | {ratio:8.2f}")
+        for r in (ref, full):
+            if r:
+                r["ratio_full_over_ref"] = ratio
+    for name in args.scenes.split(","):
+        r = by[(name, batches[0])]
+        print(f"{name:>9}: geom pairs {r['geom_pairs']} (kept {r['geom_pairs_kept']}, max_geom_pairs "
+              f"{r['max_geom_pairs']}), ncon {r['ncon']} (max_contact_points {r['max_contact_points']}), "
+              f"nefc {r['nefc']}, C active contacts {r.get('c_active_contacts_env0')}")
+    ref_by_e = {r["batch"]: r for r in rows if r["scene"] == "reference"}
+    for r in sweep:
+        ref = ref_by_e.get(r["batch"])
+        r["ratio_full_over_ref"] = r["steps_per_s"] / ref["steps_per_s"] if ref else float("nan")
+        print(f"{r['scene']:>24} E={r['batch']:5d}: {r['steps_per_s']:10.0f} steps/s, ratio "
+              f"{r['ratio_full_over_ref']:.2f}, ncon {r['ncon']}, nefc {r['nefc']}, pairs kept "
+              f"{r['geom_pairs_kept']}, nan envs {r['nan_envs']}, max drift {r['max_drift_mm']:.2f} mm")
+    rows += sweep
+    meta = {"device": str(jax.devices()[0].device_kind), "backend": backend, "jax": jax.__version__,
+            "mujoco": mujoco.__version__, "host": platform.node(), "steps": args.steps,
+            "persistent_cache": args.cache}
+    with open(args.out, "w") as f:
+        json.dump({"meta": meta, "rows": rows}, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

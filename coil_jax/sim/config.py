@@ -1,0 +1,75 @@
+"""Environment configuration (ml_collections).
+
+`default_config()` is the full randomised scene; `reference_config()` is the benchmark's reference scene
+(the same arm with one cube, MuJoCo Playground PandaPickCube solver settings). Both use the Playground
+solver settings (timestep 0.005, 5 Newton iterations, 8 line-search iterations, implicitfast, Euler
+damping off), so the two scenes differ only in their geometry when benchmarked.
+"""
+import ml_collections
+
+# Integrator / solver / cone names accepted in the config, mapped to mujoco enums in `apply_solver`.
+INTEGRATORS = ("euler", "implicitfast", "rk4")
+SOLVERS = ("newton", "cg")
+CONES = ("pyramidal", "elliptic")
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Config of the full randomised scene (franka_scene.scene with N_OBJ object and N_CONT container slots)."""
+    c = ml_collections.ConfigDict()
+    c.scene = "full"  # "full" (franka_scene.scene) or "reference" (franka_scene.reference)
+    c.ctrl_dt = 0.05  # s per env.step (control rate 20 Hz)
+    c.sim_dt = 0.005  # s per physics step; substeps = ctrl_dt / sim_dt (must divide exactly)
+    # Passed to franka_scene.scene.build_scene_model(scene_config) when scene == "full"; None = its defaults.
+    c.scene_config = ml_collections.ConfigDict()  # fields of franka_scene.scene.SceneConfig to override
+
+    c.solver = ml_collections.ConfigDict()
+    c.solver.integrator = "implicitfast"
+    c.solver.solver = "newton"
+    c.solver.cone = "pyramidal"
+    c.solver.iterations = 5
+    c.solver.ls_iterations = 8
+    c.solver.tolerance = 1e-8
+    c.solver.ls_tolerance = 0.01
+    c.solver.impratio = 1.0
+    c.solver.eulerdamp = False  # Playground disables it: implicitfast already integrates joint damping
+    # MJX-only limits, the model's <custom> numerics (-1 = unlimited, None = keep the scene's own value:
+    # franka_scene.scene.SceneConfig's for the full scene, 12 / unlimited for the reference). MJX evaluates
+    # every candidate pair every step; max_geom_pairs keeps the nearest pairs per collision function and
+    # max_contact_points the deepest contacts per condim, so together they set MJX's cost.
+    # Full-scene values from the H100 sweep at E = 4096 (benchmarks/bench_sim.py --sweep): 64 / 40
+    # (SceneConfig's) ran at 0.18x the reference, 32 / 16 at 0.31x with the same resting-object drift and
+    # no NaN; 24 / 12 let resting objects slide (41 mm). nefc (set by max_contact_points) dominates.
+    c.solver.max_contact_points = 32
+    c.solver.max_geom_pairs = 16
+
+    # reset: hold the arm at home and run physics for this long (on device) so objects come to rest.
+    c.settle_time = 0.6  # s
+    c.init_joint_noise = 0.0  # rad, uniform +- noise on the arm's home pose at reset (drawn from reset's rng)
+
+    # NaN / divergence guard, checked after every control step per env.
+    c.nan_qvel_limit = 1e3  # |qvel| above this (rad/s or m/s) counts as divergence
+    c.nan_qacc_limit = 1e7  # |qacc| above this counts as divergence
+    return c
+
+
+def reference_config() -> ml_collections.ConfigDict:
+    """The reference scene: arm + one cube on the table, Playground PandaPickCube settings."""
+    c = default_config()
+    c.scene = "reference"
+    c.solver.max_contact_points = 12  # PandaPickCube's <numeric name="max_contact_points" data="12"/>
+    c.solver.max_geom_pairs = -1
+    return c
+
+
+def n_substeps(config: ml_collections.ConfigDict) -> int:
+    """Physics steps per control step; raises if ctrl_dt is not a whole multiple of sim_dt."""
+    n = round(config.ctrl_dt / config.sim_dt)
+    if n < 1 or abs(n * config.sim_dt - config.ctrl_dt) > 1e-9:
+        raise ValueError(f"config.ctrl_dt={config.ctrl_dt} must be a positive whole multiple of "
+                         f"config.sim_dt={config.sim_dt}")
+    return n
+
+
+def n_settle_steps(config: ml_collections.ConfigDict) -> int:
+    """Physics steps run by reset to settle the scene (settle_time / sim_dt, rounded)."""
+    return max(0, round(config.settle_time / config.sim_dt))

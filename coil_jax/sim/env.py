@@ -1,0 +1,245 @@
+"""Batched MJX environment: pure `reset` / `step` over a dataclass state, one program for E distinct scenes.
+
+    env = Env(config)                        # builds the template model, closes over the mjx model
+    scene = env.sample_scenes(seed=0, num_envs=64)   # host numpy sampling -> Scene (device arrays [E, ...])
+    state = env.reset(jax.random.split(key, 64), scene)   # jitted vmap; settles the scene on device
+    state = env.step(state, ctrl)            # ctrl [E, 8]; jitted vmap; ctrl_dt / sim_dt physics substeps
+
+`reset_one` / `step_one` are the un-batched pure functions (jit/vmap them yourself). The per-env scene
+(`Scene`: initial qpos + the randomised model rows, see batch_model) is an *argument*, and it is carried
+in `EnvState.scene`, so `step` needs nothing else; resampling scenes (a new `Scene` of the same E) reuses
+the compiled programs. The template `mjx.Model` is closed over, so its non-randomised fields are
+compile-time constants.
+
+Divergence: after every control step each env checks qpos/qvel/qacc are finite and |qvel|, |qacc| are
+under config.nan_qvel_limit / nan_qacc_limit. A failing env gets `nan = True` (sticky) and keeps its last
+good `data` (the state before the failing step) from then on: it is frozen, while the other envs of the
+batch continue bit-identically (everything is elementwise over the batch axis). `EnvState.data` therefore
+only ever holds states that passed the check.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from coil_jax.sim import batch_model
+from coil_jax.sim import config as config_lib
+
+NU = 8  # 7 joint position targets (rad) + gripper opening (m)
+
+
+@struct.dataclass
+class Scene:
+    """Per-env scene data (leading axis E when batched, none for one env).
+
+    qpos: [E, nq] initial joint positions (robot at home, objects slightly above their supports).
+    fields: randomised model rows, name -> [E, rows, *row_shape] (batch_model.SceneFields).
+    active: [E, S] bool, which object/container slots are in use (S = 0 for the reference scene).
+    """
+
+    qpos: jax.Array
+    fields: dict
+    active: jax.Array
+
+
+@struct.dataclass
+class EnvState:
+    """State of one env (or E envs: every leaf gets a leading axis E).
+
+    data: mjx.Data; scene: the env's Scene; nan: bool [] sticky divergence flag; step: int32 [] number of
+    control steps taken since reset (not advanced while frozen).
+    """
+
+    data: mjx.Data
+    scene: Scene
+    nan: jax.Array
+    step: jax.Array
+
+
+def apply_solver(mj_model: mujoco.MjModel, config: ml_collections.ConfigDict) -> mujoco.MjModel:
+    """Write config.sim_dt and config.solver into a compiled model, in place (returns it).
+
+    MJX's `max_contact_points` / `max_geom_pairs` are <custom> numerics: a compiled model can only change
+    the values of ones its MJCF declares (None in the config keeps the scene's own value; -1 = no limit).
+    """
+    s = config.solver
+    for key, allowed in (("integrator", config_lib.INTEGRATORS), ("solver", config_lib.SOLVERS),
+                         ("cone", config_lib.CONES)):
+        if s[key] not in allowed:
+            raise ValueError(f"config.solver.{key}={s[key]!r} not in {allowed}")
+    o = mj_model.opt
+    o.timestep = config.sim_dt
+    o.integrator = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
+                    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+                    "rk4": mujoco.mjtIntegrator.mjINT_RK4}[s.integrator]
+    o.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[s.solver]
+    o.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[s.cone]
+    o.iterations = int(s.iterations)
+    o.ls_iterations = int(s.ls_iterations)
+    o.tolerance = float(s.tolerance)
+    o.ls_tolerance = float(s.ls_tolerance)
+    o.impratio = float(s.impratio)
+    bit = int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    o.disableflags = (o.disableflags & ~bit) if s.eulerdamp else (o.disableflags | bit)
+    for name in ("max_contact_points", "max_geom_pairs"):
+        value = s.get(name)
+        if value is None:
+            continue
+        i = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+        if i < 0:
+            raise ValueError(f"config.solver.{name}={value}: the scene's MJCF declares no <numeric "
+                             f"name='{name}'>, so it cannot be set after compiling")
+        mj_model.numeric_data[mj_model.numeric_adr[i]] = float(value)
+    return mj_model
+
+
+class Env:
+    """The batched environment over one structural template (config.scene: "full" or "reference")."""
+
+    def __init__(self, config: ml_collections.ConfigDict | None = None):
+        self.config = config = config if config is not None else config_lib.default_config()
+        self.n_substeps = config_lib.n_substeps(config)
+        # reset settles with whole control steps, so it reuses the compiled step program
+        self.n_settle_ctrl = -(-config_lib.n_settle_steps(config) // self.n_substeps)
+        if config.scene == "full":
+            from franka_scene import scene as scene_lib
+
+            self._scene_lib = scene_lib
+            self.scene_config = scene_lib.SceneConfig(**(config.scene_config.to_dict() if config.get("scene_config") else {}))
+            self.mj_model = scene_lib.build_scene_model(self.scene_config)
+            self.layout = scene_lib.scene_layout(self.mj_model)
+            self.rows = batch_model.field_rows(self.mj_model, self.layout.slot_geom_ids,
+                                               self.layout.slot_body_ids)
+            self.home_ctrl = np.asarray(self.layout.home_ctrl, np.float32)
+            if not np.array_equal(np.asarray(self.layout.robot_qpos_adr[:7]), np.arange(7)):
+                raise ValueError("the scene must put the arm joints first (qpos[0:7]); got robot_qpos_adr "
+                                 f"{self.layout.robot_qpos_adr}")
+        elif config.scene == "reference":
+            from franka_scene import reference
+
+            self._scene_lib = None
+            self.scene_config = None
+            self.mj_model = reference.build_reference_model()
+            self.layout = None
+            self.rows = batch_model.field_rows(self.mj_model, [], [])
+            self.home_ctrl = reference.home_ctrl(self.mj_model).astype(np.float32)
+        else:
+            raise ValueError(f"config.scene={config.scene!r}: expected 'full' or 'reference'")
+        apply_solver(self.mj_model, config)
+        if self.mj_model.nu != NU:
+            raise ValueError(f"the scene has {self.mj_model.nu} actuators, expected {NU}")
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._data0 = mjx.make_data(self.mj_model)
+        self._init = jax.jit(jax.vmap(self.init_one))
+        self.step = jax.jit(jax.vmap(self.step_one))
+
+    def reset(self, rng: jax.Array, scene: Scene) -> EnvState:
+        """Batched reset: rng [E] keys (jax.random.split), scene [E] -> settled EnvState [E].
+
+        Same result as vmap(reset_one) but settles with the compiled `step` program (one compile less).
+        """
+        state = self._init(rng, scene)
+        for _ in range(self.n_settle_ctrl):
+            state = self.step(state, state.data.ctrl)
+        return state.replace(step=jnp.zeros_like(state.step))
+
+    # ------------------------------------------------------------------ host side: scenes
+    def scene_from_params(self, params: Any) -> Scene:
+        """Scene (device arrays [E, ...]) from a franka_scene.scene.SceneParams batch (full scene only)."""
+        if self.config.scene != "full":
+            raise ValueError("scene_from_params needs config.scene == 'full'; use sample_scenes for the "
+                             "reference scene")
+        names = (batch_model.GEOM_FIELDS + batch_model.BODY_FIELDS + batch_model.DERIVED_GEOM_FIELDS
+                 + ("body_invweight0", "dof_invweight0"))
+        values = {k: getattr(params, k) for k in names if getattr(params, k, None) is not None}
+        fields = batch_model.scene_fields(self.mj_model, self.rows, values)
+        qpos = np.asarray(params.qpos, dtype=np.float32)
+        E = qpos.shape[0]
+        if qpos.shape != (E, self.mj_model.nq):
+            raise ValueError(f"SceneParams.qpos: expected [E, nq={self.mj_model.nq}], got {list(qpos.shape)}")
+        active = np.asarray(params.active, dtype=bool).reshape(E, -1)
+        return Scene(qpos=jnp.asarray(qpos), fields={k: jnp.asarray(v) for k, v in fields.items()},
+                     active=jnp.asarray(active))
+
+    def sample_scenes(self, seed: int | np.random.Generator, num_envs: int) -> Scene:
+        """Sample `num_envs` scenes on the host (numpy) and put them on the device."""
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        if self.config.scene == "full":
+            params = self._scene_lib.sample_scenes(self.mj_model, num_envs, rng, self.scene_config)
+            return self.scene_from_params(params)
+        from franka_scene import reference
+
+        qpos = reference.sample_qpos(self.mj_model, rng, num_envs).astype(np.float32)
+        return Scene(qpos=jnp.asarray(qpos), fields={}, active=jnp.zeros((num_envs, 0), bool))
+
+    # ------------------------------------------------------------------ device side: pure functions
+    def model_for(self, scene: Scene) -> mjx.Model:
+        """The closed-over template with one env's randomised rows written in (traceable)."""
+        return batch_model.merge_fields(self.mjx_model, self.rows, scene.fields)
+
+    def _physics(self, model: mjx.Model, data: mjx.Data, n: int) -> mjx.Data:
+        # lax.scan keeps one copy of mjx.step in the program whatever n is.
+        def body(d, _):
+            return mjx.step(model, d), None
+
+        data, _ = jax.lax.scan(body, data, None, length=n)
+        return data
+
+    def _diverged(self, data: mjx.Data) -> jax.Array:
+        finite = (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+                  & jnp.all(jnp.isfinite(data.qacc)))
+        bounded = ((jnp.max(jnp.abs(data.qvel)) < self.config.nan_qvel_limit)
+                   & (jnp.max(jnp.abs(data.qacc)) < self.config.nan_qacc_limit))
+        return ~(finite & bounded)
+
+    def init_one(self, rng: jax.Array, scene: Scene) -> EnvState:
+        """One env before settling: scene.qpos, zero velocity, ctrl = home (the arm's held target).
+
+        rng: PRNG key; adds config.init_joint_noise (rad, uniform +-, default 0) to the arm's home pose,
+        which is then also the held target. scene: un-batched Scene.
+        """
+        qpos = scene.qpos
+        if qpos.shape != (self.mj_model.nq,):
+            raise ValueError(f"scene.qpos must have shape [{self.mj_model.nq}] for one env, got "
+                             f"{list(qpos.shape)} (use Env.reset for a batch)")
+        noise = float(self.config.get("init_joint_noise", 0.0))
+        ctrl = jnp.asarray(self.home_ctrl)
+        if noise > 0:
+            dq = jax.random.uniform(rng, (7,), minval=-noise, maxval=noise)
+            qpos = qpos.at[:7].add(dq)
+            ctrl = ctrl.at[:7].set(qpos[:7])
+        data = self._data0.replace(qpos=qpos.astype(self._data0.qpos.dtype),
+                                   qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl)
+        return EnvState(data=data, scene=scene, nan=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32))
+
+    def reset_one(self, rng: jax.Array, scene: Scene) -> EnvState:
+        """One env: `init_one`, then settle: n_settle_ctrl control steps holding home (settle_time s).
+
+        Pure (jit/vmap it yourself); the result is valid: objects at rest on their supports.
+        """
+        state = self.init_one(rng, scene)
+
+        def body(st, _):
+            return self.step_one(st, st.data.ctrl), None
+
+        state, _ = jax.lax.scan(body, state, None, length=self.n_settle_ctrl)
+        return state.replace(step=jnp.zeros_like(state.step))
+
+    def step_one(self, state: EnvState, ctrl: jax.Array) -> EnvState:
+        """One env, one control step: ctrl [8] (joint targets rad, gripper opening m) held for n_substeps."""
+        if ctrl.shape != (NU,):
+            raise ValueError(f"step_one: ctrl must have shape [{NU}], got {list(ctrl.shape)} "
+                             "(use Env.step for a batch)")
+        model = self.model_for(state.scene)
+        data = self._physics(model, state.data.replace(ctrl=ctrl.astype(state.data.ctrl.dtype)),
+                             self.n_substeps)
+        nan = state.nan | self._diverged(data)
+        data = jax.tree_util.tree_map(lambda old, new: jnp.where(nan, old, new), state.data, data)
+        return state.replace(data=data, nan=nan, step=state.step + jnp.where(nan, 0, 1).astype(jnp.int32))
