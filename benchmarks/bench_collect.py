@@ -1,10 +1,15 @@
 """Collection throughput: labelled episodes/s, control steps/s and the share of time outside physics, at
-several batch sizes, beside the raw physics throughput of the same scene (env.step only) in the same run.
+several batch sizes, beside the raw physics throughput of the same scenes (env.step only, holding the
+home ctrl, one compiled scan of the same T control steps) measured in the same run.
 
-    python -m benchmarks.bench_collect [--batch 8,32] [--out results.json]
+    python -m benchmarks.bench_collect --batch-sizes=2,4                 # CPU
+    python -m benchmarks.bench_collect --batch-sizes=256,1024,4096       # GPU (batch sharded over devices)
 
-Times exclude compilation (one warm-up call per batch size). "outside physics" = 1 - physics-only time /
-full collection time for the same number of control steps (controller, ray casting, labels, host I/O).
+Per batch size: the first call of each program (collection rollout, env reset/step, physics-only scan)
+compiles; that cost is reported separately ("compile s" = first call - a timed warm call of the same
+shape). Timed runs use other shard indices (fresh scenes, same shapes: no recompilation) and are averaged
+over --repeats. "outside" = 1 - physics-only time / collection rollout time for the same number of control
+steps: controller (IK), primitives, ray casting, labels and device->host transfer of the outputs.
 """
 import argparse
 import json
@@ -13,51 +18,88 @@ import time
 import coil_jax
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--batch", default="8,32")
-    ap.add_argument("--out", default="")
-    ap.add_argument("--config", default="experiments/configs/collect_default.py")
-    args = ap.parse_args()
-    coil_jax.enable_compilation_cache()
+def _load_config(path):
     import importlib.util
 
+    spec = importlib.util.spec_from_file_location("cfg", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()
+
+
+def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
     import jax
 
     from coil_jax.data import collect
 
-    spec = importlib.util.spec_from_file_location("cfg", args.config)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    cfg = _load_config(config_path)
+    cfg.num_envs = E
+    for k, v in overrides.items():
+        setattr(cfg, k, type(getattr(cfg, k))(v))
+    n_dev = len(jax.local_devices())
+    if E % n_dev:
+        raise ValueError(f"batch {E} is not divisible by the {n_dev} local devices")
+    col = collect.Collector(cfg)
+    t = time.perf_counter()
+    first = col.run_shard(0)                                  # compiles reset/step + the rollout
+    t_first = time.perf_counter() - t
+    rollout, reset, kept, attempts = [], [], 0, 0
+    for r in range(repeats):
+        out = col.run_shard(1 + r)
+        rollout.append(out["_time"]["rollout"])
+        reset.append(out["_time"]["reset"])
+        kept += int(out["success"].sum())
+        attempts += E
+    t_roll, t_reset = sum(rollout) / repeats, sum(reset) / repeats
+    compile_collect = max(0.0, t_first - (t_roll + t_reset))
+    # physics only: the same scenes, T env.step calls holding the ctrl, one compiled scan
+    scene = col._shard_batch(col.env.scene_from_params(col.sample(1)))
+    state = col.env.reset(jax.random.split(jax.random.key(0), E), scene)
+    step = jax.vmap(col.env.step_one)
+    phys = jax.jit(lambda s: jax.lax.scan(lambda s, _: (step(s, s.data.ctrl), None), s, None, length=col.T)[0])
+    t = time.perf_counter()
+    jax.block_until_ready(phys(state))
+    t_phys_first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(phys(state))
+        times.append(time.perf_counter() - t)
+    t_phys = sum(times) / repeats
+    steps = E * col.T
+    return {"batch": E, "device": jax.devices()[0].device_kind, "num_devices": n_dev, "T": int(col.T),
+            "repeats": repeats, "compile_collect_s": compile_collect,
+            "compile_physics_s": max(0.0, t_phys_first - t_phys), "reset_s": t_reset, "rollout_s": t_roll,
+            "episodes_per_s": kept / repeats / t_roll, "attempts_per_s": E / t_roll,
+            "ctrl_steps_per_s": steps / t_roll, "physics_ctrl_steps_per_s": steps / t_phys,
+            "outside_physics": 1.0 - t_phys / t_roll, "success_rate": kept / max(attempts, 1),
+            "first_shard_success": int(first["success"].sum())}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch-sizes", "--batch", dest="batch_sizes", default="2,4")
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--out", default="")
+    ap.add_argument("--config", default="experiments/configs/collect_default.py")
+    ap.add_argument("--set", action="append", default=[], help="config override key=value (e.g. points_every=1)")
+    args = ap.parse_args()
+    coil_jax.enable_compilation_cache()
+    overrides = dict(kv.split("=", 1) for kv in args.set)
     rows = []
-    for E in [int(b) for b in args.batch.split(",")]:
-        cfg = mod.get_config()
-        cfg.num_envs = E
-        col = collect.Collector(cfg)
-        col.run_shard(0)                                     # compile
-        t0 = time.perf_counter()
-        out = col.run_shard(1)
-        t_full = out["_time"]["rollout"]
-        kept = int(out["success"].sum())
-        # raw physics of the same scenes: T env.step calls holding the home ctrl, one compiled scan
-        scene = col.env.scene_from_params(col.sample(1))
-        state = col.env.reset(jax.random.split(jax.random.key(0), E), scene)
-        step = jax.vmap(col.env.step_one)
-        phys = jax.jit(lambda s: jax.lax.scan(lambda s, _: (step(s, s.data.ctrl), None), s, None,
-                                              length=col.T)[0])
-        jax.block_until_ready(phys(state))
-        t1 = time.perf_counter()
-        jax.block_until_ready(phys(state))
-        t_phys = time.perf_counter() - t1
-        steps = E * col.T
-        rows.append({"batch": E, "device": jax.devices()[0].device_kind, "episodes_per_s": kept / t_full,
-                     "attempts_per_s": E / t_full, "ctrl_steps_per_s": steps / t_full,
-                     "physics_steps_per_s": steps / t_phys, "outside_physics": 1.0 - t_phys / t_full,
-                     "success_rate": kept / E, "shard_wall_s": time.perf_counter() - t0})
-    print(f"{'batch':>6} {'ep/s':>8} {'att/s':>8} {'ctrl st/s':>10} {'phys st/s':>10} {'outside':>8}")
+    for E in [int(b) for b in args.batch_sizes.split(",")]:
+        rows.append(bench_one(E, args.config, args.repeats, overrides))
+        r = rows[-1]
+        print(f"batch {E}: compile collect {r['compile_collect_s']:.1f} s, physics {r['compile_physics_s']:.1f} s",
+              flush=True)
+    print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
+    print(f"{'batch':>6} {'kept ep/s':>10} {'att ep/s':>9} {'ctrl st/s':>10} {'phys st/s':>10} {'outside':>8} "
+          f"{'success':>8} {'compile s':>10}")
     for r in rows:
-        print(f"{r['batch']:>6} {r['episodes_per_s']:>8.2f} {r['attempts_per_s']:>8.2f} {r['ctrl_steps_per_s']:>10.0f} "
-              f"{r['physics_steps_per_s']:>10.0f} {100 * r['outside_physics']:>7.1f}%")
+        print(f"{r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
+              f"{r['physics_ctrl_steps_per_s']:>10.0f} {100 * r['outside_physics']:>7.1f}% "
+              f"{100 * r['success_rate']:>7.0f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f}")
+    print("ctrl st/s = env control steps per second (x ctrl_dt/sim_dt physics steps each); compile excluded.")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

@@ -1,0 +1,425 @@
+"""Batched scripted data collection with on-device hindsight correspondence labels.
+
+One shard = one batch of E attempted episodes = one compiled program: `lax.scan` over T control steps of a
+vmapped per-env step (primitive schedule -> IK -> MJX step -> observations and labels). A shard is a
+deterministic function of (seed, shard index): scenes are sampled with numpy from
+`default_rng([seed, shard])`, jax keys are `fold_in(key(seed), shard)`; only successful episodes are kept.
+
+Per recorded frame t (control step, ctrl_dt): observation before the action, then the action a_t:
+  joint_pos, gripper (opening m), tcp_pose (pos + wxyz, base frame); keypoints (tracked ground truth);
+  visibility per camera; points: ray-cast every `points_every`-th frame and held in between (frame t
+  carries the cloud of frame points_every * floor(t / points_every)); actions: the TCP pose target + g
+  the primitive sent to the controller at t (docs/ARCHITECTURE.md action space).
+
+Multi-device: with several local devices the env batch is sharded over a 1-D mesh (axis "envs"); the
+program is the same, so the same seed gives the same data on any device count (up to float
+non-associativity across backends).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import mujoco
+import numpy as np
+
+from coil_jax.data import dataset as ds
+from coil_jax.data import grasp as grasp_lib
+from coil_jax.data import labels as labels_lib
+from coil_jax.data import pointcloud
+from coil_jax.data import primitives as prim
+from coil_jax.data import trajectory as tr
+
+LABEL_FIELDS = ("active", "is_tool", "support", "surface_points", "bounds", "grasp_center", "grasp_axis",
+                "grasp_close_dir", "grasp_half_length", "grasp_width", "tool_points", "tool_dirs",
+                "tool_primitive")
+
+
+def default_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.out_dir = "data/default"
+    c.seed = 0
+    c.num_envs = 8              # attempted episodes per shard (batch)
+    c.num_shards = 2
+    c.num_points = 1024         # N
+    c.num_keypoints = 64        # M
+    c.keypoint_focus_frac = 0.5  # share of keypoints on the grasped object (+ target in tool use)
+    c.camera_width, c.camera_height = 64, 36   # 16:9 (franka_scene.cameras); low res keeps ray casting cheap
+    c.points_every = 1          # ray-cast the point cloud every k-th frame (held in between)
+    c.crop_low = (0.1, -0.65, 0.004)   # workspace crop, base frame (z > table top: the table is dropped)
+    c.crop_high = (1.0, 0.65, 0.7)
+    c.visibility_tol = 0.01     # m
+    c.p_tool_use = 0.5          # share of tool-use episodes when the scene has a tool and a target
+    c.phases = prim.default_phases()
+    # primitive geometry (m, rad), base frame
+    c.table_z = 0.0
+    c.gripper_stroke = 0.085
+    c.pregrasp_dist = 0.1
+    c.preshape_margin = 0.025  # m: approach with the fingers open to grasp width + this (<= stroke)
+    c.lift_height = 0.12
+    c.min_lift_z = 0.12
+    c.waypoint_low = (0.3, -0.3, 0.18)
+    c.waypoint_high = (0.65, 0.3, 0.35)
+    c.release_max_z = 0.16
+    c.max_rot_perturb = 0.5
+    c.retreat_dist = 0.08
+    c.max_tool_yaw = 0.8
+    c.tool_standoff = 0.03
+    c.tool_clearance = 0.006
+    c.tool_above = 0.08
+    c.push_dist = 0.12
+    # success thresholds
+    c.hold_tol = 0.03           # m drift of the grasped body in the TCP frame between lift and release
+    c.min_lift = 0.05           # m the grasped body must rise by the end of the lift
+    c.min_displacement = 0.02   # m the tool-use target must move (horizontally)
+    c.table_margin = 0.03       # m below the table top counts as fallen
+    c.ik_iters = 4              # DLS iterations per control step (coil_jax.control.ik)
+    c.sim = ml_collections.ConfigDict()
+    c.sim.ctrl_dt = 0.05
+    c.sim.settle_time = 0.6
+    # Friction cone: with pyramidal cones a grasped object creeps out of the pads (~4 mm/s for a 0.5 kg box);
+    # an elliptic cone with impratio 10 cuts that ~50x (franka_scene.robot.SIM_OPTIONS), but with the sim's
+    # 5 Newton iterations it diverged (NaN) in every env and ran 10x slower on CPU. None = the sim default.
+    c.sim.cone = None
+    c.sim.impratio = None
+    return c
+
+
+# --------------------------------------------------------------------------------------------------- control
+
+def _make_controller(env, cfg):
+    """(data, action [10] base frame) -> ctrl [8] with coil_jax.control.ik (DLS, velocity-limited).
+
+    The IK starts from the previous joint targets (d.ctrl[:7]), so the commanded joint trajectory is
+    smooth and the position actuators track it (docs of ik.controller_ctrl).
+    """
+    from coil_jax.control import ik as ik_lib
+
+    kin = ik_lib.prepare(env.mj_model)
+    dt = float(cfg.sim.ctrl_dt)
+    iters = int(cfg.ik_iters)
+    return lambda d, a: ik_lib.controller_ctrl(kin, d.ctrl[:7], a, dt, iters=iters)
+
+
+# --------------------------------------------------------------------------------------------------- collector
+
+@dataclasses.dataclass
+class Collector:
+    """Holds the env, cameras and the compiled rollout for one config."""
+    cfg: ml_collections.ConfigDict
+
+    def __post_init__(self):
+        from coil_jax import sim
+        from franka_scene import cameras as cam_lib
+        from franka_scene import robot as robot_lib
+        from franka_scene import scene as scene_lib
+
+        cfg = self.cfg
+        env_cfg = sim.default_config()
+        env_cfg.ctrl_dt = cfg.sim.ctrl_dt
+        env_cfg.settle_time = cfg.sim.settle_time
+        if cfg.sim.get("cone") is not None:
+            env_cfg.solver.cone = cfg.sim.cone
+        if cfg.sim.get("impratio") is not None:
+            env_cfg.solver.impratio = float(cfg.sim.impratio)
+        env_cfg.scene_config.camera_width = cfg.camera_width
+        env_cfg.scene_config.camera_height = cfg.camera_height
+        self.env = sim.Env(env_cfg)
+        self.scene_lib = scene_lib
+        mj = self.env.mj_model
+        self.layout = self.env.layout
+        self.cams = cam_lib.make_cameras(cfg.camera_width, cfg.camera_height)
+        self.K = np.stack([c.K for c in self.cams]).astype(np.float32)
+        self.T_base_cam = np.stack([c.T_base_cam for c in self.cams]).astype(np.float32)
+        self.dirs = pointcloud.pixel_dirs(self.cams[0].K, cfg.camera_width, cfg.camera_height)
+        if cfg.num_points > 2 * len(self.dirs):
+            raise ValueError(f"config.num_points={cfg.num_points} exceeds the cameras' pixel count")
+        self.tcp_site = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, robot_lib.TCP_SITE)
+        self.hand_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_hand")
+        self.base_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")
+        self.slot_body = np.asarray(self.layout.slot_body_ids, np.int32)
+        self.n_obj = scene_lib.N_OBJ
+        self.T = max(prim.episode_length(cfg.phases, p) for p in (prim.RANDOM_6DOF, prim.TOOL_USE))
+        self.lengths = np.array([prim.episode_length(cfg.phases, p) for p in (prim.RANDOM_6DOF, prim.TOOL_USE)],
+                                np.int32)
+        self.controller = _make_controller(self.env, cfg)
+        self.devices = jax.local_devices()
+        self._rollout = jax.jit(self._rollout_batch)
+
+    # ------------------------------------------------------------------ metadata
+    def dims(self) -> dict:
+        return {"T": int(self.T), "N": int(self.cfg.num_points), "M": int(self.cfg.num_keypoints),
+                "C": len(self.cams), "S": int(self.scene_lib.N_SLOT)}
+
+    def metadata(self) -> dict:
+        from franka_scene import assets as A
+        cams = {c.name: {"width": c.width, "height": c.height, "K": c.K.tolist(),
+                         "T_base_cam": c.T_base_cam.tolist(), "convention": "OpenCV (x right, y down, z fwd)"}
+                for c in self.cams}
+        return ds.make_metadata(self.dims(), cameras=cams, config=self.cfg.to_dict(), seed=self.cfg.seed, extra={
+            "asset_names": list(getattr(A, "KIND_NAMES", [])),
+            "slot_names": [f"obj{i}" for i in range(self.scene_lib.N_OBJ)] +
+                          [f"cont{j}" for j in range(self.scene_lib.N_CONT)],
+            "ctrl_dt": float(self.cfg.sim.ctrl_dt), "points_every": int(self.cfg.points_every),
+            "primitives": ["random_6dof", "tool_use"],
+            "episode_length": {"random_6dof": int(self.lengths[0]), "tool_use": int(self.lengths[1])},
+            "units": {"length": "m", "angle": "rad", "time": "control steps of ctrl_dt s"},
+        })
+
+    # ------------------------------------------------------------------ device program
+    def _obs(self, m, d):
+        q = d.qpos
+        tcp = jnp.concatenate([d.site_xpos[self.tcp_site] - d.xpos[self.base_body],
+                               tr.mat_to_quat(d.xmat[self.base_body].T @ d.site_xmat[self.tcp_site])])
+        return q[:7], (q[7] + q[8])[None], tcp
+
+    def _init_one(self, key, state, lab):
+        cfg = self.cfg
+        d = state.data
+        S = self.slot_body.shape[0]
+        k_prim, k_obj, k_tool, k_tgt, k_plan, k_kp = jax.random.split(key, 6)
+        is_obj = jnp.arange(S) < self.n_obj
+        active = lab["active"]
+        on_table = lab["support"] == -1
+        tools = active & is_obj & lab["is_tool"]
+        targets = active & is_obj & ~lab["is_tool"] & on_table
+        # Prefer slots with a feasible top grasp (closing direction not vertical, width within the stroke):
+        # the scripted policy picks what it can grasp, falling back to any object when none can be.
+        bpos0, brot0 = d.xpos[self.base_body], d.xmat[self.base_body]
+        _, _, tcp0 = self._obs(None, d)
+        spos0 = (d.xpos[self.slot_body] - bpos0) @ brot0
+        srot0 = jnp.einsum("ji,sjk->sik", brot0, d.xmat[self.slot_body])
+        feasible = jax.vmap(lambda p, r, c, a, h, n, w: grasp_lib.plan_grasp(
+            k_obj, p, r, c, a, h, n, w, tr.quat_to_mat(tcp0[3:]), table_z=cfg.table_z,
+            stroke=cfg.gripper_stroke)["ok"])(spos0, srot0, lab["grasp_center"], lab["grasp_axis"],
+                                              lab["grasp_half_length"], lab["grasp_close_dir"], lab["grasp_width"])
+        prefer = lambda mask: jnp.where(jnp.any(mask & feasible), mask & feasible, mask)
+        tools = prefer(tools)
+        objs = prefer(active & is_obj)
+        can_tool = jnp.any(tools) & jnp.any(targets)
+        use_tool = can_tool & (jax.random.uniform(k_prim) < cfg.p_tool_use)
+        pick = lambda k, mask: jax.random.categorical(k, jnp.where(mask, 0.0, -jnp.inf))
+        obj = pick(k_obj, objs)
+        tool = pick(k_tool, jnp.where(can_tool, tools, objs))
+        tgt = pick(k_tgt, jnp.where(can_tool, targets, objs))
+        primitive = jnp.where(use_tool, prim.TOOL_USE, prim.RANDOM_6DOF).astype(jnp.int32)
+        grasp_slot = jnp.where(use_tool, tool, obj).astype(jnp.int32)
+        target_slot = jnp.where(use_tool, tgt, obj).astype(jnp.int32)
+        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
+        slot_pos = (d.xpos[self.slot_body] - bpos) @ brot
+        slot_rot = jnp.einsum("ji,sjk->sik", brot, d.xmat[self.slot_body])
+        _, _, tcp = self._obs(None, d)
+        plan = prim.initial_plan(k_plan, primitive, tcp[:3], tcp[3:], slot_pos, slot_rot, lab, grasp_slot,
+                                 cfg, cfg.phases)
+        focus = (jnp.arange(S) == grasp_slot) | (jnp.arange(S) == target_slot)
+        kslot, kidx = labels_lib.sample_keypoints(k_kp, active, focus, cfg.num_keypoints,
+                                                  lab["surface_points"].shape[1], cfg.keypoint_focus_frac)
+        local = lab["surface_points"][kslot, kidx]
+        carry = {"plan": plan, "hold_ref": jnp.zeros(3), "hold_dev": jnp.zeros(()),
+                 "lift_ok": jnp.zeros((), bool)}
+        info = {"primitive": primitive, "grasp_slot": grasp_slot, "target_slot": target_slot, "kslot": kslot,
+                "local": local, "slot_pos0": slot_pos}
+        return carry, info
+
+    def _labels_one(self, m, d, info):
+        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
+        kp = labels_lib.track(d.xpos, d.xmat, jnp.asarray(self.slot_body), info["kslot"], info["local"], bpos, brot)
+        vis = labels_lib.visibility(m, d, kp, K=jnp.asarray(self.K), T_base_cam=jnp.asarray(self.T_base_cam),
+                                    width=self.cfg.camera_width, height=self.cfg.camera_height,
+                                    base_body=self.base_body, tol=self.cfg.visibility_tol)
+        return kp, vis
+
+    def _points_one(self, m, d, key):
+        return pointcloud.point_cloud(m, d, key, T_base_cam=jnp.asarray(self.T_base_cam),
+                                      dirs_cam=jnp.asarray(self.dirs), base_body=self.base_body,
+                                      bounds=jnp.asarray([self.cfg.crop_low, self.cfg.crop_high], jnp.float32),
+                                      num_points=self.cfg.num_points)
+
+    def _control_one(self, t, state, carry, info, lab, key):
+        """Replan (tool use, end of lift), compute the action, step the env, update success monitors."""
+        cfg = self.cfg
+        d = state.data
+        m = self.env.model_for(state.scene)
+        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
+        slot_pos = (d.xpos[self.slot_body] - bpos) @ brot
+        slot_rot = jnp.einsum("ji,sjk->sik", brot, d.xmat[self.slot_body])
+        _, _, tcp = self._obs(m, d)
+        plan = carry["plan"]
+        t_lift = plan["key_t"][prim.K_LIFT]
+        at_lift = t == t_lift
+        replanned = prim.replan_tool(key, plan, tcp[:3], tcp[3:], slot_pos, slot_rot, lab, info["grasp_slot"],
+                                     info["target_slot"], cfg)
+        do = at_lift & (info["primitive"] == prim.TOOL_USE)
+        plan = jax.tree_util.tree_map(lambda a, b: jnp.where(do, a, b), replanned, plan)
+        pos, quat, g = prim.target_at(plan, t)
+        action = prim.action_from_target(pos, quat, g)
+        # Grasp monitor: the grasped body's position in the TCP frame must stay put from lift to release.
+        R_tcp = tr.quat_to_mat(tcp[3:])
+        rel = R_tcp.T @ (slot_pos[info["grasp_slot"]] - tcp[:3])
+        t_rel = jnp.where(info["primitive"] == prim.TOOL_USE, plan["key_t"][prim.KT_PUSH],
+                          plan["key_t"][prim.K6_MOVE])
+        hold_ref = jnp.where(at_lift, rel, carry["hold_ref"])
+        in_hold = (t > t_lift) & (t <= t_rel)
+        hold_dev = jnp.where(in_hold, jnp.maximum(carry["hold_dev"], jnp.linalg.norm(rel - hold_ref)),
+                             carry["hold_dev"])
+        lifted = slot_pos[info["grasp_slot"], 2] - info["slot_pos0"][info["grasp_slot"], 2] > cfg.min_lift
+        lift_ok = jnp.where(at_lift, lifted, carry["lift_ok"])
+        ctrl = self.controller(d, action)
+        state = self.env.step_one(state, ctrl)
+        carry = {"plan": plan, "hold_ref": hold_ref, "hold_dev": hold_dev, "lift_ok": lift_ok}
+        return state, carry, action
+
+    def _success_one(self, state, carry, info, lab):
+        cfg = self.cfg
+        d = state.data
+        S = self.slot_body.shape[0]
+        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
+        slot_pos = (d.xpos[self.slot_body] - bpos) @ brot
+        tx, ty = self.scene_lib.TABLE_X, self.scene_lib.TABLE_Y
+        on = ((slot_pos[:, 2] > cfg.table_z - cfg.table_margin) & (slot_pos[:, 0] > tx[0]) & (slot_pos[:, 0] < tx[1])
+              & (slot_pos[:, 1] > ty[0]) & (slot_pos[:, 1] < ty[1]))
+        is_obj = jnp.arange(S) < self.n_obj
+        nothing_fell = jnp.all(on | ~(lab["active"] & is_obj))
+        held = carry["lift_ok"] & (carry["hold_dev"] < cfg.hold_tol)
+        disp = jnp.linalg.norm(slot_pos[info["target_slot"], :2] - info["slot_pos0"][info["target_slot"], :2])
+        moved = (info["primitive"] == prim.RANDOM_6DOF) | (disp > cfg.min_displacement)
+        ok = carry["plan"]["grasp_ok"] & held & moved & nothing_fell & ~state.nan
+        return ok, {"held": held, "moved": moved, "nothing_fell": nothing_fell, "nan": state.nan,
+                    "grasp_ok": carry["plan"]["grasp_ok"], "displacement": disp}
+
+    def _rollout_batch(self, state, lab, key):
+        """state, lab: batched [E]; key: one key. -> dict of per-env outputs ([E, T, ...] for per-frame)."""
+        E = state.nan.shape[0]
+        k_init, k_run = jax.random.split(key)
+        carry, info = jax.vmap(self._init_one)(jax.random.split(k_init, E), state, lab)
+
+        def obs_all(state, key):
+            m_d = lambda st: (self.env.model_for(st.scene), st.data)
+
+            def one(st, k):
+                m, d = m_d(st)
+                return self._points_one(m, d, k)
+            return jax.vmap(one)(state, jax.random.split(key, E))
+
+        pts0, mask0 = obs_all(state, jax.random.fold_in(k_run, 10 ** 6))
+
+        def body(c, t):
+            state, carry, pts, mask = c
+            kt = jax.random.fold_in(k_run, t)
+            pts, mask = jax.lax.cond(t % self.cfg.points_every == 0, lambda: obs_all(state, kt), lambda: (pts, mask))
+
+            def per_env(st, ca, inf, lb, k):
+                m = self.env.model_for(st.scene)
+                jp, gr, tcp = self._obs(m, st.data)
+                kp, vis = self._labels_one(m, st.data, inf)
+                bpos, brot = st.data.xpos[self.base_body], st.data.xmat[self.base_body]
+                slot_pos = (st.data.xpos[self.slot_body] - bpos) @ brot
+                st, ca, act = self._control_one(t, st, ca, inf, lb, k)
+                return st, ca, {"joint_pos": jp, "gripper": gr, "tcp_pose": tcp, "keypoints": kp,
+                                "visibility": vis, "actions": act, "slot_pos": slot_pos}
+
+            state, carry, out = jax.vmap(per_env)(state, carry, info, lab, jax.random.split(jax.random.fold_in(kt, 1), E))
+            out["points"] = pts.astype(jnp.float16)
+            out["points_mask"] = mask
+            return (state, carry, pts, mask), out
+
+        (state, carry, _, _), frames = jax.lax.scan(body, (state, carry, pts0, mask0), jnp.arange(self.T))
+        frames = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), frames)
+        ok, why = jax.vmap(self._success_one)(state, carry, info, lab)
+        return {**frames, "success": ok, "why": why, "primitive": info["primitive"],
+                "keypoint_slot": info["kslot"], "target_slot": info["target_slot"],
+                "grasp_slot": info["grasp_slot"]}
+
+    # ------------------------------------------------------------------ host side
+    def sample(self, shard_index: int):
+        """Scenes of one shard (numpy, deterministic in (seed, shard))."""
+        rng = np.random.default_rng([int(self.cfg.seed), int(shard_index)])
+        return self.scene_lib.sample_scenes(self.env.mj_model, int(self.cfg.num_envs), rng, self.env.scene_config)
+
+    def _shard_batch(self, tree):
+        if len(self.devices) <= 1:
+            return tree
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+        mesh = Mesh(np.array(self.devices), ("envs",))
+        sh = NamedSharding(mesh, PartitionSpec("envs"))
+        return jax.device_put(tree, sh)
+
+    def run_shard(self, shard_index: int) -> dict:
+        """Rolls out one shard's attempts; returns host numpy outputs (all attempts) and timing."""
+        t0 = time.perf_counter()
+        params = self.sample(shard_index)
+        scene = self.env.scene_from_params(params)
+        key = jax.random.fold_in(jax.random.key(int(self.cfg.seed)), int(shard_index))
+        k_reset, k_roll = jax.random.split(key)
+        lab = {k: jnp.asarray(getattr(params, k)) for k in LABEL_FIELDS}
+        scene, lab = self._shard_batch((scene, lab))
+        state = self.env.reset(jax.random.split(k_reset, int(self.cfg.num_envs)), scene)
+        t1 = time.perf_counter()
+        out = self._rollout(state, lab, k_roll)
+        out = jax.tree_util.tree_map(np.asarray, out)
+        t2 = time.perf_counter()
+        out["asset_kind"] = np.asarray(params.asset_kind, np.int32)
+        out["seed"] = np.asarray(params.seed, np.int64)
+        out["_time"] = {"reset": t1 - t0, "rollout": t2 - t1}
+        return out
+
+    def make_shard(self, shard_index: int) -> tuple[dict, dict]:
+        """(arrays of the successful episodes in schema v1, info with success counts per primitive)."""
+        out = self.run_shard(shard_index)
+        ok = out["success"]
+        keep = np.nonzero(ok)[0]
+        arrays = {
+            "length": self.lengths[out["primitive"][keep]].astype(np.int32),
+            "points": out["points"][keep].astype(np.float16),
+            "points_mask": out["points_mask"][keep].astype(bool),
+            "keypoints": out["keypoints"][keep].astype(np.float32),
+            "visibility": out["visibility"][keep].astype(bool),
+            "keypoint_slot": out["keypoint_slot"][keep].astype(np.int32),
+            "joint_pos": out["joint_pos"][keep].astype(np.float32),
+            "gripper": out["gripper"][keep].astype(np.float32),
+            "tcp_pose": out["tcp_pose"][keep].astype(np.float32),
+            "actions": out["actions"][keep].astype(np.float32),
+            "primitive": out["primitive"][keep].astype(np.int32),
+            "asset_kind": out["asset_kind"][keep].astype(np.int32),
+            "seed": out["seed"][keep].astype(np.int64),
+            "target_slot": out["target_slot"][keep].astype(np.int32),
+            "tool_slot": np.where(out["primitive"][keep] == prim.TOOL_USE, out["grasp_slot"][keep], -1).astype(np.int32),
+        }
+        info = {"attempts": {}, "success": {}, "time_s": out["_time"],
+                "failures": {k: int(np.sum(~np.asarray(v, bool))) for k, v in out["why"].items()
+                             if np.asarray(v).dtype == bool}}
+        for p, name in enumerate(("random_6dof", "tool_use")):
+            sel = out["primitive"] == p
+            info["attempts"][name] = int(sel.sum())
+            info["success"][name] = int((ok & sel).sum())
+        return arrays, info
+
+
+def collect(cfg: ml_collections.ConfigDict, progress: bool = True) -> ds.ShardWriter:
+    """Resumable collection into cfg.out_dir with a tqdm bar (episodes/s and success rates)."""
+    from tqdm import tqdm
+
+    collector = Collector(cfg)
+    meta = collector.metadata()
+    totals = {"random_6dof": [0, 0], "tool_use": [0, 0]}
+    bar = tqdm(total=int(cfg.num_shards) * int(cfg.num_envs), unit="ep", disable=not progress,
+               desc="collect (attempts)", smoothing=0.0)
+    t0 = time.perf_counter()
+    kept = [0]
+
+    def on_shard(i, info):
+        for k in totals:
+            totals[k][0] += info["success"][k]
+            totals[k][1] += info["attempts"][k]
+        kept[0] += sum(info["success"].values())
+        bar.update(int(cfg.num_envs))
+        post = {k: f"{s}/{a} ({100 * s / max(a, 1):.0f}%)" for k, (s, a) in totals.items()}
+        post["kept/s"] = f"{kept[0] / (time.perf_counter() - t0):.2f}"
+        bar.set_postfix(post)
+
+    writer = ds.write_shards(cfg.out_dir, meta, int(cfg.num_shards), collector.make_shard, on_shard)
+    bar.close()
+    return writer

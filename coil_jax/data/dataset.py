@@ -1,0 +1,380 @@
+"""Sharded episode dataset, schema v1 (the contract is in docs/ARCHITECTURE.md).
+
+Layout of a dataset directory::
+
+    metadata.json        schema version, dims, field specs, cameras, assets, config, seed, code version,
+                         and the list of complete shards
+    shard_00000.npz      E_i episodes padded to T frames (uncompressed npz, one array per field)
+    shard_00001.npz
+    ...
+
+A shard is written to ``.shard_XXXXX.npz.tmp`` and renamed when complete (``os.replace`` is atomic), and
+``metadata.json`` is rewritten the same way, so a crash (Ctrl-C, kill -9) loses at most the shard being
+written. A shard file with its final name is complete even if the metadata update after its rename was lost:
+`ShardWriter` re-registers such files on resume.
+
+The number of episodes E_i varies per shard (the collector keeps only successful episodes of a fixed batch
+of attempts), every other dim is fixed by the metadata ``dims``.
+
+Reader API (used by the trainer)::
+
+    ds = Dataset("data/default")      # validates metadata.json
+    ds.num_episodes, ds.dims, ds.metadata
+    shard = ds.load_shard(0)          # dict name -> np.ndarray, validated
+    arrays = ds.load_all(["keypoints", "length"])   # concatenated over shards
+    for ep in ds.episodes(): ...      # dicts of one episode, trimmed to its length
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+from dataclasses import dataclass
+from typing import Callable, Iterable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+METADATA_FILE = "metadata.json"
+SHARD_RE = re.compile(r"^shard_(\d{5})\.npz$")
+
+
+class DatasetError(ValueError):
+    """A dataset file does not match schema v1; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One array of a shard. `shape` names dims of `metadata['dims']` (E = episodes in this shard)."""
+
+    shape: tuple[str, ...]
+    dtype: str
+    units: str
+    frame: str
+    doc: str
+
+
+# The schema: every shard must hold exactly these arrays (plus any of OPTIONAL_FIELDS).
+FIELDS: dict[str, Field] = {
+    "length": Field(("E",), "int32", "frames", "-", "valid frames (control steps) of the episode"),
+    "points": Field(("E", "T", "N", 3), "float16", "m", "base", "fused point cloud of the side cameras"),
+    "points_mask": Field(("E", "T", "N"), "bool", "-", "-", "valid points (False = padding)"),
+    "keypoints": Field(("E", "T", "M", 3), "float32", "m", "base", "ground-truth keypoint tracks"),
+    "visibility": Field(("E", "T", "M", "C"), "bool", "-", "-",
+                        "per camera: projects inside the image and is not occluded"),
+    "keypoint_slot": Field(("E", "M"), "int32", "-", "-", "object slot (0..N_OBJ-1, then N_OBJ + container) "
+                           "each keypoint lies on"),
+    "joint_pos": Field(("E", "T", 7), "float32", "rad", "-", "arm joint positions"),
+    "gripper": Field(("E", "T", 1), "float32", "m", "-", "gripper opening (finger distance)"),
+    "tcp_pose": Field(("E", "T", 7), "float32", "m, quat wxyz", "base", "TCP pose"),
+    "actions": Field(("E", "T", 10), "float32", "m, -, -", "base",
+                     "action sent to the controller at this frame: TCP target pos(3) + rot6d(6) + g(1), "
+                     "g in [0,1], 0 = open"),
+    "primitive": Field(("E",), "int32", "-", "-", "0 = random 6-DoF, 1 = tool use"),
+    "asset_kind": Field(("E", "S"), "int32", "-", "-", "asset id per slot (-1 = inactive)"),
+    "seed": Field(("E",), "int64", "-", "-", "per-episode seed (seed, shard, env index folded)"),
+}
+OPTIONAL_FIELDS: dict[str, Field] = {
+    "target_slot": Field(("E",), "int32", "-", "-", "slot the primitive grasped (6-DoF) or pushed (tool use)"),
+    "tool_slot": Field(("E",), "int32", "-", "-", "slot of the grasped tool (-1 for random 6-DoF)"),
+}
+ALL_FIELDS = {**FIELDS, **OPTIONAL_FIELDS}
+REQUIRED_DIMS = ("T", "N", "M", "C", "S")
+REQUIRED_METADATA = ("schema_version", "dims", "fields", "shards", "cameras", "config", "seed", "code_version")
+
+
+def shard_name(index: int) -> str:
+    return f"shard_{index:05d}.npz"
+
+
+def code_version() -> str:
+    """`git describe --always --dirty` of the source tree, or 'unknown' outside git."""
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
+                             cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def field_specs() -> dict:
+    """The schema as JSON (written into metadata.json so a reader needs no code to interpret it)."""
+    out = {}
+    for name, f in ALL_FIELDS.items():
+        out[name] = {"shape": list(f.shape), "dtype": f.dtype, "units": f.units, "frame": f.frame,
+                     "doc": f.doc, "required": name in FIELDS}
+    return out
+
+
+def _atomic_write_json(path: str, obj) -> None:
+    tmp = os.path.join(os.path.dirname(path), "." + os.path.basename(path) + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _expected_shape(path: str, name: str, f: Field, dims: Mapping[str, int], num: int) -> tuple[int, ...]:
+    shape = []
+    for d in f.shape:
+        if isinstance(d, int):
+            shape.append(d)
+        elif d == "E":
+            shape.append(num)
+        elif d in dims:
+            shape.append(int(dims[d]))
+        else:
+            raise DatasetError(f"{path}: field '{name}': metadata dims has no '{d}'")
+    return tuple(shape)
+
+
+def validate_arrays(path: str, arrays: Mapping[str, np.ndarray], dims: Mapping[str, int]) -> int:
+    """Checks names, shapes, dtypes and basic ranges of a shard's arrays; returns E.
+
+    Raises DatasetError naming `path` and the offending field.
+    """
+    for name in FIELDS:
+        if name not in arrays:
+            raise DatasetError(f"{path}: field '{name}': missing (schema v{SCHEMA_VERSION})")
+    for name in arrays:
+        if name not in ALL_FIELDS:
+            raise DatasetError(f"{path}: field '{name}': not in schema v{SCHEMA_VERSION}")
+    num = int(np.shape(arrays["length"])[0]) if np.ndim(arrays["length"]) == 1 else -1
+    if num < 0:
+        raise DatasetError(f"{path}: field 'length': expected shape [E], got {np.shape(arrays['length'])}")
+    for name, arr in arrays.items():
+        f = ALL_FIELDS[name]
+        want = _expected_shape(path, name, f, dims, num)
+        if tuple(arr.shape) != want:
+            raise DatasetError(f"{path}: field '{name}': expected shape {list(want)} "
+                               f"({'x'.join(map(str, f.shape))}), got {list(arr.shape)}")
+        if np.dtype(arr.dtype) != np.dtype(f.dtype):
+            raise DatasetError(f"{path}: field '{name}': expected dtype {f.dtype}, got {arr.dtype}")
+    length = arrays["length"]
+    if num and (length.min() < 1 or length.max() > int(dims["T"])):
+        raise DatasetError(f"{path}: field 'length': values must lie in [1, T={dims['T']}], "
+                           f"got [{length.min()}, {length.max()}]")
+    for name in ("points", "keypoints", "joint_pos", "gripper", "tcp_pose", "actions"):
+        if num and not np.all(np.isfinite(arrays[name])):
+            raise DatasetError(f"{path}: field '{name}': contains NaN or inf")
+    if num and not np.all(np.isin(arrays["primitive"], (0, 1))):
+        raise DatasetError(f"{path}: field 'primitive': values must be 0 or 1")
+    kslot = arrays["keypoint_slot"]
+    if num and (kslot.min() < 0 or kslot.max() >= int(dims["S"])):
+        raise DatasetError(f"{path}: field 'keypoint_slot': values must lie in [0, S={dims['S']})")
+    return num
+
+
+def validate_metadata(path: str, meta: Mapping) -> None:
+    for key in REQUIRED_METADATA:
+        if key not in meta:
+            raise DatasetError(f"{path}: field '{key}': missing from metadata")
+    if meta["schema_version"] != SCHEMA_VERSION:
+        raise DatasetError(f"{path}: field 'schema_version': this code reads schema v{SCHEMA_VERSION}, "
+                           f"the dataset is v{meta['schema_version']}")
+    for d in REQUIRED_DIMS:
+        if not isinstance(meta["dims"].get(d), int) or meta["dims"][d] <= 0:
+            raise DatasetError(f"{path}: field 'dims.{d}': missing or not a positive int")
+    for name, f in FIELDS.items():
+        spec = meta["fields"].get(name)
+        if spec is None:
+            raise DatasetError(f"{path}: field 'fields.{name}': missing")
+        if spec.get("dtype") != f.dtype or list(spec.get("shape", [])) != list(f.shape):
+            raise DatasetError(f"{path}: field 'fields.{name}': spec {spec.get('shape')}/{spec.get('dtype')} "
+                               f"differs from schema v{SCHEMA_VERSION} {list(f.shape)}/{f.dtype}")
+    for i, s in enumerate(meta["shards"]):
+        if not isinstance(s, dict) or "file" not in s or "num_episodes" not in s or "index" not in s:
+            raise DatasetError(f"{path}: field 'shards[{i}]': needs file, index, num_episodes")
+
+
+def load_metadata(root: str) -> dict:
+    path = os.path.join(root, METADATA_FILE)
+    if not os.path.exists(path):
+        raise DatasetError(f"{path}: missing (not a coil-jax dataset directory?)")
+    try:
+        with open(path) as f:
+            meta = json.load(f)
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from e
+    validate_metadata(path, meta)
+    return meta
+
+
+def read_shard(path: str, dims: Mapping[str, int]) -> dict[str, np.ndarray]:
+    """Loads and validates one shard file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{path}: cannot read shard ({e})") from e
+    validate_arrays(path, arrays, dims)
+    return arrays
+
+
+class Dataset:
+    """Read-only view of a dataset directory (validates metadata on open and each shard on load)."""
+
+    def __init__(self, root: str):
+        self.root = root
+        self.metadata = load_metadata(root)
+        self.dims: dict[str, int] = dict(self.metadata["dims"])
+        self.shards = sorted(self.metadata["shards"], key=lambda s: s["index"])
+        for s in self.shards:
+            p = os.path.join(root, s["file"])
+            if not os.path.exists(p):
+                raise DatasetError(f"{p}: listed in {os.path.join(root, METADATA_FILE)} field 'shards' "
+                                   "but missing")
+
+    @property
+    def num_episodes(self) -> int:
+        return int(sum(s["num_episodes"] for s in self.shards))
+
+    def __len__(self) -> int:
+        return self.num_episodes
+
+    def shard_path(self, i: int) -> str:
+        return os.path.join(self.root, self.shards[i]["file"])
+
+    def load_shard(self, i: int) -> dict[str, np.ndarray]:
+        path = self.shard_path(i)
+        arrays = read_shard(path, self.dims)
+        n = self.shards[i]["num_episodes"]
+        if arrays["length"].shape[0] != n:
+            raise DatasetError(f"{path}: field 'length': {arrays['length'].shape[0]} episodes, metadata "
+                               f"says {n}")
+        return arrays
+
+    def load_all(self, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """All shards concatenated along E (fields=None: every field present)."""
+        parts: dict[str, list] = {}
+        for i in range(len(self.shards)):
+            arrays = self.load_shard(i)
+            for k in fields or arrays.keys():
+                if k not in arrays:
+                    raise DatasetError(f"{self.shard_path(i)}: field '{k}': missing")
+                parts.setdefault(k, []).append(arrays[k])
+        if not parts:
+            return {k: np.zeros(_expected_shape(self.root, k, ALL_FIELDS[k], self.dims, 0), ALL_FIELDS[k].dtype)
+                    for k in (fields or FIELDS)}
+        return {k: np.concatenate(v, 0) for k, v in parts.items()}
+
+    def episodes(self) -> Iterator[dict[str, np.ndarray]]:
+        """One dict per episode; per-frame fields trimmed to the episode length."""
+        for i in range(len(self.shards)):
+            arrays = self.load_shard(i)
+            for e in range(arrays["length"].shape[0]):
+                n = int(arrays["length"][e])
+                yield {k: (v[e, :n] if ALL_FIELDS[k].shape[1:2] == ("T",) else v[e]) for k, v in arrays.items()}
+
+
+def make_metadata(dims: Mapping[str, int], *, cameras: Mapping, config: Mapping, seed: int,
+                  extra: Mapping | None = None) -> dict:
+    """Fresh metadata (no shards yet). `config` must be JSON-able (the collection config)."""
+    meta = {
+        "schema_version": SCHEMA_VERSION,
+        "dims": {k: int(v) for k, v in dims.items()},
+        "fields": field_specs(),
+        "frames": {"base": "robot base frame fr3_link0 (world (0, 0, table_top_z)), x forward, z up",
+                   "quat": "MuJoCo (w, x, y, z)"},
+        "cameras": dict(cameras),
+        "config": json.loads(json.dumps(config)),
+        "seed": int(seed),
+        "code_version": code_version(),
+        "shards": [],
+    }
+    meta.update(extra or {})
+    return meta
+
+
+# Keys whose mismatch makes a resume produce different data than an uninterrupted run.
+_RESUME_KEYS = ("schema_version", "dims", "config", "seed")
+
+
+class ShardWriter:
+    """Writes shards atomically into `root` and keeps metadata.json's list of complete shards.
+
+    Resuming: opening an existing directory checks that dims/config/seed match (else DatasetError
+    naming the field) and re-registers completed shard files; `done(i)` says which to skip.
+    """
+
+    def __init__(self, root: str, metadata: Mapping):
+        self.root = root
+        os.makedirs(root, exist_ok=True)
+        self.meta_path = os.path.join(root, METADATA_FILE)
+        meta = json.loads(json.dumps(metadata))
+        if os.path.exists(self.meta_path):
+            old = load_metadata(root)
+            for key in _RESUME_KEYS:
+                if old[key] != meta[key]:
+                    raise DatasetError(f"{self.meta_path}: field '{key}': differs from this run's; "
+                                       "resuming would mix datasets (use another output directory)")
+            # a listed shard whose file is gone (deleted, or lost with the disk) must be regenerated
+            meta["shards"] = [s for s in old["shards"] if os.path.exists(os.path.join(root, s["file"]))]
+        self.meta = meta
+        self.dims = meta["dims"]
+        listed = {s["index"] for s in meta["shards"]}
+        for fname in sorted(os.listdir(root)):
+            m = SHARD_RE.match(fname)
+            if m and int(m.group(1)) not in listed:
+                # Renamed but the metadata update after it was lost: the file is complete.
+                arrays = read_shard(os.path.join(root, fname), self.dims)
+                meta["shards"].append({"index": int(m.group(1)), "file": fname,
+                                       "num_episodes": int(arrays["length"].shape[0])})
+            elif fname.endswith(".npz.tmp"):
+                os.remove(os.path.join(root, fname))  # a shard that was being written: lost
+        meta["shards"].sort(key=lambda s: s["index"])
+        _atomic_write_json(self.meta_path, meta)
+
+    def done(self, index: int) -> bool:
+        return any(s["index"] == index for s in self.meta["shards"])
+
+    def write(self, index: int, arrays: Mapping[str, np.ndarray], info: Mapping | None = None) -> str:
+        """Validates and writes shard `index`; `info` (JSON-able, e.g. success counts) goes into the listing."""
+        fname = shard_name(index)
+        path = os.path.join(self.root, fname)
+        arrays = {k: np.asarray(v) for k, v in arrays.items()}
+        num = validate_arrays(path, arrays, self.dims)
+        tmp = os.path.join(self.root, "." + fname + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        self.meta["shards"] = [s for s in self.meta["shards"] if s["index"] != index]
+        entry = {"index": int(index), "file": fname, "num_episodes": num}
+        if info:
+            entry["info"] = json.loads(json.dumps(info))
+        self.meta["shards"].append(entry)
+        self.meta["shards"].sort(key=lambda s: s["index"])
+        _atomic_write_json(self.meta_path, self.meta)
+        return path
+
+
+def write_shards(root: str, metadata: Mapping, num_shards: int,
+                 make_shard: Callable[[int], tuple[Mapping[str, np.ndarray], Mapping | None]],
+                 on_shard: Callable[[int, Mapping], None] | None = None) -> ShardWriter:
+    """Resumable loop: for each shard index not yet complete, `make_shard(i) -> (arrays, info)` and write.
+
+    `make_shard` must be a deterministic function of the shard index (and the seed it closes over) so that
+    a resumed run equals an uninterrupted one.
+    """
+    writer = ShardWriter(root, metadata)
+    for i in range(num_shards):
+        if writer.done(i):
+            continue
+        arrays, info = make_shard(i)
+        writer.write(i, arrays, info)
+        if on_shard is not None:
+            on_shard(i, info or {})
+    return writer
+
+
+def empty_arrays(num: int, dims: Mapping[str, int], names: Iterable[str] = FIELDS) -> dict[str, np.ndarray]:
+    """Zero arrays of the schema's shapes and dtypes (length = 1), for tests and padding."""
+    out = {n: np.zeros(_expected_shape("<new>", n, ALL_FIELDS[n], dims, num), ALL_FIELDS[n].dtype)
+           for n in names}
+    if "length" in out:
+        out["length"][:] = 1
+    return out

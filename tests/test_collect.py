@@ -1,0 +1,154 @@
+"""End-to-end tiny collection with the real generator (MJX physics, IK, primitives, labels, point clouds):
+episodes pass the loader's validation, success flags agree with the objects' motion, a shard is a
+deterministic function of its index, and resuming after an interrupted collection reproduces the
+uninterrupted run (real shards, plus the fake generator for the skip/tmp-file logic).
+
+One Collector (one compile) is shared by the whole module; its shards are computed once and memoised.
+"""
+import os
+
+import numpy as np
+import pytest
+
+from coil_jax.data import collect, dataset as ds, primitives as prim
+
+pytestmark = pytest.mark.slow
+
+
+def tiny_config(out_dir="unused"):
+    c = collect.default_config()
+    c.out_dir = str(out_dir)
+    c.num_envs = 4
+    c.num_shards = 2
+    c.num_points = 64
+    c.num_keypoints = 8
+    c.camera_width, c.camera_height = 32, 18
+    c.points_every = 8
+    return c
+
+
+@pytest.fixture(scope="module")
+def col():
+    return collect.Collector(tiny_config())
+
+
+@pytest.fixture(scope="module")
+def shard0(col):
+    return col.run_shard(0)
+
+
+@pytest.fixture(scope="module")
+def made(col):
+    """make_shard(i) for i = 0, 1, computed once (the uninterrupted run)."""
+    return {i: col.make_shard(i) for i in range(2)}
+
+
+def test_rollout_shapes_and_success_consistent_with_motion(col, shard0):
+    out, cfg = shard0, col.cfg
+    E, T = cfg.num_envs, col.T
+    assert out["keypoints"].shape == (E, T, cfg.num_keypoints, 3)
+    assert out["points"].shape == (E, T, cfg.num_points, 3)
+    assert np.all(np.isfinite(out["keypoints"])) and not out["why"]["nan"].any()
+    for e in range(E):
+        p = out["primitive"][e]
+        kt = prim.key_times(cfg.phases, p)
+        g, tgt = out["grasp_slot"][e], out["target_slot"][e]
+        sp = out["slot_pos"][e]                                    # [T, S, 3] slot bodies, base frame
+        tcp = out["tcp_pose"][e, :, :3]
+        if out["success"][e]:
+            # the grasped body rose with the hand and kept its offset to the TCP while carried
+            assert sp[kt[prim.K_LIFT], g, 2] - sp[0, g, 2] > cfg.min_lift
+            rel = sp[:, g] - tcp
+            t_end = kt[prim.KT_PUSH] if p == prim.TOOL_USE else kt[prim.K6_MOVE]
+            drift = np.linalg.norm(rel[kt[prim.K_LIFT]:t_end] - rel[kt[prim.K_LIFT]], axis=-1).max()
+            assert drift < 2 * cfg.hold_tol, (e, drift)
+            # the fingers closed on the object, not on nothing
+            assert out["gripper"][e, kt[prim.K_LIFT], 0] > 0.003
+            # the target really moved (carried or pushed)
+            assert np.linalg.norm(sp[-1, tgt, :2] - sp[0, tgt, :2]) > cfg.min_displacement
+            # keypoints on slots nobody touched stay put
+            ks = out["keypoint_slot"][e]
+            untouched = (ks != tgt) & (ks != g)
+            if untouched.any():
+                L = col.lengths[p]
+                moved = np.linalg.norm(out["keypoints"][e, L - 1] - out["keypoints"][e, 0], axis=-1)
+                assert np.median(moved[untouched]) < 0.05
+        else:
+            assert not (out["why"]["grasp_ok"][e] & out["why"]["held"][e] & out["why"]["moved"][e]
+                        & out["why"]["nothing_fell"][e])
+
+
+def test_shard_is_deterministic(col, shard0):
+    again = col.run_shard(0)
+    for k in ("keypoints", "joint_pos", "actions", "success", "primitive"):
+        np.testing.assert_array_equal(again[k], shard0[k], err_msg=k)
+
+
+def test_written_shards_validate(col, made, shard0, tmp_path):
+    assert sum(int(made[i][1]["success"][k]) for i in made for k in made[i][1]["success"]) > 0, \
+        "no successful episode in 8 attempts"
+    writer = ds.write_shards(str(tmp_path), col.metadata(), 2, lambda i: made[i])
+    d = ds.Dataset(str(tmp_path))
+    assert d.num_episodes == sum(len(made[i][0]["length"]) for i in made)
+    assert d.num_episodes == int(np.sum([made[i][1]["success"][k] for i in made for k in made[i][1]["success"]]))
+    assert int(shard0["success"].sum()) == d.shards[0]["num_episodes"]
+    assert sum(d.shards[0]["info"]["attempts"].values()) == col.cfg.num_envs
+    for i in range(2):
+        if d.shards[i]["num_episodes"] == 0:
+            continue
+        a = d.load_shard(i)
+        assert set(np.unique(a["length"])) <= set(col.lengths.tolist())
+        c0, c1 = a["actions"][..., 3:6], a["actions"][..., 6:9]
+        assert np.allclose(np.linalg.norm(c0, axis=-1), 1, atol=1e-4)
+        assert np.allclose(np.sum(c0 * c1, -1), 0, atol=1e-4)
+        g = a["actions"][..., 9]
+        assert g.min() >= 0 and g.max() <= 1 and np.isin(1.0, g)
+        assert np.all(np.isfinite(a["points"][a["points_mask"]].astype(np.float32)))
+    del writer
+
+
+def test_resume_real_generator_equals_uninterrupted(col, made, tmp_path):
+    a_dir, b_dir = str(tmp_path / "a"), str(tmp_path / "b")
+    ds.write_shards(a_dir, col.metadata(), 2, lambda i: made[i])
+    # interrupted: shard 0 complete, shard 1 crashed while being written (a leftover tmp file)
+    ds.write_shards(b_dir, col.metadata(), 1, lambda i: made[i])
+    with open(os.path.join(b_dir, "." + ds.shard_name(1) + ".tmp"), "wb") as f:
+        f.write(b"partial")
+    calls = []
+
+    def fresh(i):                              # the real generator, recomputed (not the memo)
+        calls.append(i)
+        return col.make_shard(i)
+
+    ds.write_shards(b_dir, col.metadata(), 2, fresh)
+    assert calls == [1]
+    assert not any(f.endswith(".tmp") for f in os.listdir(b_dir))
+    da, db = ds.Dataset(a_dir), ds.Dataset(b_dir)
+    assert da.num_episodes == db.num_episodes
+    for i in range(2):
+        sa, sb = da.load_shard(i), db.load_shard(i)
+        assert sa.keys() == sb.keys()
+        for k in sa:
+            np.testing.assert_array_equal(sa[k], sb[k], err_msg=f"shard {i} field {k}")
+
+
+def test_resume_fake_generator_skips_done_shards(col, tmp_path):
+    dims = col.dims()
+    calls = []
+
+    def fake(i):
+        calls.append(i)
+        arrays = ds.empty_arrays(1 + i % 2, dims)
+        arrays["seed"][:] = i
+        return arrays, {"attempts": {"random_6dof": 2}, "success": {"random_6dof": 1 + i % 2}}
+
+    root = str(tmp_path)
+    ds.write_shards(root, col.metadata(), 3, fake)
+    assert calls == [0, 1, 2]
+    os.remove(os.path.join(root, ds.shard_name(1)))            # lost shard
+    calls.clear()
+    w = ds.write_shards(root, col.metadata(), 4, fake)
+    assert calls == [1, 3]
+    assert [s["index"] for s in w.meta["shards"]] == [0, 1, 2, 3]
+    d = ds.Dataset(root)
+    assert d.num_episodes == 1 + 2 + 1 + 2

@@ -1,0 +1,150 @@
+"""Dataset schema v1: round trip, validation errors naming file and field, crash/resume."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from coil_jax.data import dataset as ds
+
+DIMS = {"T": 5, "N": 8, "M": 4, "C": 2, "S": 7}
+
+
+def fake_shard(index, num=2, seed=0):
+    """A deterministic function of (seed, index), like the collector's shards."""
+    rng = np.random.default_rng([seed, index])
+    a = ds.empty_arrays(num, DIMS)
+    for k, v in a.items():
+        if v.dtype.kind == "f":
+            a[k] = rng.normal(size=v.shape).astype(v.dtype)
+        elif v.dtype == bool:
+            a[k] = rng.random(v.shape) < 0.5
+    a["length"] = rng.integers(1, DIMS["T"] + 1, size=num).astype(np.int32)
+    a["keypoint_slot"] = rng.integers(0, DIMS["S"], size=(num, DIMS["M"])).astype(np.int32)
+    a["primitive"] = rng.integers(0, 2, size=num).astype(np.int32)
+    a["seed"] = np.arange(num, dtype=np.int64) + 100 * index
+    return a, {"attempts": num}
+
+
+def meta(seed=0, **config):
+    return ds.make_metadata(DIMS, cameras={"left": {"K": np.eye(3).tolist()}}, config={"x": 1, **config},
+                            seed=seed)
+
+
+def test_round_trip(tmp_path):
+    root = str(tmp_path / "d")
+    shards = [fake_shard(i, num=2 + i) for i in range(3)]
+    ds.write_shards(root, meta(), 3, lambda i: shards[i])
+    d = ds.Dataset(root)
+    assert d.num_episodes == 2 + 3 + 4
+    assert d.metadata["schema_version"] == ds.SCHEMA_VERSION
+    assert d.metadata["fields"]["points"]["dtype"] == "float16"
+    for i in range(3):
+        got = d.load_shard(i)
+        assert set(got) == set(shards[i][0])
+        for k, v in shards[i][0].items():
+            np.testing.assert_array_equal(got[k], v)
+            assert got[k].dtype == v.dtype
+    allk = d.load_all(["keypoints", "length"])
+    assert allk["keypoints"].shape == (9, 5, 4, 3)
+    eps = list(d.episodes())
+    assert len(eps) == 9
+    assert eps[0]["keypoints"].shape[0] == shards[0][0]["length"][0]
+    assert eps[0]["asset_kind"].shape == (DIMS["S"],)
+
+
+@pytest.mark.parametrize("field,bad,msg", [
+    ("points", lambda a: a["points"].astype(np.float32), "expected dtype float16"),
+    ("visibility", lambda a: a["visibility"][..., :1], "expected shape"),
+    ("length", lambda a: a["length"] * 0, "values must lie in"),
+    ("actions", lambda a: np.full_like(a["actions"], np.nan), "NaN"),
+    ("primitive", lambda a: a["primitive"] + 5, "0 or 1"),
+])
+def test_shard_validation_names_file_and_field(tmp_path, field, bad, msg):
+    a, _ = fake_shard(0)
+    a[field] = bad(a)
+    path = str(tmp_path / "shard_00000.npz")
+    np.savez(path, **a)
+    with pytest.raises(ds.DatasetError) as e:
+        ds.read_shard(path, DIMS)
+    assert path in str(e.value) and f"'{field}'" in str(e.value) and msg in str(e.value)
+
+
+def test_missing_and_unknown_fields(tmp_path):
+    a, _ = fake_shard(0)
+    del a["keypoints"]
+    w = ds.ShardWriter(str(tmp_path), meta())
+    with pytest.raises(ds.DatasetError, match=r"shard_00000\.npz: field 'keypoints': missing"):
+        w.write(0, a)
+    a, _ = fake_shard(0)
+    a["colour"] = np.zeros(2)
+    with pytest.raises(ds.DatasetError, match=r"field 'colour': not in schema"):
+        w.write(0, a)
+
+
+def test_metadata_validation(tmp_path):
+    root = str(tmp_path)
+    ds.write_shards(root, meta(), 1, fake_shard)
+    path = os.path.join(root, "metadata.json")
+    m = json.load(open(path))
+    m["schema_version"] = 99
+    json.dump(m, open(path, "w"))
+    with pytest.raises(ds.DatasetError, match=r"metadata\.json: field 'schema_version'.*v99"):
+        ds.Dataset(root)
+    m["schema_version"] = 1
+    del m["dims"]["N"]
+    json.dump(m, open(path, "w"))
+    with pytest.raises(ds.DatasetError, match=r"metadata\.json: field 'dims\.N'"):
+        ds.Dataset(root)
+    with pytest.raises(ds.DatasetError, match="metadata.json: missing"):
+        ds.Dataset(str(tmp_path / "nowhere"))
+
+
+def test_resume_refuses_other_config(tmp_path):
+    root = str(tmp_path)
+    ds.write_shards(root, meta(seed=1), 1, fake_shard)
+    with pytest.raises(ds.DatasetError, match=r"field 'seed': differs"):
+        ds.ShardWriter(root, meta(seed=2))
+    with pytest.raises(ds.DatasetError, match=r"field 'config': differs"):
+        ds.ShardWriter(root, meta(seed=1, x=3))
+
+
+class Crash(Exception):
+    pass
+
+
+def test_resume_after_crash_equals_uninterrupted(tmp_path):
+    ref, crashed = str(tmp_path / "ref"), str(tmp_path / "crash")
+    ds.write_shards(ref, meta(), 2, fake_shard)
+    calls = []
+
+    def crashing(i):
+        calls.append(i)
+        if i == 1:
+            # Simulate kill -9 half way through writing shard 1: a partial tmp file is left behind.
+            open(os.path.join(crashed, ".shard_00001.npz.tmp"), "wb").write(b"PK\x03partial")
+            raise Crash
+        return fake_shard(i)
+
+    with pytest.raises(Crash):
+        ds.write_shards(crashed, meta(), 2, crashing)
+    assert ds.Dataset(crashed).num_episodes == 2  # shard 0 survived
+    calls.clear()
+    ds.write_shards(crashed, meta(), 2, lambda i: (calls.append(i), fake_shard(i))[1])
+    assert calls == [1]  # shard 0 not recomputed
+    assert not any(f.endswith(".tmp") for f in os.listdir(crashed))
+    a, b = ds.Dataset(ref), ds.Dataset(crashed)
+    assert [s["num_episodes"] for s in a.shards] == [s["num_episodes"] for s in b.shards]
+    for k, v in a.load_all().items():
+        np.testing.assert_array_equal(b.load_all()[k], v)
+
+
+def test_resume_registers_shard_renamed_before_metadata_update(tmp_path):
+    root = str(tmp_path)
+    ds.write_shards(root, meta(), 1, fake_shard)
+    m = json.load(open(os.path.join(root, "metadata.json")))
+    m["shards"] = []  # the crash happened between the rename and the metadata rewrite
+    json.dump(m, open(os.path.join(root, "metadata.json"), "w"))
+    w = ds.ShardWriter(root, meta())
+    assert w.done(0)
+    assert ds.Dataset(root).num_episodes == 2
