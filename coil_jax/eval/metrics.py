@@ -1,0 +1,115 @@
+"""Evaluation metrics: success rate with a Wilson 95% interval, and the spec tracking error.
+
+Tracking error (one episode), the paper's "distance between the specified target positions of the keypoints
+and the executed object motions", made precise:
+
+    c [H, K, 3]  the spec's targets (step j, keypoint k), base frame, m;
+    x [T, K, 3]  the executed (ground-truth) trajectory of each keypoint over the episode's T control steps.
+
+  For each keypoint k, steps are matched to times *in order* (greedy, monotone in time):
+      t_{-1}(k) = 0
+      t_j(k)    = argmin_{t >= t_{j-1}(k)} || c_{j,k} - x_{t,k} ||      (first minimiser on ties)
+      e_{j,k}   = || c_{j,k} - x_{t_j(k),k} ||
+  and the episode's error is the mean over steps and keypoints:
+      TE = (1 / K) sum_k (1 / H) sum_j e_{j,k}.
+  Matching in order means an execution that visits the targets backwards, or skips a target and never
+  returns to it, is charged for it; an execution that passes every target in order scores ~0 whatever its
+  speed. The search starts at t_{j-1} (not t_{j-1} + 1), so several steps may match one time (a spec with
+  repeated targets, e.g. a keypoint that stays still, scores 0 when it stays still).
+
+The table reports the mean of TE over *successful* episodes (as in the paper's ablation table).
+
+Success rate: k successes of n episodes, 95% Wilson score interval
+      centre = (p + z^2 / 2n) / (1 + z^2 / n),  half = z / (1 + z^2 / n) * sqrt(p (1 - p) / n + z^2 / 4n^2),
+with p = k / n and z = 1.959964 (two-sided 95%).
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """(low, high) Wilson score interval of a binomial proportion; n = 0 gives (0, 1)."""
+    successes, n = int(successes), int(n)
+    if n < 0 or successes < 0 or successes > n:
+        raise ValueError(f"successes/n: expected 0 <= successes <= n, got successes={successes}, n={n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    lo, hi = max(0.0, centre - half), min(1.0, centre + half)
+    # Analytically lo = 0 at k = 0 and hi = 1 at k = n; keep rounding from excluding p itself.
+    return (0.0 if successes == 0 else lo), (1.0 if successes == n else hi)
+
+
+def ordered_match(targets: jax.Array, executed: jax.Array, step_mask: jax.Array | None = None,
+                  time_mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Greedy in-order matching of spec steps to executed times, per keypoint (module docstring).
+
+    targets [H, K, 3], executed [T, K, 3]; step_mask [H] bool (padded steps are skipped: they neither match
+    nor move t_{j-1}); time_mask [T] bool (valid executed frames, e.g. before the episode ended).
+    Returns (errors [H, K] distances e_{j,k} (0 at masked steps), times [H, K] int32 matched t_j(k)).
+    """
+    h, k, _ = targets.shape
+    t_len = executed.shape[0]
+    step_mask = jnp.ones(h, bool) if step_mask is None else jnp.asarray(step_mask, bool)
+    time_mask = jnp.ones(t_len, bool) if time_mask is None else jnp.asarray(time_mask, bool)
+    dist = jnp.linalg.norm(targets[:, None] - executed[None], axis=-1)  # [H, T, K]
+    times = jnp.arange(t_len)
+
+    def body(t_prev, xs):
+        d, valid = xs  # d [T, K]
+        allowed = (times[:, None] >= t_prev[None]) & time_mask[:, None]
+        d_allowed = jnp.where(allowed, d, jnp.inf)
+        t_j = jnp.argmin(d_allowed, axis=0).astype(jnp.int32)
+        e_j = jnp.min(d_allowed, axis=0)
+        t_next = jnp.where(valid, t_j, t_prev)
+        return t_next, (jnp.where(valid, e_j, 0.0), jnp.where(valid, t_j, t_prev))
+
+    _, (err, t_match) = jax.lax.scan(body, jnp.zeros(k, jnp.int32), (dist, step_mask))
+    return err, t_match
+
+
+def tracking_error(targets: jax.Array, executed: jax.Array, step_mask: jax.Array | None = None,
+                   keypoint_mask: jax.Array | None = None, time_mask: jax.Array | None = None) -> jax.Array:
+    """TE of one episode (module docstring), [] in metres. Shapes as `ordered_match`; keypoint_mask [K]."""
+    h, k, _ = targets.shape
+    step_mask = jnp.ones(h, bool) if step_mask is None else jnp.asarray(step_mask, bool)
+    keypoint_mask = jnp.ones(k, bool) if keypoint_mask is None else jnp.asarray(keypoint_mask, bool)
+    err, _ = ordered_match(targets, executed, step_mask, time_mask)
+    per_kp = err.sum(0) / jnp.maximum(step_mask.sum(), 1)  # [K]
+    return jnp.sum(jnp.where(keypoint_mask, per_kp, 0.0)) / jnp.maximum(keypoint_mask.sum(), 1)
+
+
+# Batched over episodes: targets [E, H, K, 3], executed [E, T, K, 3], masks [E, ...].
+tracking_error_batch = jax.jit(jax.vmap(tracking_error))
+
+
+def summarize(success, tracking_errors=None) -> dict:
+    """Table entry from per-episode results.
+
+    success [E] bool; tracking_errors [E] float (m) or None. Returns dict with n, successes, success_rate,
+    ci95 (low, high), tracking_error (mean over successful episodes; None if none succeeded) and
+    tracking_error_std.
+    """
+    s = np.asarray(success, bool).reshape(-1)
+    n, k = int(s.size), int(s.sum())
+    lo, hi = wilson_interval(k, n)
+    out = {"n": n, "successes": k, "success_rate": (k / n) if n else 0.0, "ci95": [lo, hi],
+           "tracking_error": None, "tracking_error_std": None}
+    if tracking_errors is not None:
+        te = np.asarray(tracking_errors, np.float64).reshape(-1)
+        if te.shape != s.shape:
+            raise ValueError(f"tracking_errors: expected shape {s.shape} (one per episode), got {te.shape}")
+        if k:
+            out["tracking_error"] = float(te[s].mean())
+            out["tracking_error_std"] = float(te[s].std())
+    return out

@@ -1,0 +1,412 @@
+"""Batched closed-loop rollouts in MJX: the scripted oracle (to make specs) and a policy (to evaluate it).
+
+    ev = Evaluator("sweeping")
+    batch = ev.make_batch(seed=0, num_envs=8)                 # scenes (held-out assets), settled state
+    oracle = ev.run_oracle(batch)                             # dense keypoint tracks + oracle success
+    specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "sparse")
+    result = ev.run_policy(batch, policy_fn, specs, key)      # success, tracking error, records
+
+One episode batch is one compiled program: `lax.scan` over control steps, every per-env function vmapped.
+Policy rollouts scan over chunks of `n_exec` control steps: at the start of a chunk the point cloud is
+ray-cast, the policy is queried once for the whole batch (`policy_fn(Observation, SpecBatch, keys)` ->
+actions [E, Ta, 10], e.g. a `coil_jax.load_policy` object; proprio RAW), and its first n_exec actions are
+executed through the DLS IK controller (`coil_jax.control`); the simulated tracker (`coil_jax.eval.tracker`)
+runs every control step. The reported tracking error uses the *ground-truth* keypoint trajectories.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from coil_jax.data import labels as labels_lib
+from coil_jax.data import pointcloud
+from coil_jax.data import trajectory as tr
+from coil_jax.eval import metrics, oracle as oracle_lib, tasks as tasks_lib, tracker as tracker_lib
+from coil_jax.eval import specs as specs_lib
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """camera size (16:9; the collector's default), point cloud size and crop, chunking, tracker noise."""
+
+    camera_width: int = 64
+    camera_height: int = 36
+    num_points: int = 1024
+    crop_low: tuple = (0.1, -0.65, 0.004)
+    crop_high: tuple = (1.0, 0.65, 0.7)
+    n_exec: int = 8
+    visibility_tol: float = 0.01
+    tracker: tracker_lib.TrackerConfig = tracker_lib.TrackerConfig()
+    ctrl_dt: float = 0.05
+    settle_time: float = 0.6
+    episode_length: int | None = None  # None: the task's default (TaskDef.length)
+
+
+@dataclasses.dataclass
+class Batch:
+    """A batch of task episodes: scene params (numpy), task info, device scene, settled state, labels."""
+
+    params: object
+    info: dict
+    scene: object
+    state: object
+    lab: dict
+    seed: int
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.state.nan.shape[0])
+
+
+class Evaluator:
+    """Env + controller + cameras for one task; compiled rollouts are cached per shape."""
+
+    def __init__(self, task: str, config: EvalConfig = EvalConfig()):
+        from coil_jax import sim
+        from franka_scene import cameras as cam_lib
+        from franka_scene import robot as robot_lib
+
+        self.task = tasks_lib.get_task(task)
+        self.config = config
+        env_cfg = sim.default_config()
+        env_cfg.ctrl_dt = config.ctrl_dt
+        env_cfg.settle_time = config.settle_time
+        env_cfg.scene_config.camera_width = config.camera_width
+        env_cfg.scene_config.camera_height = config.camera_height
+        self.env = sim.Env(env_cfg)
+        mj = self.env.mj_model
+        _fix_robot_reference(self.env)
+        from coil_jax.data import collect as collect_lib
+
+        self.collect_config = collect_lib.default_config()
+        self._ctrl_fn = collect_lib._make_controller(self.env, self.collect_config)  # (data, action) -> ctrl
+        self.cams = cam_lib.make_cameras(config.camera_width, config.camera_height)
+        self.K = jnp.asarray(np.stack([c.K for c in self.cams]), jnp.float32)
+        self.T_base_cam = jnp.asarray(np.stack([c.T_base_cam for c in self.cams]), jnp.float32)
+        self.dirs = jnp.asarray(pointcloud.pixel_dirs(self.cams[0].K, config.camera_width, config.camera_height))
+        self.tcp_site = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, robot_lib.TCP_SITE)
+        self.base_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")
+        self.slot_body = jnp.asarray(self.env.layout.slot_body_ids, jnp.int32)
+        self.length = int(config.episode_length or self.task.length)
+        self._oracle = jax.jit(self._oracle_impl)
+        self._policy_cache: dict = {}
+
+    # ------------------------------------------------------------------ host
+    def make_batch(self, seed: int, num_envs: int) -> Batch:
+        params, info = tasks_lib.sample_task_scenes(self.task.name, self.env.mj_model, num_envs, seed,
+                                                    self.env.scene_config)
+        scene = self.env.scene_from_params(params)
+        state = self.env.reset(jax.random.split(jax.random.key(seed), num_envs), scene)
+        lab = tasks_lib.labels_from_params(params)
+        info = {k: jnp.asarray(v) for k, v in info.items()}
+        return Batch(params=params, info=info, scene=scene, state=state, lab=lab, seed=int(seed))
+
+    # ------------------------------------------------------------------ per-env observation helpers
+    def _poses(self, d):
+        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
+        slot_pos = (d.xpos[self.slot_body] - bpos) @ brot
+        slot_rot = jnp.einsum("ji,sjk->sik", brot, d.xmat[self.slot_body])
+        tcp_pos = brot.T @ (d.site_xpos[self.tcp_site] - bpos)
+        tcp_rot = brot.T @ d.site_xmat[self.tcp_site]
+        return slot_pos, slot_rot, tcp_pos, tcp_rot
+
+    def _keypoints(self, d, kp_slot, kp_local):
+        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
+        return labels_lib.track(d.xpos, d.xmat, self.slot_body, kp_slot, kp_local, bpos, brot)
+
+    def _proprio(self, d, tcp_pos, tcp_rot):
+        q = d.qpos
+        return jnp.concatenate([q[:7], (q[7] + q[8])[None], tcp_pos, tcp_rot[:, 0], tcp_rot[:, 1]])
+
+    def _control(self, state, action):
+        """Batched: action [E, 10] (base frame) -> next state, through the collector's DLS IK controller
+        (the same action -> ctrl map the training data was generated with)."""
+        def one(st, a):
+            return self.env.step_one(st, self._ctrl_fn(st.data, a))
+
+        return jax.vmap(one)(state, action)
+
+    # ------------------------------------------------------------------ oracle
+    def _oracle_impl(self, state, lab, info, key):
+        td = self.task
+        E = state.nan.shape[0]
+
+        def init_one(st, lb, inf, k):
+            slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
+            plan = oracle_lib.initial_plan(td, k, tcp_pos, tr_mat_to_quat(tcp_rot), slot_pos, slot_rot, lb,
+                                           inf["goal"])
+            return plan, slot_pos
+
+        plan, start = jax.vmap(init_one)(state, lab, info, jax.random.split(key, E))
+        mon = jax.vmap(lambda _: tasks_lib.init_monitor())(jnp.arange(E))
+
+        def body(carry, t):
+            state, plan, mon = carry
+
+            def one(st, pl, mn, lb, inf, s0):
+                slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
+                kp = self._keypoints(st.data, inf["kp_slot"], inf["kp_local"])
+                act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tr_mat_to_quat(tcp_rot), slot_pos, slot_rot,
+                                                   lb)
+                mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb)
+                return act, pl, mn, kp, tcp_pos
+
+            act, plan, mon, kp, tcp = jax.vmap(one)(state, plan, mon, lab, info, start)
+            state = self._control(state, act)
+            return (state, plan, mon), {"keypoints": kp, "tcp": tcp, "actions": act, "qpos": state.data.qpos}
+
+        (state, plan, mon), rec = jax.lax.scan(body, (state, plan, mon), jnp.arange(self.length))
+        rec = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rec)
+        ok, parts = self._success(state, mon, lab, info, start)
+        return rec, ok, parts, plan["grasp_ok"]
+
+    def _success(self, state, mon, lab, info, start):
+        td = self.task
+
+        def one(st, mn, lb, inf, s0):
+            slot_pos, slot_rot, _, _ = self._poses(st.data)
+            return tasks_lib.success(td, slot_pos, slot_rot, s0, mn, lb, inf["goal"], st.nan)
+
+        return jax.vmap(one)(state, mon, lab, info, start)
+
+    def run_oracle(self, batch: Batch, key=None) -> dict:
+        """Oracle rollout. Returns numpy: keypoints [E, T, M, 3] (ground truth; plus the final frame), tcp
+        [E, T, 3], actions [E, T, 10], qpos [E, T, nq], length [E], kp_slot [E, M], success [E], parts."""
+        key = jax.random.key(batch.seed + 1) if key is None else key
+        t0 = time.perf_counter()
+        rec, ok, parts, grasp_ok = self._oracle(batch.state, batch.lab, batch.info, key)
+        out = jax.tree_util.tree_map(np.asarray, rec)
+        out["success"] = np.asarray(ok)
+        out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
+        out["grasp_ok"] = np.asarray(grasp_ok)
+        out["length"] = np.full(batch.num_envs, self.length, np.int32)
+        out["kp_slot"] = np.asarray(batch.info["kp_slot"])
+        out["time_s"] = time.perf_counter() - t0
+        return out
+
+    # ------------------------------------------------------------------ policy
+    def spec_indices(self, specs, dense_keypoints0) -> np.ndarray:
+        """Which dense keypoint each spec keypoint is: [E, K_BUCKET] int32 (0 for padding).
+
+        Spec keypoints are a subset of the oracle's dense keypoints and their start targets are copied
+        exactly, so the nearest dense start position identifies them."""
+        E = len(specs)
+        idx = np.zeros((E, specs_lib.K_BUCKET), np.int32)
+        for e, s in enumerate(specs):
+            d = np.linalg.norm(s.targets[0][:, None] - np.asarray(dense_keypoints0[e], np.float64)[None], axis=-1)
+            idx[e, :s.num_keypoints] = np.argmin(d, axis=1)
+        return idx
+
+    def _policy_impl(self, state, lab, info, spec, cond, extra, kp_idx, key, policy_fn):
+        td = self.task
+        cfg = self.config
+        E = state.nan.shape[0]
+        kp_slot = jnp.take_along_axis(info["kp_slot"], kp_idx, 1)
+        kp_local = jnp.take_along_axis(info["kp_local"], kp_idx[..., None], 1)
+        bounds = jnp.asarray([cfg.crop_low, cfg.crop_high], jnp.float32)
+
+        def vis_one(st, kp):
+            m = self.env.model_for(st.scene)
+            return labels_lib.visibility(m, st.data, kp, K=self.K, T_base_cam=self.T_base_cam,
+                                         width=cfg.camera_width, height=cfg.camera_height, base_body=self.base_body,
+                                         tol=cfg.visibility_tol)
+
+        def start_one(st):
+            slot_pos, _, _, _ = self._poses(st.data)
+            return slot_pos
+
+        start = jax.vmap(start_one)(state)
+        kp0 = jax.vmap(lambda st, s, l: self._keypoints(st.data, s, l))(state, kp_slot, kp_local)
+        vis0 = jax.vmap(vis_one)(state, kp0)
+        trk = jax.vmap(tracker_lib.init)(spec.targets[:, 0], vis0)
+        trk_pts = spec.targets[:, 0]
+        cam_pos = self.T_base_cam[:, :3, 3]
+        mon = jax.vmap(lambda _: tasks_lib.init_monitor())(jnp.arange(E))
+        n_chunks = -(-self.length // cfg.n_exec)
+
+        def chunk(carry, c):
+            state, trk, trk_pts, mon = carry
+            kc = jax.random.fold_in(key, c)
+
+            def obs_one(st, k):
+                m = self.env.model_for(st.scene)
+                pts, mask = pointcloud.point_cloud(m, st.data, k, T_base_cam=self.T_base_cam, dirs_cam=self.dirs,
+                                                   base_body=self.base_body, bounds=bounds,
+                                                   num_points=cfg.num_points)
+                _, _, tcp_pos, tcp_rot = self._poses(st.data)
+                return pts, mask, self._proprio(st.data, tcp_pos, tcp_rot)
+
+            pts, mask, proprio = jax.vmap(obs_one)(state, jax.random.split(jax.random.fold_in(kc, 0), E))
+            from coil_jax.policy.types import Observation
+            obs = Observation(points=pts, points_mask=mask, keypoints=trk_pts, proprio=proprio)
+            keys = jax.random.split(jax.random.fold_in(kc, 1), E)
+            # Scripted baselines and replay policies may need the control step; learned policies do not.
+            if getattr(policy_fn, "takes_step", False):
+                actions = policy_fn(obs, cond, keys, c * cfg.n_exec, extra)
+            else:
+                actions = policy_fn(obs, cond, keys)
+
+            def step(carry, i):
+                state, trk, trk_pts, mon = carry
+                kp = jax.vmap(lambda st, s, l: self._keypoints(st.data, s, l))(state, kp_slot, kp_local)
+                vis = jax.vmap(vis_one)(state, kp)
+                trk, trk_pts, visible, cam = jax.vmap(
+                    lambda ts, k, p, v: tracker_lib.step(ts, k, p, v, cam_pos, cfg.tracker))(
+                    trk, jax.random.split(jax.random.fold_in(kc, 2 + i), E), kp, vis)
+                act = actions[:, i]
+
+                def mon_one(st, mn, lb, s0):
+                    slot_pos, slot_rot, tcp_pos, _ = self._poses(st.data)
+                    return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb), tcp_pos
+
+                mon, tcp = jax.vmap(mon_one)(state, mon, lab, start)
+                state = self._control(state, act)
+                return (state, trk, trk_pts, mon), {"keypoints": kp, "tracked": trk_pts, "visible": visible,
+                                                     "camera": cam, "tcp": tcp, "actions": act,
+                                                     "qpos": state.data.qpos}
+
+            (state, trk, trk_pts, mon), rec = jax.lax.scan(step, (state, trk, trk_pts, mon), jnp.arange(cfg.n_exec))
+            return (state, trk, trk_pts, mon), rec
+
+        (state, trk, trk_pts, mon), rec = jax.lax.scan(chunk, (state, trk, trk_pts, mon), jnp.arange(n_chunks))
+        # [chunks, n_exec, E, ...] -> [E, chunks * n_exec, ...]
+        rec = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x.reshape((-1,) + x.shape[2:]), 0, 1), rec)
+        ok, parts = self._success(state, mon, lab, info, start)
+        te = metrics.tracking_error_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask,
+                                          jnp.ones(rec["keypoints"].shape[:2], bool))
+        return rec, ok, parts, te
+
+    def run_policy(self, batch: Batch, policy_fn: Callable, specs, key=None, policy_id=None, cond_specs=None,
+                   extra=None) -> dict:
+        """Closed-loop policy rollout on `batch` with one spec per env (coil_jax.spec.Spec list).
+
+        policy_fn(obs, spec_batch, keys [E]) -> actions [E, Ta, 10] (traceable; Ta >= config.n_exec); with
+        `policy_fn.takes_step = True` it is called as policy_fn(obs, spec_batch, keys, t, extra) with t the
+        control step and `extra` the pytree given here (scripted baselines, replays).
+        cond_specs: specs the policy is conditioned on instead of `specs` (a baseline's own task interface,
+        e.g. an end-effector path); `specs` still define the tracked keypoints and the tracking error.
+        policy_id: hashable key of the compiled program cache (default id(policy_fn)).
+        Returns numpy: success [E], tracking_error [E] (m), parts, and records keypoints / tracked [E, T, K, 3],
+        visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq], spec_targets [E, H, K, 3]."""
+        if len(specs) != batch.num_envs:
+            raise ValueError(f"specs: expected {batch.num_envs} specs (one per env), got {len(specs)}")
+        key = jax.random.key(batch.seed + 2) if key is None else key
+        spec_batch = specs_lib.batch_specs(specs)
+        spec_batch = jax.tree_util.tree_map(jnp.asarray, spec_batch)
+        cond_batch = spec_batch if cond_specs is None else jax.tree_util.tree_map(
+            jnp.asarray, specs_lib.batch_specs(cond_specs))
+        dense0 = np.asarray(jax.vmap(lambda st, s, l: self._keypoints(st.data, s, l))(
+            batch.state, batch.info["kp_slot"], batch.info["kp_local"]))
+        kp_idx = jnp.asarray(self.spec_indices(specs, dense0))
+        if hasattr(policy_fn, "params") and hasattr(policy_fn, "infer"):
+            # A LoadedPolicy: weights travel as a jit argument, so policies of one architecture share one
+            # compiled rollout (make_infer returns one InferFn per model config).
+            infer, params = policy_fn.infer, policy_fn.params
+            pid = ("infer", id(infer))
+            if pid not in self._policy_cache:
+                self._policy_cache[pid] = jax.jit(lambda prm, *a: self._policy_impl(
+                    *a, lambda o, s, k: infer(prm, o, s, k)))
+            run = lambda *a: self._policy_cache[pid](params, *a)
+        else:
+            pid = id(policy_fn) if policy_id is None else policy_id
+            if pid not in self._policy_cache:
+                self._policy_cache[pid] = jax.jit(lambda *a: self._policy_impl(*a, policy_fn))
+            run = self._policy_cache[pid]
+        t0 = time.perf_counter()
+        rec, ok, parts, te = run(batch.state, batch.lab, batch.info, spec_batch, cond_batch, extra, kp_idx, key)
+        out = jax.tree_util.tree_map(np.asarray, rec)
+        out["success"] = np.asarray(ok)
+        out["tracking_error"] = np.asarray(te)
+        out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
+        out["spec_targets"] = np.asarray(spec_batch.targets)
+        out["spec_step_mask"] = np.asarray(spec_batch.step_mask)
+        out["spec_keypoint_mask"] = np.asarray(spec_batch.keypoint_mask)
+        out["time_s"] = time.perf_counter() - t0
+        return out
+
+
+def tr_mat_to_quat(rot):
+    return tr.mat_to_quat(rot)
+
+
+def _fix_robot_reference(env) -> None:
+    """Work around franka_scene.scene.build_scene_model writing the robot's HOME pose into `qpos0`.
+
+    MuJoCo measures hinge angles from qpos0 (the reference configuration), so a non-zero qpos0 on the arm
+    shifts its kinematics by HOME (the TCP at HOME lands where the DH table puts q = 0). Zero the arm's
+    entries and rebuild the MJX model before anything is traced. No-op once the scene is fixed.
+    """
+    from mujoco import mjx
+
+    adr = np.asarray(env.layout.robot_qpos_adr)
+    if np.any(env.mj_model.qpos0[adr] != 0.0):
+        env.mj_model.qpos0[adr] = 0.0
+        env.mjx_model = mjx.put_model(env.mj_model)
+        env._data0 = mjx.make_data(env.mj_model)
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache_dir: str | None = None):
+    """Yield (batch, oracle) for ceil(episodes / num_envs) batches (batch i uses seed * 1000 + i).
+
+    With cache_dir, the oracle's records (keypoints, length, kp_slot, success) are stored as npz and reused:
+    every policy and granularity of an experiment is evaluated on the same scenes and the same oracle tracks.
+    """
+    import os
+
+    n_batches = -(-int(episodes) // int(num_envs))
+    for i in range(n_batches):
+        bseed = int(seed) * 1000 + i
+        batch = ev.make_batch(bseed, num_envs)
+        path = None if cache_dir is None else os.path.join(cache_dir, f"oracle_{ev.task.name}_{bseed}_{num_envs}.npz")
+        if path is not None and os.path.exists(path):
+            with np.load(path) as z:
+                oracle = {k: z[k] for k in z.files}
+        else:
+            oracle = ev.run_oracle(batch)
+            if path is not None:
+                os.makedirs(cache_dir, exist_ok=True)
+                keep = ("keypoints", "length", "kp_slot", "success", "actions", "tcp")
+                np.savez_compressed(path + ".tmp.npz", **{k: oracle[k] for k in keep})
+                os.replace(path + ".tmp.npz", path)
+        yield batch, oracle
+
+
+def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episodes: int = 100, num_envs: int = 10,
+                    seed: int = 0, cache_dir: str | None = None, policy_id=None, keep_records: bool = False,
+                    cond_spec_fn: Callable | None = None, extra_fn: Callable | None = None) -> dict:
+    """Success rate (Wilson 95% CI) and tracking error (m, mean over successful episodes) of a policy.
+
+    Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
+    excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict plus
+    per-episode arrays (success, tracking_error, oracle_success) and, with keep_records, the rollout
+    records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
+    extra_fn(oracle) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
+    """
+    succ, te, oracle_ok, records = [], [], [], []
+    for i, (batch, oracle) in enumerate(oracle_batches(ev, episodes, num_envs, seed, cache_dir)):
+        specs = specs_lib.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], granularity,
+                                     seed=seed * 1000 + i)
+        cond = None if cond_spec_fn is None else cond_spec_fn(oracle, specs)
+        extra = None if extra_fn is None else extra_fn(oracle)
+        res = ev.run_policy(batch, policy_fn, specs, key=jax.random.key(seed * 1000 + i), policy_id=policy_id,
+                            cond_specs=cond, extra=extra)
+        succ.append(res["success"])
+        te.append(res["tracking_error"])
+        oracle_ok.append(oracle["success"].astype(bool))
+        if keep_records:
+            records.append(res)
+    succ, te, oracle_ok = (np.concatenate(x)[:episodes] for x in (succ, te, oracle_ok))
+    summary = metrics.summarize(succ[oracle_ok], te[oracle_ok])
+    summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
+                   oracle_successes=int(oracle_ok.sum()))
+    out = {"summary": summary, "success": succ, "tracking_error": te, "oracle_success": oracle_ok}
+    if keep_records:
+        out["records"] = records
+    return out

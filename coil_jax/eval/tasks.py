@@ -1,0 +1,238 @@
+"""Evaluation tasks: scene layouts built from held-out assets, keypoints, and success checks.
+
+Every task uses only the asset library's evaluation split (`franka_scene.assets.EVAL_KINDS`: carrot, brush,
+dustpan, bin), so no evaluated object kind was seen in training. Scenes are written into the fixed slots of
+`franka_scene.scene` (roles below are fixed slot indices, so one compiled program serves every task's batch).
+
+  sweeping      brush (obj0, handle at 25-55 deg to the table's front edge), carrot (obj1) in front of the
+                open side of a dustpan (cont0). Success: the brush was lifted (> 3 cm) and brought beside the
+                carrot (its functional point within 6 cm of the carrot's surface), the carrot ends fully
+                inside the dustpan (every surface point inside the dustpan's interior footprint, below its
+                wall top), and the dustpan moved less than 10 cm.
+  pick_place    carrot (obj0) and an open bin (cont0). Success: the carrot's centre ends inside the bin's
+                interior box and the bin moved less than 2 cm.
+  place_beside  carrot (obj0) and a bin (cont0) that must stay still; the carrot goes on the table in front
+                of the bin (goal 6 cm beyond its -x wall, in the bin's frame). Success: the carrot's centre
+                within 4 cm (horizontally) of the goal, resting on the table (< 5 cm up), and the bin moved
+                less than 2 cm. Keypoints lie on both objects; the bin's targets are constant.
+
+Displacements are horizontal (xy) distances of the slot body origin from its settled start. Success is a
+pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from franka_scene import assets as A
+from franka_scene import scene as scene_lib
+
+TASKS = ("sweeping", "pick_place", "place_beside")
+N_OBJ = scene_lib.N_OBJ
+CONT0 = N_OBJ  # slot index of cont0
+NUM_KEYPOINTS = 48  # dense keypoints per episode (all granularities are subsets)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskDef:
+    """name; tool / obj / cont: slot indices (-1 none); keypoint_share: (slot, count) pairs summing to
+    NUM_KEYPOINTS; container_tol: m the container may move; length: control steps of an episode."""
+
+    name: str
+    tool: int
+    obj: int
+    cont: int
+    keypoint_share: tuple
+    container_tol: float
+    length: int
+
+
+TASK_DEFS = {
+    "sweeping": TaskDef("sweeping", 0, 1, CONT0, ((0, 24), (1, 24)), 0.10, 140),
+    "pick_place": TaskDef("pick_place", -1, 0, CONT0, ((0, 48),), 0.02, 120),
+    "place_beside": TaskDef("place_beside", -1, 0, CONT0, ((0, 24), (CONT0, 24)), 0.02, 120),
+}
+
+# success thresholds (m)
+TOOL_LIFT = 0.03
+TOOL_BESIDE = 0.06
+PLACE_TOL = 0.04
+PLACE_MAX_Z = 0.05
+BESIDE_GAP = 0.06
+
+
+def get_task(name: str) -> TaskDef:
+    if name not in TASK_DEFS:
+        raise ValueError(f"task: expected one of {TASKS}, got {name!r}")
+    return TASK_DEFS[name]
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return A.axis_angle_quat([0, 0, 1], yaw)
+
+
+def _rot2(yaw):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+# ---------------------------------------------------------------------------------------------- layouts
+def _layout_sweeping(rng):
+    """[(slot, asset, xy, yaw)] and task extras for one env."""
+    pan = A.sample("dustpan", rng, "eval")
+    carrot = A.sample("carrot", rng, "eval")
+    brush = A.sample("brush", rng, "eval")
+    # The dustpan's open side (body +x) faces world -y, towards the carrot and the brush.
+    pan_yaw = -np.pi / 2 + rng.uniform(-0.15, 0.15)
+    pan_xy = np.array([rng.uniform(0.46, 0.54), rng.uniform(0.23, 0.27)])
+    hx = pan.geoms[0].size[0]
+    lip = pan_xy + _rot2(pan_yaw) @ np.array([hx, 0.0])  # centre of the open edge
+    out = _rot2(pan_yaw) @ np.array([1.0, 0.0])  # outward normal of the opening (world xy)
+    c_bounds = carrot.bounds.mean(0)[:2]
+    carrot_yaw = pan_yaw + np.pi / 2 + rng.uniform(-0.15, 0.15)  # axis parallel to the opening
+    carrot_center = lip + out * rng.uniform(0.05, 0.07) + rng.uniform(-0.02, 0.02) * np.array([out[1], -out[0]])
+    carrot_xy = carrot_center - _rot2(carrot_yaw) @ c_bounds
+    # Brush: handle at 25-55 deg to the front edge (the y axis), head pointing towards the carrot's side.
+    angle = np.deg2rad(rng.uniform(25, 55))
+    brush_yaw = np.pi / 2 - angle
+    brush_xy = np.array([carrot_center[0] - rng.uniform(0.03, 0.07), carrot_center[1] - rng.uniform(0.17, 0.20)])
+    return [(0, brush, brush_xy, brush_yaw), (1, carrot, carrot_xy, carrot_yaw),
+            (CONT0, pan, pan_xy, pan_yaw)], np.zeros(3)
+
+
+def _layout_bin_and_carrot(rng, task):
+    bin_ = A.sample("bin", rng, "eval")
+    carrot = A.sample("carrot", rng, "eval")
+    bin_yaw = rng.uniform(-0.3, 0.3)
+    if task == "pick_place":
+        bin_xy = np.array([rng.uniform(0.45, 0.55), rng.uniform(0.12, 0.2)])
+        carrot_c = np.array([rng.uniform(0.45, 0.58), rng.uniform(-0.22, -0.12)])
+    else:
+        bin_xy = np.array([rng.uniform(0.55, 0.62), rng.uniform(0.1, 0.18)])
+        carrot_c = np.array([rng.uniform(0.40, 0.52), rng.uniform(-0.25, -0.15)])
+    carrot_yaw = rng.uniform(-np.pi / 2, np.pi / 2)
+    carrot_xy = carrot_c - _rot2(carrot_yaw) @ carrot.bounds.mean(0)[:2]
+    if task == "pick_place":
+        it = bin_.interior
+        goal_xy = bin_xy + _rot2(bin_yaw) @ it.center[:2]
+        goal = np.array([*goal_xy, 2 * A.WALL_HALF + 2 * it.half[2]])
+    else:
+        hx = bin_.geoms[0].size[0]
+        goal_xy = bin_xy + _rot2(bin_yaw) @ np.array([-(hx + BESIDE_GAP), 0.0])
+        goal = np.array([*goal_xy, 0.0])
+    return [(0, carrot, carrot_xy, carrot_yaw), (CONT0, bin_, bin_xy, bin_yaw)], goal
+
+
+def sample_task_scenes(task: str, mj_model, num_envs: int, seed: int,
+                       config: scene_lib.SceneConfig = scene_lib.SceneConfig()):
+    """Scenes of `task` for `num_envs` envs (numpy). Returns (SceneParams, info dict of numpy arrays:
+    goal [E, 3] (task-specific placement goal of the object's centre, base frame), kp_slot [E, M] int32 and
+    kp_local [E, M, 3] (the dense keypoints: slot and body-frame surface point))."""
+    td = get_task(task)
+    layout = scene_lib.scene_layout(mj_model)
+    P = config.num_surface_points
+    p = scene_lib._empty_params(num_envs, mj_model.nq, P)
+    goals = np.zeros((num_envs, 3))
+    kp_slot = np.zeros((num_envs, NUM_KEYPOINTS), np.int32)
+    kp_local = np.zeros((num_envs, NUM_KEYPOINTS, 3), np.float32)
+    ss = np.random.SeedSequence([int(seed), TASKS.index(task)])
+    for e, child in enumerate(ss.spawn(num_envs)):
+        env_seed = int(child.generate_state(1, np.uint64)[0] >> np.uint64(2))
+        rng = np.random.default_rng(env_seed)
+        p["seed"][e] = env_seed
+        p["qpos"][e] = layout.home_qpos
+        if task == "sweeping":
+            placed, goal = _layout_sweeping(rng)
+        else:
+            placed, goal = _layout_bin_and_carrot(rng, task)
+        goals[e] = goal
+        filled = set()
+        for s, asset, xy, yaw in placed:
+            scene_lib._write_asset(p, e, s, asset, P, rng)
+            quat = A.quat_mul(_yaw_quat(yaw), asset.rest_quats[0])
+            pos = np.array([xy[0], xy[1], scene_lib.TABLE_Z + asset.rest_heights[0] + config.drop_height])
+            adr = layout.slot_qpos_adr[s]
+            p["qpos"][e, adr:adr + 7] = np.concatenate([pos, quat])
+            p["active"][e, s] = True
+            p["asset_kind"][e, s] = A.kind_id(asset.kind)
+            p["support"][e, s] = -1
+            filled.add(s)
+        for s in range(scene_lib.N_SLOT):
+            if s not in filled:
+                scene_lib._write_asset(p, e, s, scene_lib._parked_asset(s), P, rng)
+                adr = layout.slot_qpos_adr[s]
+                p["qpos"][e, adr:adr + 7] = scene_lib._park_pose(s)
+        i = 0
+        for s, count in td.keypoint_share:
+            idx = rng.choice(P, size=count, replace=False)
+            kp_slot[e, i:i + count] = s
+            kp_local[e, i:i + count] = p["surface_points"][e, s, idx]
+            i += count
+    params = scene_lib.SceneParams(**p)
+    scene_lib._fill_invweight(mj_model, layout, params)
+    return params, {"goal": goals.astype(np.float32), "kp_slot": kp_slot, "kp_local": kp_local}
+
+
+# ---------------------------------------------------------------------------------------------- success (JAX)
+LABEL_KEYS = ("surface_points", "bounds", "interior_center", "interior_half", "tool_points", "tool_dirs", "tool_primitive",
+              "grasp_center", "grasp_axis", "grasp_half_length", "grasp_close_dir", "grasp_width", "geom_size")
+
+
+def labels_from_params(params) -> dict:
+    """The label arrays the oracle and the success checks read (jnp, leading axis E)."""
+    return {k: jnp.asarray(getattr(params, k)) for k in LABEL_KEYS}
+
+
+def init_monitor() -> dict:
+    """Running per-env quantities over an episode (one env): tool lift (max) and tool-object distance (min)."""
+    return {"tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
+
+
+def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab) -> dict:
+    """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start."""
+    if td.tool < 0:
+        return mon
+    lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
+    fp = slot_pos[td.tool] + slot_rot[td.tool] @ lab["tool_points"][td.tool, 0]
+    obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
+    radius = 0.5 * jnp.min(lab["bounds"][td.obj, 1, 1:] - lab["bounds"][td.obj, 0, 1:])  # capsule radius
+    dist = jnp.linalg.norm(fp[:2] - obj_c[:2]) - radius
+    return {"tool_lift": jnp.maximum(mon["tool_lift"], lift), "tool_dist": jnp.minimum(mon["tool_dist"], dist)}
+
+
+def _inside_container(points_w, cont_pos, cont_rot, lab, cont, margin=0.0):
+    """points_w [N, 3] -> [N] bool: inside the container's interior box (footprint, below the wall top)."""
+    local = (points_w - cont_pos) @ cont_rot  # R^T (p - x)
+    c, h = lab["interior_center"][cont], lab["interior_half"][cont]
+    d = jnp.abs(local - c)
+    return (d[:, 0] <= h[0] - margin) & (d[:, 1] <= h[1] - margin) & (local[:, 2] <= c[2] + h[2]) & \
+        (local[:, 2] >= c[2] - h[2] - 0.01)
+
+
+def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> tuple[jax.Array, dict]:
+    """One env: (success [] bool, components dict). slot_pos/rot final, start_pos [S, 3] settled start."""
+    cont_moved = jnp.linalg.norm(slot_pos[td.cont, :2] - start_pos[td.cont, :2])
+    cont_ok = cont_moved < td.container_tol
+    obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
+    parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan}
+    if td.name == "sweeping":
+        pts = slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
+        inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
+        lifted = mon["tool_lift"] > TOOL_LIFT
+        beside = mon["tool_dist"] < TOOL_BESIDE
+        parts.update(object_inside=inside, tool_lifted=lifted, tool_beside=beside)
+        ok = inside & lifted & beside & cont_ok
+    elif td.name == "pick_place":
+        inside = _inside_container(obj_c[None], slot_pos[td.cont], slot_rot[td.cont], lab, td.cont)[0]
+        parts.update(object_inside=inside)
+        ok = inside & cont_ok
+    else:
+        # The goal is fixed relative to the bin's *start* pose (the bin must not move anyway).
+        err = jnp.linalg.norm(obj_c[:2] - goal[:2])
+        placed = (err < PLACE_TOL) & (obj_c[2] < PLACE_MAX_Z)
+        parts.update(place_error=err, object_placed=placed)
+        ok = placed & cont_ok
+    return ok & ~nan, parts

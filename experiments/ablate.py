@@ -1,0 +1,204 @@
+"""Ablation study (paper Table 2): the full method and four variants, trained on the same data and budget,
+each evaluated on `episodes` episodes per granularity (Sparse, Medium, Dense) of the simulated sweeping task.
+
+    python -m experiments.ablate --config=experiments/configs/ablate_small.py      # CPU, minutes
+    python -m experiments.ablate --config=experiments/configs/ablate_full.py       # GPU machine
+
+Resumable: a variant whose checkpoint already reached train.num_steps is not retrained (an unfinished one
+resumes from its last checkpoint), and a (variant, granularity) whose results JSON exists is not
+re-evaluated. Writes <workdir>/ablation.{csv,json,png} and prints the table beside the paper's numbers.
+
+Variants (what changes relative to the full method's config):
+    no_spatio_temporal     model.spatio_temporal = False   (separate temporal / spatial encoders)
+    no_normalized_pe       model.positional_encoding = "absolute"
+    no_flow_randomization  augment.flow_randomization = False
+    no_keypoint_noise      augment.keypoint_noise = False
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+from absl import app
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/ablate_small.py", "ablation config")
+
+# Paper Table 2: success rate (%) and tracking error, averaged over Sparse / Medium / Dense.
+PAPER = {
+    "no_spatio_temporal": (60.0, 0.071),
+    "no_normalized_pe": (74.0, 0.045),
+    "no_flow_randomization": (21.0, 0.251),
+    "no_keypoint_noise": (54.0, 0.092),
+    "full": (82.0, 0.029),
+}
+LABELS = {
+    "no_spatio_temporal": "w/o Spatio-Temporal Attention",
+    "no_normalized_pe": "w/o Normalized PE",
+    "no_flow_randomization": "w/o Flow Randomization",
+    "no_keypoint_noise": "w/o Tracked Keypoint Noise Augmentation",
+    "full": "COIL (Full Method)",
+}
+
+
+def variant_config(train_config, variant: str):
+    """The training config of one variant (a copy; the base is unchanged)."""
+    c = train_config.copy_and_resolve_references()
+    if variant == "full":
+        pass
+    elif variant == "no_spatio_temporal":
+        c.model.spatio_temporal = False
+    elif variant == "no_normalized_pe":
+        c.model.positional_encoding = "absolute"
+    elif variant == "no_flow_randomization":
+        c.augment.flow_randomization = False
+    elif variant == "no_keypoint_noise":
+        c.augment.keypoint_noise = False
+    else:
+        raise ValueError(f"variant: expected one of {sorted(PAPER)}, got {variant!r}")
+    return c
+
+
+def trained_step(workdir: str) -> int | None:
+    """Latest checkpoint step under <workdir>/checkpoints, or None."""
+    ckpt = os.path.join(workdir, "checkpoints")
+    if not os.path.isdir(ckpt):
+        return None
+    steps = [int(d) for d in os.listdir(ckpt) if d.isdigit()]
+    return max(steps) if steps else None
+
+
+def ensure_trained(train_config, workdir: str, log=print) -> str:
+    """Train (or resume, or reuse) a policy; returns its checkpoint directory."""
+    step = trained_step(workdir)
+    if step is not None and step >= int(train_config.num_steps):
+        log(f"reuse {workdir} (step {step})")
+    else:
+        from coil_jax.train.loop import train
+
+        log(f"train {workdir} ({'resume from ' + str(step) if step is not None else 'from scratch'})")
+        train(train_config, workdir)
+    return os.path.join(workdir, "checkpoints")
+
+
+def ensure_data(config) -> str:
+    if config.data_dir:
+        return config.data_dir
+    from coil_jax.data.synthetic import make_synthetic_dataset
+
+    root = os.path.join(config.workdir, "data")
+    if not os.path.exists(os.path.join(root, "metadata.json")):
+        make_synthetic_dataset(root, num_episodes=int(config.synthetic_episodes), T=24, N=64, M=8)
+    return root
+
+
+def ensure_evaluated(name: str, checkpoint: str, ev, granularity: str, config, results_dir: str, log=print,
+                     policy=None) -> dict:
+    """Evaluate (or load the stored result of) one policy at one granularity. Returns the summary dict."""
+    from coil_jax.eval import rollout
+
+    path = os.path.join(results_dir, f"{name}_{granularity}.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)["summary"]
+    if policy is None:
+        import coil_jax
+
+        policy = coil_jax.load_policy(checkpoint)
+    log(f"evaluate {name} {granularity}")
+    res = rollout.evaluate_policy(ev, policy, granularity, int(config.episodes), int(config.num_envs),
+                                  int(config.seed), cache_dir=os.path.join(config.workdir, "oracle_cache"))
+    os.makedirs(results_dir, exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump({"summary": res["summary"], "checkpoint": checkpoint, "success": res["success"].tolist(),
+                   "tracking_error": [float(x) for x in res["tracking_error"]],
+                   "oracle_success": res["oracle_success"].tolist()}, f, indent=1)
+    os.replace(path + ".tmp", path)
+    return res["summary"]
+
+
+def average(summaries: list[dict]) -> tuple[float, float | None]:
+    """(mean success rate in %, mean tracking error over the granularities that had a success)."""
+    sr = 100.0 * sum(s["success_rate"] for s in summaries) / len(summaries)
+    tes = [s["tracking_error"] for s in summaries if s["tracking_error"] is not None]
+    return sr, (sum(tes) / len(tes) if tes else None)
+
+
+def format_table(rows: list[dict]) -> str:
+    head = f"{'Model Variant':<42} {'Success (%)':>11} {'Track. Err.':>11} | {'paper SR':>8} {'paper TE':>8}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        te = "-" if r["tracking_error"] is None else f"{r['tracking_error']:.3f}"
+        lines.append(f"{LABELS.get(r['variant'], r['variant']):<42} {r['success_rate']:>10.1f}% {te:>11} | "
+                     f"{r['paper_success_rate']:>7.0f}% {r['paper_tracking_error']:>8.3f}")
+    return "\n".join(lines)
+
+
+def write_outputs(rows: list[dict], workdir: str) -> None:
+    with open(os.path.join(workdir, "ablation.json"), "w") as f:
+        json.dump(rows, f, indent=1)
+    with open(os.path.join(workdir, "ablation.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["variant", "success_rate", "tracking_error", "paper_success_rate", "paper_tracking_error"]
+                   + [f"success_rate_{g}" for g in rows[0]["per_granularity"]])
+        for r in rows:
+            w.writerow([r["variant"], r["success_rate"], r["tracking_error"], r["paper_success_rate"],
+                        r["paper_tracking_error"]] + [100 * s["success_rate"] for s in r["per_granularity"].values()])
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    x = np.arange(len(rows))
+    names = [r["variant"].replace("_", "\n") for r in rows]
+    for ax, key, pkey, title in ((axes[0], "success_rate", "paper_success_rate", "success rate (%)"),
+                                 (axes[1], "tracking_error", "paper_tracking_error", "tracking error (m)")):
+        ours = [r[key] if r[key] is not None else 0.0 for r in rows]
+        ax.bar(x - 0.2, ours, 0.4, label="coil-jax")
+        ax.bar(x + 0.2, [r[pkey] for r in rows], 0.4, label="paper")
+        ax.set_xticks(x, names, fontsize=7)
+        ax.set_title(title)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(workdir, "ablation.png"), dpi=120)
+    plt.close(fig)
+
+
+def run(config, log=print) -> list[dict]:
+    import coil_jax
+    from coil_jax.eval import rollout
+
+    coil_jax.enable_compilation_cache()
+    os.makedirs(config.workdir, exist_ok=True)
+    data_dir = ensure_data(config)
+    eval_cfg = rollout.EvalConfig(episode_length=int(config.episode_length) or None)
+    ev = rollout.Evaluator(config.task, eval_cfg)
+    rows = []
+    for variant in config.variants:
+        tc = variant_config(config.train, variant)
+        tc.data_dir = data_dir
+        tc.seed = int(config.seed)
+        workdir = os.path.join(config.workdir, variant)
+        tc.workdir = workdir
+        ckpt = ensure_trained(tc, workdir, log)
+        per = {g: ensure_evaluated(variant, ckpt, ev, g, config, os.path.join(config.workdir, "results"), log)
+               for g in config.granularities}
+        sr, te = average(list(per.values()))
+        rows.append({"variant": variant, "success_rate": sr, "tracking_error": te,
+                     "paper_success_rate": PAPER[variant][0], "paper_tracking_error": PAPER[variant][1],
+                     "per_granularity": per})
+    write_outputs(rows, config.workdir)
+    log(format_table(rows))
+    return rows
+
+
+def main(argv):
+    del argv
+    run(_CONFIG.value)
+
+
+if __name__ == "__main__":
+    app.run(main)

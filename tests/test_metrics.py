@@ -1,0 +1,132 @@
+"""Metrics against brute-force float64 references."""
+import itertools
+import math
+
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", False)
+
+from coil_jax.eval import metrics  # noqa: E402
+
+
+def _ref_ordered(c, x, step_mask=None, time_mask=None):
+    """Loop reference of the greedy in-order matching, float64."""
+    c, x = np.asarray(c, np.float64), np.asarray(x, np.float64)
+    h, k, _ = c.shape
+    t_len = x.shape[0]
+    step_mask = np.ones(h, bool) if step_mask is None else np.asarray(step_mask)
+    time_mask = np.ones(t_len, bool) if time_mask is None else np.asarray(time_mask)
+    err = np.zeros((h, k))
+    times = np.zeros((h, k), int)
+    for kk in range(k):
+        t_prev = 0
+        for j in range(h):
+            if not step_mask[j]:
+                times[j, kk] = t_prev
+                continue
+            best, best_t = np.inf, -1
+            for t in range(t_prev, t_len):
+                if not time_mask[t]:
+                    continue
+                d = math.sqrt(sum((c[j, kk, a] - x[t, kk, a]) ** 2 for a in range(3)))
+                if d < best:
+                    best, best_t = d, t
+            err[j, kk], times[j, kk] = best, best_t
+            t_prev = best_t
+    return err, times
+
+
+def _exhaustive_greedy(c, x):
+    """Exhaustive definition check: for each step, enumerate all t >= previous and take the first min."""
+    h, k, _ = c.shape
+    out = []
+    for kk in range(k):
+        t_prev, tot = 0, 0.0
+        for j in range(h):
+            cands = [(np.linalg.norm(c[j, kk] - x[t, kk]), t) for t in range(t_prev, len(x))]
+            d, t_prev = min(cands)  # ties -> smallest t, as argmin
+            tot += d
+        out.append(tot / h)
+    return float(np.mean(out))
+
+
+def test_ordered_match_matches_loop_reference():
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        h, k, t = rng.integers(2, 6), rng.integers(1, 4), rng.integers(3, 12)
+        c = rng.normal(size=(h, k, 3))
+        x = rng.normal(size=(t, k, 3))
+        sm = rng.random(h) < 0.8
+        tm = rng.random(t) < 0.9
+        tm[0] = True
+        err, times = metrics.ordered_match(c.astype(np.float32), x.astype(np.float32), sm, tm)
+        ref_err, ref_t = _ref_ordered(c, x, sm, tm)
+        np.testing.assert_allclose(np.asarray(err), np.where(sm[:, None], ref_err, 0.0), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(times)[sm], ref_t[sm])
+        te = float(metrics.tracking_error(c, x, sm, None, tm))
+        ref = np.where(sm[:, None], ref_err, 0).sum(0).mean() / sm.sum() if sm.any() else 0.0
+        assert te == pytest.approx(ref, abs=1e-5)
+
+
+def test_tracking_error_matches_exhaustive_on_tiny_inputs():
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        c = rng.normal(size=(3, 2, 3))
+        x = rng.normal(size=(5, 2, 3))
+        assert float(metrics.tracking_error(c, x)) == pytest.approx(_exhaustive_greedy(c, x), abs=1e-5)
+
+
+def test_order_matters_and_exact_path_scores_zero():
+    # A keypoint moving along x through 0, 1, 2: a spec 0 -> 1 -> 2 is followed exactly...
+    x = np.zeros((3, 1, 3))
+    x[:, 0, 0] = [0.0, 1.0, 2.0]
+    fwd = np.zeros((3, 1, 3))
+    fwd[:, 0, 0] = [0.0, 1.0, 2.0]
+    assert float(metrics.tracking_error(fwd, x)) == pytest.approx(0.0, abs=1e-7)
+    # ...but the reversed spec 2 -> 1 -> 0 matches step 0 at t=2 and can never go back: errors 0, 1, 2.
+    rev = fwd[::-1].copy()
+    assert float(metrics.tracking_error(rev, x)) == pytest.approx(1.0, abs=1e-6)
+    # A stationary keypoint with repeated targets scores 0 (steps may share a time).
+    still = np.zeros((4, 1, 3))
+    assert float(metrics.tracking_error(still, np.zeros((6, 1, 3)))) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_keypoint_mask_and_batch():
+    rng = np.random.default_rng(2)
+    c = rng.normal(size=(2, 4, 3, 3)).astype(np.float32)
+    x = rng.normal(size=(2, 7, 3, 3)).astype(np.float32)
+    km = np.array([[True, True, False], [True, False, False]])
+    sm = np.ones((2, 4), bool)
+    tm = np.ones((2, 7), bool)
+    te = np.asarray(metrics.tracking_error_batch(c, x, sm, km, tm))
+    for e in range(2):
+        err, _ = _ref_ordered(c[e], x[e])
+        assert te[e] == pytest.approx(err.mean(0)[km[e]].mean(), abs=1e-5)
+
+
+def _wilson_brute(k, n, z=metrics.Z95):
+    """The Wilson interval is the set of p0 with |p - p0| <= z sqrt(p0 (1 - p0) / n): find it by scanning."""
+    p = k / n
+    grid = np.linspace(0, 1, 200001)
+    inside = np.abs(p - grid) <= z * np.sqrt(grid * (1 - grid) / n) + 1e-15
+    return grid[inside].min(), grid[inside].max()
+
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (5, 10), (10, 10), (82, 100), (1, 1), (21, 100)])
+def test_wilson_interval_against_score_test_inversion(k, n):
+    lo, hi = metrics.wilson_interval(k, n)
+    blo, bhi = _wilson_brute(k, n)
+    assert lo == pytest.approx(blo, abs=2e-5)
+    assert hi == pytest.approx(bhi, abs=2e-5)
+    assert lo <= k / n <= hi
+
+
+def test_wilson_errors_and_summary():
+    with pytest.raises(ValueError, match="successes"):
+        metrics.wilson_interval(5, 3)
+    s = metrics.summarize([True, False, True, True], [0.01, 9.0, 0.03, 0.02])
+    assert s["successes"] == 3 and s["n"] == 4
+    assert s["tracking_error"] == pytest.approx(0.02)  # the failed episode's 9.0 is excluded
+    assert metrics.summarize([False, False], [1.0, 2.0])["tracking_error"] is None
