@@ -27,7 +27,9 @@ def main(argv):
     from coil_jax.train.loop import train
 
     coil_jax.enable_compilation_cache()
-    logging.info("devices: %s (%d processes)", jax.devices(), jax.process_count())
+    if not flags.FLAGS["verbosity"].present:
+        logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO; --verbosity=0 restores it
+    print(f"devices: {jax.devices()} ({jax.process_count()} processes)")
     out = train(config, config.workdir, stop_at=_STOP_AT.value)
     if out["history"]:
         last = out["history"][-1]

@@ -17,14 +17,24 @@ resting pose on a table (all resting primitives share the same lowest z); tools 
 the body x axis with the functional head at +x. Containers have their origin at the centre of the
 underside of the bottom plate.
 
+Round objects (spheres, lying capsules) never rest on their round surface alone: MuJoCo's condim-3
+contacts have no rolling resistance, so a perfect sphere or cylinder is in neutral equilibrium and rolls
+down any slope, and a container tilts by ~2e-4 rad under an off-centre load (soft contacts), after
+which the object rolls towards its low side and tilts it further (an apple in a rack rolled 43 mm in
+5 s, accelerating). Their box primitive therefore flattens their underside, as real fruit, cans and
+bottles are flat or dented where they rest: a thin foot (FOOT_HALF_*) flush with the round bottom, or,
+for kinds whose box is an end part (banana stalk, bottle and marker caps, carrot top), that end part
+lowered until its bottom is flush with the capsule's. Static friction then holds them on small tilts.
+
 Mass properties are computed analytically from the primitives (solid, uniform density) and summed, the
 same convention MuJoCo uses when it infers inertia from geoms; the few primitives that overlap (a tool
 handle entering its head) overlap by a few millimetres only. Tests check them against trimesh's mass
-properties of the tessellated surface. The inertia is given as principal moments `inertia` in the
+properties of the tessellated surface (a flat foot overlaps its round primitive by ~2% of the volume, counted twice: a slightly heavier base). The inertia is given as principal moments `inertia` in the
 principal frame `iquat` (MuJoCo's body_inertia / body_iquat), plus the full tensor about the COM.
 
-Surface points are sampled from the trimesh surface (triangles area-weighted) and points lying inside or
-on another primitive are rejected, so every sample lies on the outer surface of the union.
+Surface points are sampled analytically on the exact primitives (patches area-weighted, uniform on each)
+and points lying inside or on another primitive are rejected, so every sample lies on the outer surface
+of the union. The trimesh surface (`mesh`) is only built on demand (tests, visualisation).
 """
 from dataclasses import dataclass, field
 
@@ -39,8 +49,15 @@ CAPSULE_COUNT = (64, 32)  # trimesh capsule tessellation (multiples of 4 keep th
 GRIPPER_STROKE = 0.085  # m, kept equal to franka_scene.robot.GRIPPER_MAX_OPENING (independent copy)
 GRASP_MARGIN = 0.01  # m, a grasp width must leave this much of the stroke free
 WALL_HALF = 0.004  # m, container wall / plate half thickness
+# flat foot of round objects (fractions of the radius): half width 0.25 r, half height 0.15 r. Its top
+# corners lie inside the round primitive (2 * 0.25^2 + 0.7^2 < 1); the bottom face protrudes at most
+# 0.065 r (~2 mm) beyond a sphere, 0.03 r beyond a cylinder
+FOOT_HALF_WIDTH = 0.25
+FOOT_HALF_HEIGHT = 0.15
 
 _C45 = float(np.cos(np.pi / 4))
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 Q_ID = np.array([1.0, 0.0, 0.0, 0.0])
 Q_Z_TO_X = np.array([_C45, 0.0, _C45, 0.0])  # rotation about y by +90 deg: local z -> body x
 Q_Z_TO_Y = np.array([_C45, -_C45, 0.0, 0.0])  # rotation about x by -90 deg: local z -> body y
@@ -51,7 +68,10 @@ Q_Z_TO_Y = np.array([_C45, -_C45, 0.0, 0.0])  # rotation about x by -90 deg: loc
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """(4,) wxyz quaternion -> (3, 3) rotation matrix."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    q = np.asarray(q, dtype=float)
+    if q[0] == 1.0 and not q[1:].any():
+        return _EYE3.copy()
+    w, x, y, z = q / np.linalg.norm(q)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
@@ -115,13 +135,27 @@ class Geom:
     quat: np.ndarray
     rgba: np.ndarray
     used: bool = True
+    _rot: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def rot(self) -> np.ndarray:
-        return quat_to_mat(self.quat)
+        """(3, 3) rotation geom -> body (computed once; the geom is immutable)."""
+        if self._rot is None:
+            object.__setattr__(self, "_rot", quat_to_mat(self.quat))
+        return self._rot
+
+    def part_areas(self) -> np.ndarray:
+        """Areas of the surface patches sample_surface_batch draws from: a box's 6 faces (+x, -x, +y, -y, +z, -z),
+        a capsule's cylinder and its two hemispherical caps together."""
+        if self.type == "box":
+            a, b, c = self.size
+            return 4.0 * np.array([b * c, b * c, a * c, a * c, a * b, a * b])
+        r, h = self.size[0], self.size[1]
+        return np.array([4.0 * np.pi * r * h, 4.0 * np.pi * r * r])
 
     def volume(self) -> float:
         if self.type == "box":
-            return float(8.0 * np.prod(self.size))
+            a, b, c = self.size
+            return float(8.0 * a * b * c)
         r, h = self.size[0], self.size[1]
         return float(np.pi * r * r * 2 * h + 4.0 / 3.0 * np.pi * r ** 3)
 
@@ -149,11 +183,17 @@ class Geom:
         return local @ self.rot().T + self.pos
 
     def aabb(self, rot: np.ndarray | None = None) -> np.ndarray:
-        """(2, 3) axis-aligned bounds after rotating the body by `rot` (3, 3) (identity if None)."""
-        rot = np.eye(3) if rot is None else rot
-        pts = self.corners() @ rot.T
-        pad = self.size[0] if self.type == "capsule" else 0.0
-        return np.stack([pts.min(0) - pad, pts.max(0) + pad])
+        """(2, 3) axis-aligned bounds after rotating the body by `rot` (3, 3) (identity if None).
+
+        Closed form: a box of half extents s in world rotation Q spans |Q| s about its centre; a capsule
+        spans |Q[:, 2]| h + r (the hull of corners() is the same set)."""
+        q = self.rot() if rot is None else rot @ self.rot()
+        centre = self.pos if rot is None else rot @ self.pos
+        if self.type == "box":
+            half = np.abs(q) @ self.size
+        else:
+            half = np.abs(q[:, 2]) * self.size[1] + self.size[0]
+        return np.array([centre - half, centre + half])
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """(N,) signed distance of body-frame points (N, 3) to the exact primitive (negative inside)."""
@@ -245,10 +285,6 @@ class AssetInstance:
     category: str
     geoms: tuple
     mass: float
-    com: np.ndarray
-    inertia: np.ndarray
-    iquat: np.ndarray
-    inertia_tensor: np.ndarray
     friction: np.ndarray
     bounds: np.ndarray
     rest_quats: np.ndarray
@@ -258,6 +294,32 @@ class AssetInstance:
     interior: ContainerInterior | None = None
     _mesh: trimesh.Trimesh | None = field(default=None, repr=False)
     _face_geom: np.ndarray | None = field(default=None, repr=False)
+    _footprints: dict | None = field(default=None, repr=False)
+    _packed: dict | None = field(default=None, repr=False)
+    _mass_props: tuple | None = field(default=None, repr=False)
+    _fp_halves: np.ndarray | None = field(default=None, repr=False)
+
+    def _mass_properties(self) -> tuple:
+        """(com, principal moments, iquat, tensor about the COM), computed on first use and cached."""
+        if self._mass_props is None:
+            self._mass_props = _mass_properties([g for g in self.geoms if g.used], self.mass)
+        return self._mass_props
+
+    @property
+    def com(self) -> np.ndarray:
+        return self._mass_properties()[0]
+
+    @property
+    def inertia(self) -> np.ndarray:
+        return self._mass_properties()[1]
+
+    @property
+    def iquat(self) -> np.ndarray:
+        return self._mass_properties()[2]
+
+    @property
+    def inertia_tensor(self) -> np.ndarray:
+        return self._mass_properties()[3]
 
     @property
     def mesh(self) -> trimesh.Trimesh:
@@ -273,62 +335,204 @@ class AssetInstance:
         return np.min([g.sdf(points) for g in self.geoms if g.used], axis=0)
 
     def sample_surface(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """n points (n, 3) on the outer surface and their unit outward normals (n, 3), body frame."""
-        if n <= 0:
-            raise ValueError(f"sample_surface: n must be positive, got {n}")
-        used = [g for g in self.geoms if g.used]
-        pts_out, nrm_out, have = [], [], 0
-        for _ in range(50):
-            pts, face = trimesh.sample.sample_surface(self.mesh, 2 * n + 16, seed=rng)
-            owner = self._face_geom[face]  # set by self.mesh
-            keep = np.ones(len(pts), bool)
-            for gi, g in enumerate(used):
-                # reject points inside (or on) a primitive other than the one they were sampled on
-                keep &= (owner == gi) | (g.sdf(pts) > 1e-7)
-            pts_out.append(pts[keep])
-            nrm_out.append(self.mesh.face_normals[face[keep]])
-            have += int(keep.sum())
-            if have >= n:
-                break
-        pts, nrm = np.concatenate(pts_out)[:n], np.concatenate(nrm_out)[:n]
-        if len(pts) < n:
-            raise RuntimeError(f"sample_surface({self.kind}): only {len(pts)} of {n} points on the outer surface")
-        return pts, nrm
+        """n points (n, 3) on the outer surface and their unit outward normals (n, 3), body frame.
+
+        Exact (analytic) area-uniform samples on the primitives, see sample_surface_batch (this is a batch
+        of one). Deterministic for a given rng.
+        """
+        pts, nrm = sample_surface_batch([self], n, [rng])
+        return pts[0], nrm[0]
+
+    def packed(self) -> dict:
+        """The used primitives as fixed-size arrays (MAX_PRIMS rows, padding has zero area), cached."""
+        if self._packed is None:
+            used = [g for g in self.geoms if g.used]
+            k = len(used)
+            pk = dict(is_box=np.zeros(MAX_PRIMS, bool), size=np.zeros((MAX_PRIMS, 3)),
+                      pos=np.zeros((MAX_PRIMS, 3)), rot=np.tile(_EYE3, (MAX_PRIMS, 1, 1)),
+                      valid=np.zeros(MAX_PRIMS, bool), areas=np.zeros((MAX_PRIMS, 6)))
+            for i, g in enumerate(used):
+                pk["is_box"][i] = g.type == "box"
+                pk["size"][i], pk["pos"][i], pk["rot"][i] = g.size, g.pos, g.rot()
+                a = g.part_areas()
+                pk["areas"][i, :len(a)] = a
+            pk["valid"][:k] = True
+            self._packed = pk
+        return self._packed
+
+    def footprint_halves(self) -> np.ndarray:
+        """(R, 2) footprint half extents of every resting pose (read-only, cached)."""
+        if self._fp_halves is None:
+            self._fp_halves = np.stack([self.footprint(k)[1] for k in range(len(self.rest_quats))])
+            self._fp_halves.flags.writeable = False
+        return self._fp_halves
 
     def footprint(self, rest_index: int) -> tuple[np.ndarray, np.ndarray]:
         """Support-plane rectangle in resting pose `rest_index` before yaw: centre (2,), half extents (2,)."""
-        rot = quat_to_mat(self.rest_quats[rest_index])
-        boxes = np.stack([g.aabb(rot) for g in self.geoms if g.used])
-        lo, hi = boxes[:, 0].min(0), boxes[:, 1].max(0)
-        return (lo[:2] + hi[:2]) / 2, (hi[:2] - lo[:2]) / 2
+        if self._footprints is None:
+            self._footprints = {}
+        if rest_index not in self._footprints:
+            rot = quat_to_mat(self.rest_quats[rest_index])
+            boxes = np.stack([g.aabb(rot) for g in self.geoms if g.used])
+            lo, hi = boxes[:, 0].min(0), boxes[:, 1].max(0)
+            self._footprints[rest_index] = ((lo[:2] + hi[:2]) / 2, (hi[:2] - lo[:2]) / 2)
+        c, h = self._footprints[rest_index]
+        return c.copy(), h.copy()
 
 
-def _finish(kind: str, category: str, geoms: list, mass: float, friction: np.ndarray,
-            rest_quats, grasp=None, tool=None, interior=None) -> AssetInstance:
-    """Mass properties, mesh, bounds and resting heights of a list of primitives."""
-    used = [g for g in geoms if g.used]
-    vols = np.array([g.volume() for g in used])
-    masses = mass * vols / vols.sum()
-    com = (masses[:, None] * np.stack([g.pos for g in used])).sum(0) / mass
+MAX_PRIMS = 5  # primitives per asset (containers)
+_PATCHES = 6  # patches per primitive: box faces +x, -x, +y, -y, +z, -z; capsule cylinder, caps (+ 4 empty)
+
+
+def _surface_candidates(pk: dict, r: np.ndarray, u: np.ndarray):
+    """Candidate surface samples of A assets at once.
+
+    pk: packed arrays stacked over assets (is_box [A, K], size/pos [A, K, 3], rot [A, K, 3, 3], valid [A, K],
+    areas [A, K, 6]); r [A, m] and u [A, m, 3] uniform [0, 1) numbers. Returns points, normals [A, m, 3]
+    (body frame, exactly on the primitive they were drawn on) and keep [A, m]: False for points inside or
+    on another primitive of the same asset (not on the outer surface of the union).
+    """
+    A, m = r.shape
+    K = pk["size"].shape[1]
+    cdf = np.cumsum(pk["areas"].reshape(A, -1), axis=1)
+    cdf = cdf / cdf[:, -1:]
+    # per-row searchsorted in one call: shift row a's cdf and draws by a
+    off = np.arange(A)[:, None]
+    flat = (cdf + off).ravel()
+    patch = np.searchsorted(flat, (r + off).ravel(), side="right").reshape(A, m) - off * cdf.shape[1]
+    patch = np.clip(patch, 0, cdf.shape[1] - 1)
+    gi, part = patch // _PATCHES, patch % _PATCHES
+    rows = np.arange(A)[:, None]
+    is_box = pk["is_box"][rows, gi]
+    size, pos, rot = pk["size"][rows, gi], pk["pos"][rows, gi], pk["rot"][rows, gi]
+    any_box, any_cap = bool(is_box.any()), bool((~is_box).any())
+    local, normal = np.empty((A, m, 3)), np.empty((A, m, 3))
+    if any_box:
+        # box: a uniform point on face `part` (axis part // 2, sign + for even)
+        axis = part // 2
+        sign = np.where(part % 2 == 0, 1.0, -1.0)
+        onehot = axis[..., None] == np.arange(3)
+        box_local = np.where(onehot, sign[..., None] * size, (2.0 * u - 1.0) * size)
+        box_normal = np.where(onehot, sign[..., None], 0.0)
+        local[:], normal[:] = box_local, box_normal
+    if any_cap:
+        # capsule: cylinder (part 0: angle, height) or caps (part 1: uniform direction, z = cos(polar) uniform)
+        rad, hl = size[..., 0], size[..., 1]
+        phi = 2.0 * np.pi * u[..., 0]
+        zc = 2.0 * u[..., 1] - 1.0
+        sc = np.sqrt(np.maximum(0.0, 1.0 - zc * zc))
+        cyl = part == 0
+        cap_normal = np.stack([np.where(cyl, 1.0, sc) * np.cos(phi), np.where(cyl, 1.0, sc) * np.sin(phi),
+                               np.where(cyl, 0.0, zc)], -1)
+        seg = np.where(cyl, hl * zc, np.where(zc >= 0, hl, -hl))
+        cap_local = rad[..., None] * cap_normal
+        cap_local[..., 2] += seg
+        if any_box:
+            local = np.where(is_box[..., None], local, cap_local)
+            normal = np.where(is_box[..., None], normal, cap_normal)
+        else:
+            local, normal = cap_local, cap_normal
+    pts = (rot @ local[..., None])[..., 0] + pos
+    nrm = (rot @ normal[..., None])[..., 0]
+    # signed distance of every point to every other primitive of its asset
+    keep = pk["valid"][rows, gi] & (pk["areas"].reshape(A, -1)[rows, patch] > 0)
+    for k in range(K if K > 1 else 0):  # a single primitive rejects nothing
+        rk, ok, sk = pk["rot"][:, k], pk["pos"][:, k], pk["size"][:, k]
+        col_box = pk["is_box"][:, k]
+        lk = (pts - ok[:, None]) @ rk
+        d = None
+        if col_box.any():
+            q = np.abs(lk) - sk[:, None]
+            d = np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
+        if not col_box.all():
+            z = np.clip(lk[..., 2], -sk[:, None, 1], sk[:, None, 1])
+            d_cap = np.sqrt(lk[..., 0] ** 2 + lk[..., 1] ** 2 + (lk[..., 2] - z) ** 2) - sk[:, None, 0]
+            d = d_cap if d is None else np.where(col_box[:, None], d, d_cap)
+        other = pk["valid"][:, k, None] & (gi != k)
+        keep &= ~other | (d > 1e-7)
+    return pts, nrm, keep
+
+
+def sample_surface_batch(assets: list, n: int, rngs: list, chunk: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """n surface points and outward unit normals per asset, [A, n, 3] each (body frames).
+
+    Exact, area-uniform samples on the outer surface of each asset's union of primitives: a patch (box
+    face, capsule cylinder or the two hemispherical caps) is drawn with probability proportional to its
+    area, a point uniformly on it (closed form), and points inside or on another primitive of the asset
+    are rejected. rngs: one np.random.Generator per asset (the same one may repeat); each asset's samples
+    depend only on its own rng's draws, so the result is deterministic for given generators.
+    """
+    if n <= 0:
+        raise ValueError(f"sample_surface: n must be positive, got {n}")
+    A = len(assets)
+    m = n + n // 4 + 16  # candidates per round (most assets keep > 90 %; the rest take another round)
+    out_p, out_n = np.zeros((A, n, 3)), np.zeros((A, n, 3))
+    have = np.zeros(A, int)
+    n_used = np.array([int(a.packed()["valid"].sum()) for a in assets])
+    for _ in range(50):
+        todo = np.nonzero(have < n)[0]
+        if todo.size == 0:
+            break
+        for k in np.unique(n_used[todo]):  # batches of assets with the same number of primitives
+            group = todo[n_used[todo] == k]
+            for start in range(0, group.size, chunk):
+                idx = group[start:start + chunk]
+                r = np.stack([rngs[a].random(m) for a in idx])
+                u = np.stack([rngs[a].random((m, 3)) for a in idx])
+                packs = [assets[a].packed() for a in idx]
+                pk = {key: np.stack([p[key][:k] for p in packs]) for key in packs[0]}
+                pts, nrm, keep = _surface_candidates(pk, r, u)
+                for row, a in enumerate(idx):
+                    sel = np.nonzero(keep[row])[0][:n - have[a]]
+                    out_p[a, have[a]:have[a] + len(sel)] = pts[row, sel]
+                    out_n[a, have[a]:have[a] + len(sel)] = nrm[row, sel]
+                    have[a] += len(sel)
+    short = np.nonzero(have < n)[0]
+    if short.size:
+        a = int(short[0])
+        raise RuntimeError(f"sample_surface({assets[a].kind}): only {have[a]} of {n} points on the outer surface")
+    return out_p, out_n
+
+
+def _mass_properties(used: list, mass: float) -> tuple:
+    """COM (3,), principal moments (3,), their frame iquat (4,) and the tensor about the COM (3, 3) of
+    solid primitives sharing `mass` in proportion to their volumes."""
+    vols = [g.volume() for g in used]
+    total = sum(vols)
+    masses = [mass * v / total for v in vols]
+    com = sum(m * g.pos for g, m in zip(used, masses)) / mass
     tensor = np.zeros((3, 3))
     for g, m in zip(used, masses):
         r = g.rot()
         d = g.pos - com
-        tensor += r @ g.local_inertia(m) @ r.T + m * (d @ d * np.eye(3) - np.outer(d, d))
+        tensor += (r * np.diagonal(g.local_inertia(m))) @ r.T + m * (d @ d * _EYE3 - np.outer(d, d))
     moments, axes = np.linalg.eigh(tensor)
     if np.linalg.det(axes) < 0:
         axes[:, 0] = -axes[:, 0]
+    return com, moments, mat_to_quat(axes), tensor
+
+
+def _finish(kind: str, category: str, geoms: list, mass: float, friction: np.ndarray,
+            rest_quats, grasp=None, tool=None, interior=None) -> AssetInstance:
+    """Bounds, resting heights and footprints of a list of primitives (mass properties follow lazily)."""
+    used = [g for g in geoms if g.used]
     boxes = np.stack([g.aabb() for g in used])
     bounds = np.stack([boxes[:, 0].min(0), boxes[:, 1].max(0)])
     rest_quats = np.array(rest_quats, float).reshape(-1, 4)
-    heights = []
-    for q in rest_quats:
-        rot = quat_to_mat(q)
-        heights.append(-min(g.aabb(rot)[0, 2] for g in used))
+    heights, footprints = [], {}
+    for k, q in enumerate(rest_quats):
+        if np.array_equal(q, Q_ID):
+            lo, hi = bounds
+        else:
+            rot = quat_to_mat(q)
+            boxes = np.stack([g.aabb(rot) for g in used])
+            lo, hi = boxes[:, 0].min(0), boxes[:, 1].max(0)
+        heights.append(-lo[2])
+        footprints[k] = ((lo[:2] + hi[:2]) / 2, (hi[:2] - lo[:2]) / 2)
     return AssetInstance(
-        kind=kind, category=category, geoms=tuple(geoms), mass=float(mass), com=com, inertia=moments,
-        iquat=mat_to_quat(axes), inertia_tensor=tensor, friction=friction, bounds=bounds,
-        rest_quats=rest_quats, rest_heights=np.array(heights), grasp=grasp, tool=tool, interior=interior)
+        kind=kind, category=category, geoms=tuple(geoms), mass=float(mass), friction=friction, bounds=bounds,
+        rest_quats=rest_quats, rest_heights=np.array(heights), grasp=grasp, tool=tool, interior=interior,
+        _footprints=footprints)
 
 
 def _grasp(center, axis, half_length, close_dir, width) -> GraspRegion:
@@ -349,28 +553,36 @@ Q_ROLL90 = axis_angle_quat(X, np.pi / 2)
 Q_PITCH90 = axis_angle_quat(Y, np.pi / 2)
 
 
-def _sphere_object(rng, r_range, base_rgba, stem=False):
+def _flat_foot(r: float, center_z_of_axis: float, half_x: float, rgba) -> Geom:
+    """A thin box flattening the underside of a round primitive of radius r (axis or centre at height
+    center_z_of_axis): bottom face flush with the round bottom (z = center_z_of_axis - r), top corners
+    inside the round shape. See module doc ("round objects")."""
+    hz = FOOT_HALF_HEIGHT * r
+    return _box([half_x, FOOT_HALF_WIDTH * r, hz], [0, 0, center_z_of_axis - r + hz], rgba=rgba)
+
+
+def _sphere_object(rng, r_range, base_rgba):
     r = rng.uniform(*r_range)
     rgba = _colour(rng, base_rgba)
     cap = _capsule(r, SPHERE_HALF_LENGTH, rgba=rgba)
-    if stem:
-        hz = rng.uniform(0.006, 0.01)
-        box = _box([0.0025, 0.0025, hz], [0, 0, r + hz - 0.002], rgba=_colour(rng, (0.35, 0.22, 0.1)))
-    else:
-        box = _tiny("box")
-    return [box, cap], [Q_ID], _grasp([0, 0, 0], Z, 0.0, Y, 2 * r)
+    foot = _flat_foot(r, 0.0, FOOT_HALF_WIDTH * r, rgba)
+    return [foot, cap], [Q_ID], _grasp([0, 0, 0], Z, 0.0, Y, 2 * r)
 
 
 def _lying_capsule(rng, r_range, hl_range, base_rgba, end=None):
-    """A capsule along x; `end` = (hx range, y/z fraction of r, side +1/-1, colour) adds an end box."""
+    """A capsule along x; `end` = (hx range, y/z fraction of r, side +1/-1, colour) adds an end box whose
+    bottom is flush with the capsule's (it props the capsule so it cannot roll); without an end the box is
+    a flat foot under the cylinder part."""
     r, hl = rng.uniform(*r_range), rng.uniform(*hl_range)
-    cap = _capsule(r, hl, quat=Q_Z_TO_X, rgba=_colour(rng, base_rgba))
+    rgba = _colour(rng, base_rgba)
+    cap = _capsule(r, hl, quat=Q_Z_TO_X, rgba=rgba)
     if end is None:
-        box = _tiny("box")
+        box = _flat_foot(r, 0.0, hl, rgba)
     else:
         hx_range, frac, side, col = end
         hx = rng.uniform(*hx_range)
-        box = _box([hx, frac * r, frac * r], [side * (hl + r + hx - 0.004), 0, 0], rgba=_colour(rng, col))
+        box = _box([hx, frac * r, frac * r], [side * (hl + r + hx - 0.004), 0, -(1 - frac) * r],
+                   rgba=_colour(rng, col))
     return [box, cap], [Q_ID], _grasp([0, 0, 0], X, 0.6 * hl, Y, 2 * r)
 
 
@@ -384,7 +596,7 @@ def _box_object(rng, lo, hi, base_rgba, rest=(Q_ID,)):
 
 
 def _apple(rng):
-    return _sphere_object(rng, (0.030, 0.037), (0.75, 0.1, 0.1), stem=True), (0.12, 0.22)
+    return _sphere_object(rng, (0.030, 0.037), (0.75, 0.1, 0.1)), (0.12, 0.22)
 
 
 def _orange(rng):

@@ -12,8 +12,11 @@ behind the robot (PARK_POS) as a small cube / a flat plate.
 
 Collision bits (contype = own bit, conaffinity = what it hits): table 1 (hits 2|4|8|16), floor 0 (hit by
 8|16 only: the arm cannot reach it), arm 2,
-gripper 4, objects 8 (hit 1|4|8|16), containers 16 (hit 1|2|4|8): containers never collide with each
-other, the arm never touches objects (only the gripper does).
+gripper 4, objects 8 (hit 1|4|8|16), container bottom plates 16 (hit 1|2|4|8), container walls w1..w4
+32 (hit 2|4|8: never the table or floor): containers never collide with each other, the arm never
+touches objects (only the gripper does). Floor contacts are frictionless (condim 1, priority 1) so the
+parked slots use their own small contact group. The shoulder links fr3_link1/2 are excluded from the
+world body (table, floor), links 0-2 from the containers.
 
 `sample_scenes` draws per env 0-2 containers on the table, then 1-5 objects/tools (at most `max_tools`
 tools), each on the table (p = 0.6) or inside a container (p = 0.4), non-overlapping, with a random
@@ -22,6 +25,7 @@ into a MuJoCo C model/data; `settle_check` steps it and reports penetration and 
 """
 import copy
 import functools
+import math
 import warnings
 from dataclasses import dataclass, field, fields
 
@@ -46,15 +50,20 @@ FLOOR_Z = TABLE_Z - TABLE_HEIGHT
 BASE_POS = np.array([0.0, 0.0, TABLE_Z])
 
 # collision bits
-WORLD_BIT, ARM_BIT, GRIPPER_BIT, OBJ_BIT, CONT_BIT = 1, 2, 4, 8, 16
+WORLD_BIT, ARM_BIT, GRIPPER_BIT, OBJ_BIT, CONT_BIT, WALL_BIT = 1, 2, 4, 8, 16, 32
 WORLD_AFFINITY = ARM_BIT | GRIPPER_BIT | OBJ_BIT | CONT_BIT
 OBJ_AFFINITY = WORLD_BIT | GRIPPER_BIT | OBJ_BIT | CONT_BIT
 CONT_AFFINITY = WORLD_BIT | ARM_BIT | GRIPPER_BIT | OBJ_BIT
+# container walls w1..w4 stand on their bottom plate: they meet the arm, the gripper and objects, never the
+# table or the floor (the plate's edge touches first however the container tilts, short of flipping over)
+WALL_AFFINITY = ARM_BIT | GRIPPER_BIT | OBJ_BIT
 
 # parking spots on the floor behind the robot, one per slot (x, y), far apart
 PARK_XY = np.array([[-0.6, -0.6 + 0.3 * i] for i in range(N_OBJ)] + [[-1.0, -0.35 + 0.7 * j] for j in range(N_CONT)])
 PARK_CUBE_HALF = 0.02
 EXCLUDED_ARM_LINKS = ("fr3_link0", "fr3_link1", "fr3_link2")
+TABLE_EXCLUDED_ARM_LINKS = ("fr3_link1", "fr3_link2")
+PAD_GEOMS = ("left_pad", "right_pad")
 PARK_PLATE_HALF = (0.05, 0.05, A.WALL_HALF)
 
 
@@ -64,8 +73,9 @@ class SceneConfig:
     timestep: float = 0.005
     iterations: int = 10
     ls_iterations: int = 10
-    max_contact_points: int = 64  # MJX custom numeric: contacts kept per condim group
-    max_geom_pairs: int = 40  # MJX custom numeric: pairs kept per collision function (broad phase)
+    # MJX custom numerics, kept equal to coil_jax/sim/config.py's (H100 sweep at E = 4096)
+    max_contact_points: int = 32  # contacts kept per condim group
+    max_geom_pairs: int = 16  # pairs kept per collision function (broad phase)
     camera_width: int = C.DEFAULT_WIDTH
     camera_height: int = C.DEFAULT_HEIGHT
     split: str = "train"  # asset split: "train", "eval" or "all"
@@ -110,8 +120,10 @@ def _slot_body(spec, name, park_xyz, geoms, material):
         g.mass = 0.0  # the body's explicit inertial carries the mass
         if name.startswith("obj"):
             g.contype, g.conaffinity = OBJ_BIT, OBJ_AFFINITY
-        else:
+        elif gname.endswith("_w0"):
             g.contype, g.conaffinity = CONT_BIT, CONT_AFFINITY
+        else:
+            g.contype, g.conaffinity = WALL_BIT, WALL_AFFINITY
     return body
 
 
@@ -156,6 +168,10 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
     # the arm cannot reach 0.75 m below the table top, so the floor only meets slot bodies: contype 0
     # (the arm's conaffinity has the world bit), conaffinity objects | containers
     floor.contype, floor.conaffinity = 0, OBJ_BIT | CONT_BIT
+    # floor contacts are frictionless (condim 1, and priority so the floor's condim decides): they hold
+    # the parked inactive slots, which would otherwise fill MJX's per-condim contact budget
+    # (max_contact_points) with 4 contacts each and crowd out the contacts of the real scene
+    floor.condim, floor.priority = 1, 1
     table.contype, table.conaffinity = WORLD_BIT, WORLD_AFFINITY
     C.add_mujoco_cameras(spec, C.make_cameras(config.camera_width, config.camera_height), BASE_POS)
 
@@ -165,6 +181,12 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
         spec.attach(robot_spec, frame=frame, prefix="")
 
+    # pads: condim 3 instead of the robot's 4 in the scene. MJX allocates max_contact_points contacts per
+    # condim group, so a condim-4 group costs 6 * 32 constraint rows every step whether or not the gripper
+    # holds anything; the pads' box-on-face contacts (several points across the pad) resist twisting by
+    # tangential friction, and the 0.5 kg grasp-slip check holds the same (tests/test_scene.py)
+    for name in PAD_GEOMS:
+        spec.geom(name).condim = 3
     box_t, cap_t = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE
     for i in range(N_OBJ):
         park = [*PARK_XY[i], FLOOR_Z + PARK_CUBE_HALF]
@@ -176,6 +198,10 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
     for link in EXCLUDED_ARM_LINKS:
         for j in range(N_CONT):
             spec.add_exclude(bodyname1=link, bodyname2=f"cont{j}")
+    # ... and the shoulder links (fr3_link1, fr3_link2: capsules around z = 0.14..0.4 m) cannot reach the
+    # table (fr3_link0 is welded to the world, so MuJoCo skips it already)
+    for link in TABLE_EXCLUDED_ARM_LINKS:
+        spec.add_exclude(bodyname1="world", bodyname2=link)
     for g in spec.geoms:
         if not g.material:
             g.material = "scene_mat"
@@ -380,8 +406,10 @@ def _geom_bounds(g: A.Geom) -> tuple[float, np.ndarray]:
     return float(r + h), np.array([0.0, 0.0, 0.0, r, r, r + h])
 
 
-def _write_asset(p: dict, e: int, s: int, asset: A.AssetInstance, num_points: int, rng) -> None:
-    """Fill slot s of env e with an asset's model fields and labels (pose not included)."""
+def _write_asset(p: dict, e: int, s: int, asset: A.AssetInstance, num_points: int, rng, bounds: bool = True) -> None:
+    """Fill slot s of env e with an asset's model fields and labels (pose not included); rng None leaves
+    the surface points, bounds False geom_rbound / geom_aabb to the caller (sample_scenes computes them
+    for the whole batch at once)."""
     start = s * OBJ_GEOMS if s < N_OBJ else N_OBJ * OBJ_GEOMS + (s - N_OBJ) * CONT_GEOMS
     for k, g in enumerate(asset.geoms):
         gi = start + k
@@ -390,14 +418,16 @@ def _write_asset(p: dict, e: int, s: int, asset: A.AssetInstance, num_points: in
         p["geom_quat"][e, gi] = g.quat
         p["geom_rgba"][e, gi] = g.rgba
         p["geom_friction"][e, gi] = asset.friction
-        p["geom_rbound"][e, gi], p["geom_aabb"][e, gi] = _geom_bounds(g)
+        if bounds:
+            p["geom_rbound"][e, gi], p["geom_aabb"][e, gi] = _geom_bounds(g)
     p["body_mass"][e, s] = asset.mass
     p["body_inertia"][e, s] = asset.inertia
     p["body_ipos"][e, s] = asset.com
     p["body_iquat"][e, s] = asset.iquat
     p["bounds"][e, s] = asset.bounds
-    pts, nrm = asset.sample_surface(num_points, rng)
-    p["surface_points"][e, s], p["surface_normals"][e, s] = pts, nrm
+    if rng is not None:
+        pts, nrm = asset.sample_surface(num_points, rng)
+        p["surface_points"][e, s], p["surface_normals"][e, s] = pts, nrm
     if asset.grasp is not None:
         gr = asset.grasp
         p["grasp_center"][e, s], p["grasp_axis"][e, s], p["grasp_close_dir"][e, s] = gr.center, gr.axis, gr.close_dir
@@ -424,6 +454,38 @@ def _parked_asset(slot: int) -> A.AssetInstance:
     geoms = [A._box(PARK_PLATE_HALF, [0, 0, t], grey)] + [
         A.Geom("box", np.full(3, A.TINY), np.array([0, 0, t]), A.Q_ID.copy(), np.zeros(4), used=False)] * 4
     return A._finish("parked", "container", geoms, 0.2, friction, [A.Q_ID])
+
+
+@functools.lru_cache(maxsize=None)
+def _parked_surface(slot: int, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed surface samples of an inactive slot's parked geometry (the same in every env)."""
+    pts, nrm = _parked_asset(slot).sample_surface(num_points, np.random.default_rng(slot))
+    pts.flags.writeable = nrm.flags.writeable = False
+    return pts, nrm
+
+
+_SLOT_GEOM_IS_BOX = np.array([True, False] * N_OBJ + [True] * (N_CONT * CONT_GEOMS))
+
+
+def _slot_geom_bounds(size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """geom_rbound [..., G] and geom_aabb [..., G, 6] of the slot geoms (boxes and capsules in slot order)
+    from their sizes [..., G, 3], as MuJoCo's compiler computes them (vectorised _geom_bounds)."""
+    r, h = size[..., 0], size[..., 1]
+    rbound = np.where(_SLOT_GEOM_IS_BOX, np.linalg.norm(size, axis=-1), r + h)
+    half = np.where(_SLOT_GEOM_IS_BOX[:, None], size, np.stack([r, r, r + h], -1))
+    return rbound, np.concatenate([np.zeros_like(half), half], -1)
+
+
+@functools.lru_cache(maxsize=None)
+def _parked_template(num_points: int) -> dict:
+    """One env's params with every slot parked (no qpos), read-only; sample_scenes starts from it."""
+    p = _empty_params(1, 0, num_points)
+    for s in range(N_SLOT):
+        _write_asset(p, 0, s, _parked_asset(s), num_points, None)
+        p["surface_points"][0, s], p["surface_normals"][0, s] = _parked_surface(s, num_points)
+    for v in p.values():
+        v.flags.writeable = False
+    return p
 
 
 def _park_pose(slot: int) -> np.ndarray:
@@ -457,13 +519,26 @@ def _corners(center, half, yaw) -> np.ndarray:
 
 
 def _rects_overlap(a, b, gap: float) -> bool:
-    """Separating-axis test of two rectangles (center, half, yaw), each grown by gap / 2."""
-    ca, cb = _corners(a[0], np.asarray(a[1]) + gap / 2, a[2]), _corners(b[0], np.asarray(b[1]) + gap / 2, b[2])
-    for yaw in (a[2], b[2]):
-        for axis in _rot2(yaw).T:
-            pa, pb = ca @ axis, cb @ axis
-            if pa.max() < pb.min() or pb.max() < pa.min():
-                return False
+    """Separating-axis test of two rectangles (center, half, yaw), each grown by gap / 2.
+
+    Along each rectangle axis n, they are separated iff |(cb - ca) . n| > ra(n) + rb(n), where a
+    rectangle's radius along n is sum_i h_i |u_i . n| (u_i its axes)."""
+    (ca, ha, ya), (cb, hb, yb) = a, b
+    g = gap / 2
+    ax0, ax1, bx0, bx1 = ha[0] + g, ha[1] + g, hb[0] + g, hb[1] + g
+    ca_, sa_, cb_, sb_ = math.cos(ya), math.sin(ya), math.cos(yb), math.sin(yb)
+    dx, dy = cb[0] - ca[0], cb[1] - ca[1]
+    c, s_ = ca_ * cb_ + sa_ * sb_, sa_ * cb_ - ca_ * sb_  # cos / sin of the relative yaw (ya - yb)
+    ac, as_ = abs(c), abs(s_)
+    # axes of a: (ca_, sa_), (-sa_, ca_); b's axes projected on them have |cos|, |sin| of the relative yaw
+    if abs(dx * ca_ + dy * sa_) > ax0 + bx0 * ac + bx1 * as_:
+        return False
+    if abs(-dx * sa_ + dy * ca_) > ax1 + bx0 * as_ + bx1 * ac:
+        return False
+    if abs(dx * cb_ + dy * sb_) > bx0 + ax0 * ac + ax1 * as_:
+        return False
+    if abs(-dx * sb_ + dy * cb_) > bx1 + ax0 * as_ + ax1 * ac:
+        return False
     return True
 
 
@@ -489,60 +564,76 @@ def _pose_rect(asset, rest, yaw, center_xy):
     return origin, (np.asarray(center_xy, float), h, yaw)
 
 
+def _aabb_half(half: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """[K, 2] axis-aligned half extents of rectangles with half extents half [K, 2] rotated by yaw [K]."""
+    c, s = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
+    return np.stack([c * half[:, 0] + s * half[:, 1], s * half[:, 0] + c * half[:, 1]], -1)
+
+
+def _candidates(asset, rng, k: int, lo, hi, rest_fixed: int | None = None):
+    """k random (rest, yaw, footprint centre) whose rotated footprint lies inside the box [lo, hi] (2,).
+
+    Drawn in one go (the rejection sampling of the placement loop, vectorised); returns the rest indices,
+    yaws and centres of the candidates that fit, in draw order."""
+    n_rest = len(asset.rest_quats)
+    u = rng.random((k, 4))  # one draw: rest, yaw, centre x, centre y
+    rest = np.full(k, rest_fixed) if rest_fixed is not None else np.minimum((u[:, 0] * n_rest).astype(int), n_rest - 1)
+    yaw = np.pi * (2.0 * u[:, 1] - 1.0)
+    center = lo + (hi - lo) * u[:, 2:]
+    half = asset.footprint_halves()[rest]
+    ext = _aabb_half(half, yaw)
+    ok = np.all((center - ext >= lo) & (center + ext <= hi), -1)
+    return rest[ok], yaw[ok], center[ok]
+
+
 def _try_place_container(asset, rng, cfg, placed) -> _Placed | None:
     xr, yr = cfg.container_region
-    for _ in range(60):
-        yaw = rng.uniform(-np.pi, np.pi)
-        center = rng.uniform([xr[0], yr[0]], [xr[1], yr[1]])
+    lo, hi = np.array([xr[0], yr[0]]), np.array([xr[1], yr[1]])
+    for _, yaw, center in zip(*_candidates(asset, rng, 60, lo, hi, rest_fixed=0)):
         origin, rect = _pose_rect(asset, 0, yaw, center)
-        if not _inside(_corners(*rect), xr, yr):
-            continue
         if any(_rects_overlap(rect, q.rect, 2 * cfg.gap) for q in placed):
             continue
         pos = np.array([origin[0], origin[1], TABLE_Z + asset.rest_heights[0] + cfg.drop_height])
-        return _Placed(asset, 0, pos, yaw, rect, -1)
+        return _Placed(asset, 0, pos, float(yaw), rect, -1)
     return None
 
 
 def _try_place_on_table(asset, rng, cfg, placed) -> _Placed | None:
     (xr, yr), (rmin, rmax) = cfg.object_region, cfg.object_radius
-    for _ in range(20):
-        rest = int(rng.integers(len(asset.rest_quats)))
-        yaw = rng.uniform(-np.pi, np.pi)
-        center = rng.uniform([xr[0], yr[0]], [xr[1], yr[1]])
-        if not rmin <= np.linalg.norm(center) <= rmax:
-            continue
+    lo, hi = np.array([xr[0], yr[0]]), np.array([xr[1], yr[1]])
+    rests, yaws, centers = _candidates(asset, rng, 20, lo, hi)
+    radius = np.linalg.norm(centers, axis=-1)
+    on_table = [q for q in placed if q.support == -1]
+    for rest, yaw, center in zip(*(v[(radius >= rmin) & (radius <= rmax)] for v in (rests, yaws, centers))):
+        rest = int(rest)
         origin, rect = _pose_rect(asset, rest, yaw, center)
-        if not _inside(_corners(*rect), xr, yr):
-            continue
-        if any(_rects_overlap(rect, q.rect, cfg.gap) for q in placed if q.support == -1):
+        if any(_rects_overlap(rect, q.rect, cfg.gap) for q in on_table):
             continue
         pos = np.array([origin[0], origin[1], TABLE_Z + asset.rest_heights[rest] + cfg.drop_height])
-        return _Placed(asset, rest, pos, yaw, rect, -1)
+        return _Placed(asset, rest, pos, float(yaw), rect, -1)
     return None
 
 
 def _try_place_in_container(asset, rng, cfg, placed, j, cont: _Placed) -> _Placed | None:
+    """Inside container `cont` (slot j): the footprint (rotated) within the interior shrunk by a 4 mm
+    margin, on the bottom plate, clear of the objects already in it."""
     it = cont.asset.interior
     margin = 0.004
     lo, hi = it.center[:2] - it.half[:2] + margin, it.center[:2] + it.half[:2] - margin
     if np.any(hi <= lo):
         return None
-    for _ in range(20):
-        rest = int(rng.integers(len(asset.rest_quats)))
-        rel_yaw = rng.uniform(-np.pi, np.pi)
-        c_local = rng.uniform(lo, hi)  # footprint centre in the container frame
-        _, local_rect = _pose_rect(asset, rest, rel_yaw, c_local)
-        if not _inside(_corners(*local_rect), (lo[0], hi[0]), (lo[1], hi[1])):
-            continue
+    inside = [q for q in placed if q.support == j]
+    rot = _rot2(cont.yaw)
+    for rest, rel_yaw, c_local in zip(*_candidates(asset, rng, 20, lo, hi)):
+        rest = int(rest)
         yaw = cont.yaw + rel_yaw
-        center = cont.pos[:2] + _rot2(cont.yaw) @ c_local
+        center = cont.pos[:2] + rot @ c_local
         origin, rect = _pose_rect(asset, rest, yaw, center)
-        if any(_rects_overlap(rect, q.rect, 0.005) for q in placed if q.support == j):
+        if any(_rects_overlap(rect, q.rect, 0.005) for q in inside):
             continue
         floor_z = cont.pos[2] + 2 * A.WALL_HALF
         pos = np.array([origin[0], origin[1], floor_z + asset.rest_heights[rest] + cfg.drop_height])
-        return _Placed(asset, rest, pos, yaw, rect, j)
+        return _Placed(asset, rest, pos, float(yaw), rect, j)
     return None
 
 
@@ -590,17 +681,68 @@ def _sample_env(rng, cfg: SceneConfig):
     return conts, objs
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[..., 3] -> [..., 3, 3] cross-product matrices ([v]x w = v x w)."""
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+
+
+def _quat_to_mat_batch(q: np.ndarray) -> np.ndarray:
+    """[..., 4] wxyz -> [..., 3, 3]."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def free_body_invweight0(mass, inertia, ipos, iquat, quat, armature=None) -> tuple[np.ndarray, np.ndarray]:
+    """body_invweight0 [..., 2] and dof_invweight0 [..., 6] of free bodies hanging off the world, computed
+    the way mj_setConst does (at qpos0 = the given pose), vectorised over any leading axes.
+
+    mass [...]; inertia [..., 3] principal moments in the frame iquat [..., 4] at ipos [..., 3] (body
+    frame); quat [..., 4] the body's world orientation at qpos0; armature [..., 6] of the free joint's
+    dofs (default 0). A free joint's dofs are the body origin's world-frame velocity v and the body-frame
+    angular velocity w, so with c = ipos the COM velocity is v - R [c]x w and the 6x6 joint-space inertia is
+        M = [[m I, -m R [c]x], [m [c]x R^T, I_b - m [c]x [c]x]] + diag(armature),  I_b = Q diag(I) Q^T.
+    mj_setConst: dof_invweight0 = mean of diag(M^-1) over the 3 translational / 3 rotational dofs;
+    body_invweight0 = the same means of diag(J M^-1 J^T), J = [[I, -R [c]x], [0, R]] the COM Jacobian
+    (translation, rotation in the world frame).
+    """
+    mass = np.asarray(mass, float)
+    c = np.asarray(ipos, float)
+    rot = _quat_to_mat_batch(np.asarray(quat, float))
+    qi = _quat_to_mat_batch(np.asarray(iquat, float))
+    i_b = qi @ (np.asarray(inertia, float)[..., :, None] * np.swapaxes(qi, -1, -2))
+    cx = _skew(c)
+    eye = np.broadcast_to(np.eye(3), rot.shape)
+    m = mass[..., None, None]
+    top = np.concatenate([m * eye, -m * (rot @ cx)], -1)
+    bottom = np.concatenate([m * (cx @ np.swapaxes(rot, -1, -2)), i_b - m * (cx @ cx)], -1)
+    mm = np.concatenate([top, bottom], -2)
+    if armature is not None:
+        mm = mm + np.asarray(armature, float)[..., None] * np.eye(6)
+    minv = np.linalg.inv(mm)
+    zero = np.zeros_like(rot)
+    jac = np.concatenate([np.concatenate([eye, -(rot @ cx)], -1), np.concatenate([zero, rot], -1)], -2)
+    a = jac @ minv @ np.swapaxes(jac, -1, -2)
+    da, dm = np.diagonal(a, axis1=-2, axis2=-1), np.diagonal(minv, axis1=-2, axis2=-1)
+    body = np.stack([da[..., :3].mean(-1), da[..., 3:].mean(-1)], -1)
+    dof = np.concatenate([np.repeat(dm[..., :3].mean(-1, keepdims=True), 3, -1),
+                          np.repeat(dm[..., 3:].mean(-1, keepdims=True), 3, -1)], -1)
+    return body, dof
+
+
 def _fill_invweight(model, layout, params: SceneParams) -> None:
-    """body_invweight0 / dof_invweight0 of the slots, from MuJoCo's mj_setConst on each env's masses."""
-    m = copy.copy(model)
-    d = mujoco.MjData(m)
-    for e in range(params.num_envs):
-        _write_model_fields(m, params, e, layout, with_invweight=False)
-        _set_free_qpos0(m, layout, params.qpos[e])
-        mujoco.mj_setConst(m, d)
-        params.body_invweight0[e] = m.body_invweight0[layout.slot_body_ids]
-        dofs = layout.slot_dof_adr[:, None] + np.arange(6)
-        params.dof_invweight0[e] = m.dof_invweight0[dofs]
+    """body_invweight0 / dof_invweight0 of the slots for each env's masses and initial poses (what
+    mj_setConst gives; closed form, free_body_invweight0)."""
+    dofs = layout.slot_dof_adr[:, None] + np.arange(6)
+    quat = params.qpos[:, layout.slot_qpos_adr[:, None] + np.arange(3, 7)]
+    params.body_invweight0[:], params.dof_invweight0[:] = free_body_invweight0(
+        params.body_mass, params.body_inertia, params.body_ipos, params.body_iquat, quat,
+        np.broadcast_to(model.dof_armature[dofs], params.body_inertia.shape[:-1] + (6,)))
 
 
 def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
@@ -625,27 +767,33 @@ def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
         raise TypeError(f"model_or_layout must be a mujoco.MjModel or SceneLayout, got {type(model_or_layout)}")
     P = config.num_surface_points
     p = _empty_params(num_envs, model.nq, P)
+    # every slot starts parked; placed assets overwrite their slots' rows
+    for k, v in _parked_template(P).items():
+        if k not in ("qpos", "seed"):
+            p[k][:] = v
+    p["qpos"][:] = layout.home_qpos
+    for s in range(N_SLOT):
+        p["qpos"][:, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s)
+    surf = []  # (env, slot, asset, env rng): surface points are sampled for the whole batch at once
     for e in range(num_envs):
         seed = int(rng.integers(2 ** 62))
         env_rng = np.random.default_rng(seed)
         p["seed"][e] = seed
-        p["qpos"][e] = layout.home_qpos
         conts, objs = _sample_env(env_rng, config)
         slots = [(i, q) for i, q in enumerate(objs)] + [(N_OBJ + j, q) for j, q in enumerate(conts)]
-        filled = set()
         for s, q in slots:
-            _write_asset(p, e, s, q.asset, P, env_rng)
+            _write_asset(p, e, s, q.asset, P, None, bounds=False)
+            surf.append((e, s, q.asset, env_rng))
             quat = A.quat_mul(A.axis_angle_quat([0, 0, 1], q.yaw), q.asset.rest_quats[q.rest])
             p["qpos"][e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = np.concatenate([q.pos, quat])
             p["active"][e, s] = True
             p["asset_kind"][e, s] = A.kind_id(q.asset.kind)
             p["support"][e, s] = q.support
             p["rest_index"][e, s] = q.rest
-            filled.add(s)
-        for s in range(N_SLOT):
-            if s not in filled:
-                _write_asset(p, e, s, _parked_asset(s), P, env_rng)
-                p["qpos"][e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s)
+    p["geom_rbound"], p["geom_aabb"] = _slot_geom_bounds(p["geom_size"])
+    pts, nrm = A.sample_surface_batch([a for _, _, a, _ in surf], P, [r for _, _, _, r in surf])
+    es, ss = np.array([e for e, _, _, _ in surf]), np.array([s for _, s, _, _ in surf])
+    p["surface_points"][es, ss], p["surface_normals"][es, ss] = pts, nrm
     params = SceneParams(**p)
     _fill_invweight(model, layout, params)
     return params
@@ -693,32 +841,44 @@ def apply_scene(mj_model: mujoco.MjModel, mj_data: mujoco.MjData, params: SceneP
 @dataclass
 class SettleReport:
     """max_penetration (m, >= 0) over contacts involving a slot geom; max_lin_speed (m/s) and
-    max_ang_speed (rad/s) over active slots; slot_pos [S, 3] world positions after settling."""
+    max_ang_speed (rad/s) over active slots; slot_pos [S, 3] world positions after settling;
+    max_drift (m): largest displacement of an active slot during the hold after settling (0 if no hold)."""
     max_penetration: float
     max_lin_speed: float
     max_ang_speed: float
     slot_pos: np.ndarray
     ok: bool
+    max_drift: float = 0.0
 
 
 def settle_check(mj_model, mj_data, params: SceneParams, env_index: int, layout: SceneLayout | None = None,
                  duration: float = 1.0, max_penetration: float = 1e-3, max_lin_speed: float = 0.01,
-                 max_ang_speed: float = 0.1) -> SettleReport:
-    """Apply env `env_index`, step `duration` s with the arm holding home, and check penetration and rest."""
+                 max_ang_speed: float = 0.1, hold_time: float = 0.0, max_drift: float = 2e-3) -> SettleReport:
+    """Apply env `env_index`, step `duration` s with the arm holding home, and check penetration and rest;
+    then keep stepping `hold_time` s more and check that no active slot moves more than `max_drift` m
+    from where it settled (slow creep, e.g. a round object rolling on a container that its weight tilts,
+    passes the speed check but not this one). Penetration / speeds are measured at the end."""
     layout = scene_layout(mj_model) if layout is None else layout
     apply_scene(mj_model, mj_data, params, env_index, layout)
     for _ in range(int(round(duration / mj_model.opt.timestep))):
         mujoco.mj_step(mj_model, mj_data)
+    active = np.nonzero(params.active[env_index])[0]
+    settled = np.stack([mj_data.xpos[layout.slot_body_ids[s]] for s in active]) if len(active) else np.zeros((0, 3))
+    drift = 0.0
+    for _ in range(int(round(hold_time / mj_model.opt.timestep))):
+        mujoco.mj_step(mj_model, mj_data)
+    if hold_time > 0 and len(active):
+        now = np.stack([mj_data.xpos[layout.slot_body_ids[s]] for s in active])
+        drift = float(np.linalg.norm(now - settled, axis=1).max())
     slot_geoms = set(layout.slot_geom_ids.tolist())
     pen = 0.0
     for c in mj_data.contact[:mj_data.ncon]:
         if c.geom1 in slot_geoms or c.geom2 in slot_geoms:
             pen = max(pen, -float(c.dist))
-    active = params.active[env_index]
     lin, ang = 0.0, 0.0
-    for s in np.nonzero(active)[0]:
+    for s in active:
         v = mj_data.qvel[layout.slot_dof_adr[s]:layout.slot_dof_adr[s] + 6]
         lin, ang = max(lin, float(np.linalg.norm(v[:3]))), max(ang, float(np.linalg.norm(v[3:])))
     pos = np.stack([mj_data.xpos[b] for b in layout.slot_body_ids])
-    ok = pen <= max_penetration and lin <= max_lin_speed and ang <= max_ang_speed
-    return SettleReport(pen, lin, ang, pos, bool(ok))
+    ok = pen <= max_penetration and lin <= max_lin_speed and ang <= max_ang_speed and drift <= max_drift
+    return SettleReport(pen, lin, ang, pos, bool(ok), drift)

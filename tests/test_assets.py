@@ -110,14 +110,39 @@ def test_geom_structure_and_tiny_placeholders(kind):
             assert np.min([u.sdf(extreme) for u in used], axis=0).max() < 0, f"{kind}: placeholder not hidden"
 
 
+def _mujoco_signed_distances(asset, pts):
+    """[N, U] signed distance of body-frame points to each used primitive, from MuJoCo's compiled geom
+    frames and sizes (independent of the asset module's own rotation / sdf code)."""
+    m, d = _mujoco_body(asset)
+    out = []
+    for gi, g in enumerate(asset.geoms):
+        if not g.used:
+            continue
+        rot, pos = d.geom_xmat[gi].reshape(3, 3), d.geom_xpos[gi] - d.xpos[1]
+        local = (pts - pos) @ rot
+        size = m.geom_size[gi]
+        if m.geom_type[gi] == mujoco.mjtGeom.mjGEOM_BOX:
+            q = np.abs(local) - size
+            dist = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+        else:
+            closest = np.clip(local[:, 2], -size[1], size[1])
+            dist = np.linalg.norm(local - np.outer(closest, [0, 0, 1]), axis=1) - size[0]
+        out.append(dist)
+    return np.stack(out, 1)
+
+
 @pytest.mark.parametrize("kind", ALL_KINDS)
 def test_surface_samples_on_the_outer_surface(kind):
     rng = np.random.default_rng(1)
     for a in _instances(kind):
         pts, nrm = a.sample_surface(300, rng)
         assert pts.shape == (300, 3) and nrm.shape == (300, 3)
-        assert _point_mesh_distance(pts, a.mesh).max() < 1e-6
-        # on the exact union of primitives up to the capsule tessellation (chord error r (1 - cos(pi / 64)))
+        # exactly on the union of the primitives (MuJoCo's geoms), never inside one
+        dist = _mujoco_signed_distances(a, pts)
+        assert np.abs(dist.min(1)).max() < 1e-9
+        assert dist.min() > -1e-9
+        # and on the tessellated surface up to its chord error (capsules: 64 segments around)
+        assert _point_mesh_distance(pts, a.mesh).max() < 5e-4
         sdf = a.sdf(pts)
         assert np.abs(sdf).max() < 5e-4
         # normals: unit, and along the numerical gradient of the exact signed distance
@@ -130,6 +155,27 @@ def test_surface_samples_on_the_outer_surface(kind):
         for g in a.geoms:
             if g.used:
                 assert (g.sdf(pts) > -5e-4).all()
+
+
+@pytest.mark.parametrize("kind", ["apple", "banana", "mug", "hammer", "open_box", "rack"])
+def test_surface_samples_are_area_uniform(kind):
+    """The analytic sampler's spatial distribution matches trimesh's area-weighted sampling of the
+    tessellated surface (outer part): fractions of points per primitive and octant agree."""
+    a = _instances(kind, n=1)[0]
+    n = 6000
+    ours, _ = a.sample_surface(n, np.random.default_rng(2))
+    ref, _ = trimesh.sample.sample_surface(a.mesh, 3 * n, seed=np.random.default_rng(3))
+    dist = _mujoco_signed_distances(a, ref)
+    ref = ref[dist.min(1) > -1e-4][:n]  # trimesh samples inside another primitive are not on the outer surface
+    assert len(ref) > 0.8 * n
+
+    def bins(p):
+        owner = np.abs(_mujoco_signed_distances(a, p)).argmin(1)
+        octant = (p[:, 0] > a.com[0]) * 4 + (p[:, 1] > a.com[1]) * 2 + (p[:, 2] > a.com[2])
+        return np.bincount(owner * 8 + octant, minlength=8 * len(dist[0])) / len(p)
+
+    diff = np.abs(bins(ours) - bins(ref))
+    assert diff.max() < 0.03, diff
 
 
 @pytest.mark.parametrize("kind", ALL_KINDS)

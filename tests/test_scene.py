@@ -1,4 +1,6 @@
 """Slot scene, sampler and cameras: structure, validity after settling, statistics, camera conventions."""
+import copy
+
 import mujoco
 import numpy as np
 import pytest
@@ -110,12 +112,16 @@ def _world_points(p, e, s, layout, qpos):
     return p.surface_points[e, s] @ rot.T + qpos[a:a + 3]
 
 
+HOLD_TIME = 5.0  # s (1000 physics steps) after settling: resting objects must stay within 2 mm
+
+
 def test_scenes_settle_without_penetration(model, layout, scenes):
     d = mujoco.MjData(model)
     for e in range(scenes.num_envs):
-        rep = S.settle_check(model, d, scenes, e, layout)
+        rep = S.settle_check(model, d, scenes, e, layout, hold_time=HOLD_TIME)
         assert rep.max_penetration < 1e-3, f"env {e}: penetration {rep.max_penetration:.4f} m"
         assert rep.max_lin_speed < 0.01 and rep.max_ang_speed < 0.1, f"env {e}: still moving {rep}"
+        assert rep.max_drift < 2e-3, f"env {e}: drifted {rep.max_drift * 1e3:.2f} mm after settling"
         assert rep.ok
         # everything active stays on the table, objects inside their container's footprint
         for s in np.nonzero(scenes.active[e])[0]:
@@ -259,3 +265,154 @@ def test_robot_kinematics_in_scene_match_dh(model, layout, scenes):
         data.qpos[layout.robot_qpos_adr[:7]] = q
         mujoco.mj_forward(model, data)
         np.testing.assert_allclose(data.site("tcp").xpos, kinematics.fk_tcp(q)[:3, 3], atol=1e-6)
+
+
+def _round_object_in_container(model, layout):
+    """(params, env) of an apple / orange inside a container, as far off the container's centre as found."""
+    cfg = S.SceneConfig(num_containers=(1, 1), num_objects=(1, 1), p_in_container=1.0, num_surface_points=4)
+    p = S.sample_scenes(model, 60, np.random.default_rng(11), cfg)
+    best, best_off = None, -1.0
+    for e in range(p.num_envs):
+        kind = A.KIND_NAMES[p.asset_kind[e, 0]]
+        if kind in ("apple", "orange") and p.support[e, 0] == 0:
+            a, c = layout.slot_qpos_adr[0], layout.slot_qpos_adr[S.N_OBJ]
+            off = np.linalg.norm(p.qpos[e, a:a + 2] - p.qpos[e, c:c + 2])
+            if off > best_off:
+                best, best_off = e, off
+    assert best is not None, "no round object inside a container among 60 scenes"
+    return p, best
+
+
+def test_round_objects_in_containers_stay_put(model, layout):
+    """A round object in a container whose floor its weight tilts slightly (soft contacts) must not roll.
+
+    Negative control: the same scene with a perfect sphere (the flat foot hidden the way unused primitives
+    are) rolls off by more than the 2 mm the settle check allows, so the check detects this failure."""
+    d = mujoco.MjData(model)
+    p, e = _round_object_in_container(model, layout)
+    rep = S.settle_check(model, d, p, e, layout, hold_time=HOLD_TIME)
+    assert rep.ok and rep.max_drift < 2e-3, rep
+    sphere = p.index(e)
+    sphere.geom_size[0, 0] = A.TINY
+    sphere.geom_pos[0, 0] = 0.0
+    sphere.geom_rbound[0, 0] = np.sqrt(3) * A.TINY
+    sphere.geom_aabb[0, 0, 3:] = A.TINY
+    # a solid sphere's mass properties: COM at its centre, 2/5 m r^2
+    r = sphere.geom_size[0, 1, 0]
+    sphere.body_ipos[0, 0] = 0.0
+    sphere.body_inertia[0, 0] = 0.4 * sphere.body_mass[0, 0] * r * r
+    sphere.body_iquat[0, 0] = [1.0, 0.0, 0.0, 0.0]
+    S._fill_invweight(model, layout, sphere)
+    bad = S.settle_check(model, d, sphere, 0, layout, hold_time=HOLD_TIME)
+    assert bad.max_drift > 2e-3 and not bad.ok, bad
+
+
+def test_invweight_matches_mj_setconst(model, layout, scenes):
+    """The closed-form body/dof invweight0 equal MuJoCo's mj_setConst for the same masses and poses."""
+    import copy
+
+    m = copy.copy(model)
+    d = mujoco.MjData(m)
+    dofs = layout.slot_dof_adr[:, None] + np.arange(6)
+    for e in range(4):
+        S._write_model_fields(m, scenes, e, layout, with_invweight=False)
+        adr = layout.slot_qpos_adr[:, None] + np.arange(7)
+        m.qpos0[adr] = scenes.qpos[e][adr]
+        mujoco.mj_setConst(m, d)
+        np.testing.assert_allclose(scenes.body_invweight0[e], m.body_invweight0[layout.slot_body_ids], rtol=1e-9)
+        np.testing.assert_allclose(scenes.dof_invweight0[e], m.dof_invweight0[dofs], rtol=1e-9)
+    # general case: an off-COM inertial frame, a rotated body and joint armature
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        spec = mujoco.MjSpec()
+        quat = rng.normal(size=4)
+        quat /= np.linalg.norm(quat)
+        body = spec.worldbody.add_body(pos=[0, 0, 1], quat=quat)
+        j = body.add_freejoint()
+        j.armature = float(rng.uniform(0, 0.01))
+        iquat = rng.normal(size=4)
+        iquat /= np.linalg.norm(iquat)
+        mass, inertia, ipos = rng.uniform(0.05, 0.5), rng.uniform(1e-4, 1e-3, 3), rng.uniform(-0.05, 0.05, 3)
+        inertia = np.sort(inertia)
+        inertia[2] = min(inertia[2], inertia[0] + inertia[1] - 1e-6)  # triangle inequality
+        body.explicitinertial = True
+        body.mass, body.inertia, body.ipos, body.iquat = mass, inertia, ipos, iquat
+        body.add_geom(size=[0.01, 0, 0])
+        ref = spec.compile()
+        mujoco.mj_setConst(ref, mujoco.MjData(ref))
+        bw, dw = S.free_body_invweight0(mass, ref.body_inertia[1], ref.body_ipos[1], ref.body_iquat[1], quat,
+                                        np.full(6, j.armature))
+        np.testing.assert_allclose(bw, ref.body_invweight0[1], rtol=1e-9)
+        np.testing.assert_allclose(dw, ref.dof_invweight0, rtol=1e-9)
+
+
+def test_rectangle_overlap_matches_corner_projection():
+    """The closed-form separating-axis test against projecting the four corners on each candidate axis."""
+    def corners(c, h, yaw):
+        rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        return np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * h @ rot.T + c
+
+    rng = np.random.default_rng(0)
+    hits = 0
+    for _ in range(3000):
+        a = (rng.uniform(-0.2, 0.2, 2), rng.uniform(0.01, 0.1, 2), rng.uniform(-4, 4))
+        b = (rng.uniform(-0.2, 0.2, 2), rng.uniform(0.01, 0.1, 2), rng.uniform(-4, 4))
+        gap = rng.uniform(0, 0.02)
+        ca, cb = corners(a[0], a[1] + gap / 2, a[2]), corners(b[0], b[1] + gap / 2, b[2])
+        separated = False
+        for yaw in (a[2], b[2]):
+            for axis in (np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])):
+                pa, pb = ca @ axis, cb @ axis
+                separated |= pa.max() < pb.min() or pb.max() < pa.min()
+        assert S._rects_overlap(a, b, gap) == (not separated)
+        hits += not separated
+    assert 300 < hits < 2700  # both outcomes exercised
+
+
+@pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
+def test_condim3_pads_hold_half_kilogram_box_in_scene(model, layout):
+    """The scene's pads (condim 3, see build_scene_spec) hold a 0.5 kg box 4 cm wide as well as the robot's
+    own condim-4 pads do in the same scene (tests/test_robot.py's grasp check): < 3 mm drop in 1 s."""
+    from franka_scene import kinematics, robot
+
+    pads = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in S.PAD_GEOMS]
+    assert all(model.geom_condim[g] == 3 for g in pads)
+    p = S.sample_scenes(model, 1, np.random.default_rng(0), S.SceneConfig(num_containers=(0, 0),
+                                                                          num_surface_points=4))
+    width, mass = 0.04, 0.5
+    half = np.array([0.015, width / 2, 0.025])
+    box, cap = 0, 1  # slot 0's geoms in the SceneParams geom axis
+    p.geom_size[0, box], p.geom_pos[0, box], p.geom_quat[0, box] = half, 0.0, [1, 0, 0, 0]
+    p.geom_size[0, cap], p.geom_pos[0, cap] = [A.TINY, A.SPHERE_HALF_LENGTH, 0], 0.0
+    p.geom_friction[0, :2] = [1.0, 0.01, 0.001]
+    p.geom_rbound[0, :2], p.geom_aabb[0, :2] = S._slot_geom_bounds(p.geom_size[0])[0][:2], \
+        S._slot_geom_bounds(p.geom_size[0])[1][:2]
+    p.body_mass[0, 0] = mass
+    p.body_inertia[0, 0] = mass / 3 * (np.sum(half ** 2) - half ** 2)
+    p.body_ipos[0, 0], p.body_iquat[0, 0] = 0.0, [1, 0, 0, 0]
+    tcp = kinematics.fk_tcp(robot.HOME_QPOS)
+    a = layout.slot_qpos_adr[0]
+    # the box's y along the closing direction: the TCP's y axis at home is the base's (up to sign)
+    assert abs(abs(tcp[1, 1]) - 1) < 1e-6
+    p.qpos[0, a:a + 7] = [*(tcp[:3, 3] + S.BASE_POS), 1, 0, 0, 0]
+    p.qpos[0, layout.robot_qpos_adr[7:]] = width / 2
+    S._fill_invweight(model, layout, p)
+    tcp_z = tcp[2, 3] + S.BASE_POS[2]
+    result = {}
+    for condim in (3, 4):  # the scene's pads vs the robot's own condim
+        m = copy.deepcopy(model)
+        m.geom_condim[pads] = condim
+        d = mujoco.MjData(m)
+        S.apply_scene(m, d, p, 0, layout)
+        d.ctrl[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "act_gripper")] = 0.0  # close
+        z = []
+        for _ in range(int(1.0 / m.opt.timestep)):
+            mujoco.mj_step(m, d)
+            z.append(d.qpos[a + 2])
+        assert np.all(np.isfinite(d.qpos))
+        result[condim] = (tcp_z - z[-1], z[len(z) // 2] - z[-1])
+    (drop3, creep3), (drop4, creep4) = result[3], result[4]
+    assert drop3 < 3e-3, result
+    # the scene's pyramidal cone (impratio 1) creeps ~1 mm / 0.5 s with either condim (the robot test's
+    # elliptic cone, impratio 10, creeps < 0.5 mm): condim 3 must not make it worse
+    assert creep3 < 1.5e-3 and creep3 <= creep4 + 1e-4 and drop3 <= drop4 + 1e-4, result

@@ -81,7 +81,6 @@ class Evaluator:
         env_cfg.scene_config.camera_height = config.camera_height
         self.env = sim.Env(env_cfg)
         mj = self.env.mj_model
-        _fix_robot_reference(self.env)
         from coil_jax.data import collect as collect_lib
 
         self.collect_config = collect_lib.default_config()
@@ -333,22 +332,6 @@ class Evaluator:
 
 def tr_mat_to_quat(rot):
     return tr.mat_to_quat(rot)
-
-
-def _fix_robot_reference(env) -> None:
-    """Work around franka_scene.scene.build_scene_model writing the robot's HOME pose into `qpos0`.
-
-    MuJoCo measures hinge angles from qpos0 (the reference configuration), so a non-zero qpos0 on the arm
-    shifts its kinematics by HOME (the TCP at HOME lands where the DH table puts q = 0). Zero the arm's
-    entries and rebuild the MJX model before anything is traced. No-op once the scene is fixed.
-    """
-    from mujoco import mjx
-
-    adr = np.asarray(env.layout.robot_qpos_adr)
-    if np.any(env.mj_model.qpos0[adr] != 0.0):
-        env.mj_model.qpos0[adr] = 0.0
-        env.mjx_model = mjx.put_model(env.mj_model)
-        env._data0 = mjx.make_data(env.mj_model)
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
