@@ -569,10 +569,12 @@ def _sphere_object(rng, r_range, base_rgba):
     return [foot, cap], [Q_ID], _grasp([0, 0, 0], Z, 0.0, Y, 2 * r)
 
 
-def _lying_capsule(rng, r_range, hl_range, base_rgba, end=None):
+def _lying_capsule(rng, r_range, hl_range, base_rgba, end=None, flush=True):
     """A capsule along x; `end` = (hx range, y/z fraction of r, side +1/-1, colour) adds an end box whose
     bottom is flush with the capsule's (it props the capsule so it cannot roll); without an end the box is
-    a flat foot under the cylinder part."""
+    a flat foot under the cylinder part. `flush=False` keeps the end box on the axis: the object can roll
+    (the evaluation carrot, which the sweeping task pushes into a dustpan and which only ever lies on the
+    table, never in a tilting container)."""
     r, hl = rng.uniform(*r_range), rng.uniform(*hl_range)
     rgba = _colour(rng, base_rgba)
     cap = _capsule(r, hl, quat=Q_Z_TO_X, rgba=rgba)
@@ -581,7 +583,7 @@ def _lying_capsule(rng, r_range, hl_range, base_rgba, end=None):
     else:
         hx_range, frac, side, col = end
         hx = rng.uniform(*hx_range)
-        box = _box([hx, frac * r, frac * r], [side * (hl + r + hx - 0.004), 0, -(1 - frac) * r],
+        box = _box([hx, frac * r, frac * r], [side * (hl + r + hx - 0.004), 0, -(1 - frac) * r if flush else 0.0],
                    rgba=_colour(rng, col))
     return [box, cap], [Q_ID], _grasp([0, 0, 0], X, 0.6 * hl, Y, 2 * r)
 
@@ -628,7 +630,7 @@ def _marker(rng):
 
 def _carrot(rng):
     return _lying_capsule(rng, (0.013, 0.017), (0.04, 0.055), (0.95, 0.45, 0.05),
-                          end=((0.015, 0.02), 0.6, -1, (0.2, 0.6, 0.15))), (0.04, 0.1)
+                          end=((0.015, 0.02), 0.6, -1, (0.2, 0.6, 0.15)), flush=False), (0.04, 0.1)
 
 
 def _brick(rng):

@@ -76,6 +76,10 @@ class SceneConfig:
     # MJX custom numerics, kept equal to coil_jax/sim/config.py's (H100 sweep at E = 4096)
     max_contact_points: int = 32  # contacts kept per condim group
     max_geom_pairs: int = 16  # pairs kept per collision function (broad phase)
+    # Finger pads' contact dimension. 4 (the robot's: torsional friction) keeps a held tool from pivoting in
+    # the grasp under a lever arm (the sweeping oracle fails with 3); 3 saves 6 * max_contact_points
+    # constraint rows per step for scenes without tool use.
+    pad_condim: int = 4
     camera_width: int = C.DEFAULT_WIDTH
     camera_height: int = C.DEFAULT_HEIGHT
     split: str = "train"  # asset split: "train", "eval" or "all"
@@ -181,12 +185,10 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
         spec.attach(robot_spec, frame=frame, prefix="")
 
-    # pads: condim 3 instead of the robot's 4 in the scene. MJX allocates max_contact_points contacts per
-    # condim group, so a condim-4 group costs 6 * 32 constraint rows every step whether or not the gripper
-    # holds anything; the pads' box-on-face contacts (several points across the pad) resist twisting by
-    # tangential friction, and the 0.5 kg grasp-slip check holds the same (tests/test_scene.py)
+    # pads: MJX allocates max_contact_points contacts per condim group, so a condim-4 group costs
+    # 6 * 32 constraint rows every step whether or not the gripper holds anything (SceneConfig.pad_condim)
     for name in PAD_GEOMS:
-        spec.geom(name).condim = 3
+        spec.geom(name).condim = config.pad_condim
     box_t, cap_t = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE
     for i in range(N_OBJ):
         park = [*PARK_XY[i], FLOOR_Z + PARK_CUBE_HALF]

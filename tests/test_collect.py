@@ -62,8 +62,9 @@ def test_rollout_shapes_and_success_consistent_with_motion(col, shard0):
             t_end = kt[prim.KT_PUSH] if p == prim.TOOL_USE else kt[prim.K6_MOVE]
             drift = np.linalg.norm(rel[kt[prim.K_LIFT]:t_end] - rel[kt[prim.K_LIFT]], axis=-1).max()
             assert drift < 2 * cfg.hold_tol, (e, drift)
-            # the fingers closed on the object, not on nothing
-            assert out["gripper"][e, kt[prim.K_LIFT], 0] > 0.003
+            # the fingers closed on the object, not on nothing: closing on nothing reads ~1e-6 m, while the
+            # soft pad contacts squeeze the thinnest graspable parts (e.g. a marker's 5 mm end) to ~2.5 mm
+            assert out["gripper"][e, kt[prim.K_LIFT], 0] > 0.001
             # the target really moved (carried or pushed)
             assert np.linalg.norm(sp[-1, tgt, :2] - sp[0, tgt, :2]) > cfg.min_displacement
             # keypoints on slots nobody touched stay put

@@ -244,3 +244,37 @@ def test_run_episode_realtime_rate_and_bad_policy():
     with pytest.raises(ValueError, match=r"policy_fn: expected actions \[1, Ta, 10\]"):
         run_episode(other, bad, spec, MultiViewTracker(make_trackers(other, offsets)),
                     LoopConfig(realtime=False, print_table=False), make_rng=lambda i: i)
+
+
+def test_run_episode_drives_the_real_infer():
+    """The loop's batch and spec go through `coil_jax.infer` unchanged (an untrained tiny policy): the robot
+    receives exactly the first `execute_steps` actions of each chunk infer returns."""
+    import jax
+
+    import coil_jax
+    from coil_jax.policy import inference
+    from coil_jax.policy.config import model_config
+    from coil_jax.policy.model import init_params
+
+    cfg = model_config("tiny")
+    stats = {"action_mean": np.zeros(cfg.action_dim, np.float32), "action_std": np.full(cfg.action_dim, 0.01, np.float32),
+             "proprio_mean": np.zeros(cfg.proprio_dim, np.float32), "proprio_std": np.ones(cfg.proprio_dim, np.float32)}
+    bundle = inference.make_bundle(init_params(cfg, jax.random.PRNGKey(0)), cfg, stats)
+    chunks = []
+
+    def policy(obs, spec_batch, rng):
+        # The fake robot reports 4 proprio numbers; the policy expects 17: zero-pad (this test is about wiring).
+        obs = obs.replace(proprio=np.pad(np.asarray(obs.proprio), ((0, 0), (0, cfg.proprio_dim - obs.proprio.shape[-1]))))
+        actions = np.asarray(coil_jax.infer(bundle, obs, spec_batch, rng))
+        chunks.append(actions)
+        return actions
+
+    robot = FakeRobot()
+    spec, offsets = _spec_for(robot)
+    tracker = MultiViewTracker(make_trackers(robot, offsets), depth_threshold=0.01)
+    cfg_loop = LoopConfig(execute_steps=3, max_steps=7, num_points=256, realtime=False, print_table=False)
+    res = run_episode(robot, policy, spec, tracker, cfg_loop)
+    assert res.steps == 7 and res.num_inferences == 3 == len(chunks)
+    assert all(c.shape == (1, cfg.action_horizon, 10) and np.isfinite(c).all() for c in chunks)
+    expected = np.concatenate([c[0, :3] for c in chunks])[:7]
+    np.testing.assert_allclose(res.actions, expected, rtol=1e-6)

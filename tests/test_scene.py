@@ -376,7 +376,7 @@ def test_condim3_pads_hold_half_kilogram_box_in_scene(model, layout):
     from franka_scene import kinematics, robot
 
     pads = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in S.PAD_GEOMS]
-    assert all(model.geom_condim[g] == 3 for g in pads)
+    assert all(model.geom_condim[g] == S.SceneConfig().pad_condim for g in pads)
     p = S.sample_scenes(model, 1, np.random.default_rng(0), S.SceneConfig(num_containers=(0, 0),
                                                                           num_surface_points=4))
     width, mass = 0.04, 0.5
