@@ -16,6 +16,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from coil_jax.control.ik import quat_to_matrix
+
 _EPS = 1e-9
 
 
@@ -112,14 +114,8 @@ def axis_angle_to_quat(axis_angle: jax.Array) -> jax.Array:
     return jnp.concatenate([jnp.cos(angle / 2), axis * jnp.sin(angle / 2)], -1)
 
 
-def quat_to_mat(q: jax.Array) -> jax.Array:
-    """[..., 4] wxyz -> [..., 3, 3] rotation matrix."""
-    q = quat_normalize(q)
-    w, x, y, z = jnp.moveaxis(q, -1, 0)
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+# [..., 4] wxyz -> [..., 3, 3]: the controller's (one implementation for the JAX side)
+quat_to_mat = quat_to_matrix
 
 
 def mat_to_quat(r: jax.Array) -> jax.Array:

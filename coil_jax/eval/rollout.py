@@ -138,7 +138,7 @@ class Evaluator:
 
         def init_one(st, lb, inf, k):
             slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
-            plan = oracle_lib.initial_plan(td, k, tcp_pos, tr_mat_to_quat(tcp_rot), slot_pos, slot_rot, lb,
+            plan = oracle_lib.initial_plan(td, k, tcp_pos, tr.mat_to_quat(tcp_rot), slot_pos, slot_rot, lb,
                                            inf["goal"])
             return plan, slot_pos
 
@@ -151,7 +151,7 @@ class Evaluator:
             def one(st, pl, mn, lb, inf, s0):
                 slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
                 kp = self._keypoints(st.data, inf["kp_slot"], inf["kp_local"])
-                act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tr_mat_to_quat(tcp_rot), slot_pos, slot_rot,
+                act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tr.mat_to_quat(tcp_rot), slot_pos, slot_rot,
                                                    lb)
                 mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb)
                 return act, pl, mn, kp, tcp_pos
@@ -328,10 +328,6 @@ class Evaluator:
         out["spec_keypoint_mask"] = np.asarray(spec_batch.keypoint_mask)
         out["time_s"] = time.perf_counter() - t0
         return out
-
-
-def tr_mat_to_quat(rot):
-    return tr.mat_to_quat(rot)
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
