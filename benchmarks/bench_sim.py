@@ -1,6 +1,7 @@
 """Physics throughput of the full randomised scene vs the reference scene (`make bench-sim`).
 
     python -m benchmarks.bench_sim [--batch-sizes=1,8,64] [--steps=20] [--out=bench_sim.json] [--cache]
+        [--variant "condim3:scene_config.pad_condim=3" ...]
 
 For each scene (reference = arm + one cube with Playground PandaPickCube settings; full = the slot scene
 with per-env randomised models) and batch size E: one jitted program runs `--steps` control steps
@@ -12,6 +13,7 @@ by max_geom_pairs, contact slots (ncon) and constraint rows (nefc).
 Defaults: --batch-sizes=1,8,64 on the CPU, 1,64,512,4096,8192 on a GPU.
 """
 import argparse
+import ast
 import json
 import platform
 import time
@@ -19,6 +21,7 @@ import time
 import coil_jax  # noqa: E402  (platform flags before jax initialises)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import ml_collections  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
@@ -87,13 +90,39 @@ def max_drift_mm(env: Env, before, after, scene) -> float:
     return float(d.max() * 1e3)
 
 
-def scene_config(name: str, max_contact_points=None, max_geom_pairs=None):
+def parse_variant(text: str) -> tuple[str, dict]:
+    """'label:key=value;key=value' -> (label, {dotted env-config key: value}); values are Python literals
+    (ints, floats, strings without quotes), e.g. 'condim3:scene_config.pad_condim=3'."""
+    label, _, assigns = text.partition(":")
+    if not label or not assigns:
+        raise ValueError(f"--variant {text!r}: expected 'label:key=value[;key=value...]'")
+    out = {}
+    for item in assigns.split(";"):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ValueError(f"--variant {text!r}: {item!r} is not key=value")
+        try:
+            out[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            out[key.strip()] = value.strip()
+    return label, out
+
+
+def scene_config(name: str, overrides: dict | None = None):
+    """Env config of a benchmarked scene; overrides apply to the full scene only (the reference stays
+    Playground's)."""
     cfg = default_config() if name == "full" else reference_config()
-    if name == "full":  # the sweep knobs apply to the full scene only; the reference stays Playground's
-        if max_contact_points is not None:
-            cfg.solver.max_contact_points = max_contact_points
-        if max_geom_pairs is not None:
-            cfg.solver.max_geom_pairs = max_geom_pairs
+    for key, value in (overrides or {}).items():
+        node, *path = key.split(".")
+        parent = cfg
+        for part in [node, *path][:-1]:
+            if part not in parent:
+                parent[part] = ml_collections.ConfigDict()
+            parent = parent[part]
+        leaf = [node, *path][-1]
+        if leaf not in parent and parent is not cfg.scene_config:
+            raise KeyError(f"--variant key {key!r} is not in the env config")
+        parent[leaf] = value
     return cfg
 
 
@@ -143,8 +172,11 @@ def main(argv=None):
     p.add_argument("--max-distinct", type=int, default=256, help="distinct scenes sampled per batch (tiled)")
     p.add_argument("--out", default="bench_sim.json")
     p.add_argument("--cache", action="store_true", help="use the persistent compilation cache")
-    p.add_argument("--sweep", default="", help="extra full-scene runs, 'mcp:mgp,...' (max_contact_points:"
-                   "max_geom_pairs; -1 = unlimited), e.g. 32:16,24:12")
+    p.add_argument("--variant", action="append", default=[],
+                   help="extra full-scene run 'label:key=value;...' over the env config, e.g. "
+                   "'condim3:scene_config.pad_condim=3' or 'mcp24:solver.max_contact_points=24' (repeatable)")
+    p.add_argument("--variant-batch-sizes", default=None, help="batch sizes of the --variant runs (default: all; "
+                   "each must also be in --batch-sizes, for the ratio)")
     args = p.parse_args(argv)
     if args.cache:
         coil_jax.enable_compilation_cache()
@@ -154,10 +186,12 @@ def main(argv=None):
     for name in args.scenes.split(","):
         rows += bench_scene(name, batches, args.steps, args.max_distinct, scene_config(name))
     sweep = []
-    for item in filter(None, args.sweep.split(",")):
-        mcp, mgp = (int(v) for v in item.split(":"))
-        for r in bench_scene("full", batches, args.steps, args.max_distinct, scene_config("full", mcp, mgp)):
-            r["scene"] = f"full[mcp={mcp},mgp={mgp}]"
+    vbatches = [int(b) for b in args.variant_batch_sizes.split(",")] if args.variant_batch_sizes else batches
+    for text in args.variant:
+        label, overrides = parse_variant(text)
+        for r in bench_scene(f"full[{label}]", vbatches, args.steps, args.max_distinct,
+                             scene_config("full", overrides)):
+            r["overrides"] = overrides
             sweep.append(r)
 
     by = {(r["scene"], r["batch"]): r for r in rows}

@@ -4,13 +4,15 @@
     python -m benchmarks.bench_train --preset=gpu --out=bench_train.json   # on the GPU machine
 
 Training: the jitted data-parallel step of `coil_jax.train.loop` on a random batch in the sampler's format
-(augmentation included, as in a real run). FLOPs are read from the compiled step (XLA's cost analysis) and
+(augmentation included, as in a real run). Model FLOPs are read from the lowered step (XLA's cost analysis
+of the program before backend optimisation: forward, backward and optimizer, no rematerialisation) and
 divided by the measured step time and by the card's *measured* bf16 matrix rate (a large matmul timed in
-the same run), giving model FLOPs utilisation.
+the same run), giving model FLOPs utilisation. The compiled program's own count is reported beside it (on
+the GPU it omits the matmuls run as cuBLAS custom calls).
 
 Inference: `coil_jax.infer` at batch 1 for the Sparse (5 keypoints x 5 steps), Medium (8 x 12) and Dense
 (32 x 32) specs with 16 Euler steps, median wall time of repeated calls (host checks and padding included,
-as a deployment loop sees it).
+as a deployment loop sees it), with the model's loops rolled and unrolled (`unroll_loops`), side by side.
 """
 from __future__ import annotations
 
@@ -51,6 +53,13 @@ def matmul_rate(n: int, dtype=jnp.bfloat16, repeats: int = 10) -> float:
     return 2 * n**3 / _median_time(lambda: f(a, b), repeats)
 
 
+def _cost_flops(stage) -> float:
+    """FLOPs of a jax Lowered/Compiled stage from XLA's cost analysis (nan if unavailable)."""
+    cost = stage.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", float("nan"))) if cost else float("nan")
+
+
 def random_batch(rng, B, N, M, T, Ta, A=10, P=17):
     """A host batch in the sampler's format (coil_jax/train/sampler.py) with plausible values."""
     tracks = (rng.uniform(-0.3, 0.3, (B, 1, M, 3)) + np.cumsum(rng.normal(0, 0.005, (B, T, M, 3)), 1)
@@ -89,11 +98,14 @@ def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_
     lr = sharding.replicate(jnp.float32(1e-4), mesh)
     step = loop.make_train_step(config, model, tx, mesh)
     t0 = time.perf_counter()
-    compiled = step.lower(state, batch, norm, lr).compile()
+    lowered = step.lower(state, batch, norm, lr)
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    # Model FLOPs come from the program as written (before XLA's backend passes): on the GPU the compiled
+    # program's cost analysis leaves out the matmuls XLA hands to cuBLAS as custom calls (5.4x too low for
+    # the default model on an H100), so it would understate MFU. Both are reported.
+    flops = _cost_flops(lowered)
+    compiled_flops = _cost_flops(compiled)
     for _ in range(2):  # warm-up
         state, metrics = compiled(state, batch, norm, lr)
     jax.block_until_ready(state)
@@ -106,6 +118,7 @@ def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_
     n_dev = jax.device_count()
     return {"global_batch": B, "devices": n_dev, "compile_s": compile_s, "step_s": dt,
             "samples_per_s": B / dt, "flops_per_step_per_device": flops,
+            "xla_compiled_flops_per_step_per_device": compiled_flops,
             "mfu": flops / dt / peak if peak > 0 else float("nan"), "loss": float(metrics["loss"])}
 
 
@@ -127,7 +140,7 @@ def bench_infer(mcfg, repeats: int, num_points: int = 1024, num_steps: int = 16)
         jax.block_until_ready(call())
         first = time.perf_counter() - t0
         rows[name] = {"K": K, "H": H, "first_call_s": first, "latency_ms": 1e3 * _median_time(call, repeats)}
-        print(f"infer {name}: {rows[name]}", flush=True)
+        print(f"infer {name} (unroll_loops={mcfg.get('unroll_loops', False)}): {rows[name]}", flush=True)
     return rows
 
 
@@ -153,18 +166,24 @@ def main():
     print(f"device {device}: measured bf16 matmul {peak / 1e12:.1f} TFLOP/s", flush=True)
     train_row = bench_training(config, steps, num_points=1024, num_keypoints=64, num_frames=200, peak=peak)
     print("train:", json.dumps(train_row), flush=True)
-    infer_rows = bench_infer(model_config(a.infer_model or "default"), repeats)
+    infer_rows = {}
+    for unroll in (False, True):  # side by side: rolled loops vs straight-line (config.unroll_loops)
+        mcfg = model_config(a.infer_model or "default")
+        mcfg.unroll_loops = unroll
+        for name, row in bench_infer(mcfg, repeats).items():
+            infer_rows[name + (" unrolled" if unroll else "")] = {**row, "unroll_loops": unroll}
     result = {"device": device, "backend": backend, "preset": preset, "measured_bf16_matmul_flops": peak,
               "model_dtype": config.model.dtype, "train": train_row, "infer": infer_rows}
 
     print(f"\ndevice: {device} ({backend}), {jax.device_count()} device(s); measured bf16 matmul "
           f"{peak / 1e12:.1f} TFLOP/s")
-    print("| model | global batch | step (ms) | samples/s | GFLOP/step/device | MFU | compile (s) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| model | global batch | step (ms) | samples/s | model GFLOP/step/device | MFU | "
+          "XLA-compiled GFLOP | compile (s) |")
+    print("|---|---|---|---|---|---|---|---|")
     t = train_row
     print(f"| {preset} ({config.model.dtype}) | {t['global_batch']} | {1e3 * t['step_s']:.1f} | "
           f"{t['samples_per_s']:.0f} | {t['flops_per_step_per_device'] / 1e9:.1f} | {100 * t['mfu']:.1f}% | "
-          f"{t['compile_s']:.1f} |")
+          f"{t['xla_compiled_flops_per_step_per_device'] / 1e9:.1f} | {t['compile_s']:.1f} |")
     print("\n| infer spec (K x H) | latency (ms, batch 1, 16 flow steps) | first call (s) |")
     print("|---|---|---|")
     for name, r in infer_rows.items():

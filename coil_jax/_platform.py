@@ -1,9 +1,17 @@
-"""Process-wide JAX settings that must be applied before JAX initialises a backend.
+"""Process-wide settings that must be applied before JAX initialises a backend or MuJoCo picks its
+OpenGL platform.
 
 Imported first by `coil_jax` and `franka_scene`, so every entry point gets them.
 """
+import ctypes.util
+import glob
 import importlib.metadata
 import os
+import sys
+
+# True when MUJOCO_GL was unset and this module chose EGL (coil_jax.data.render then knows it may repair a
+# `mujoco` that was imported before coil_jax, with the GLFW default).
+GL_DEFAULTED = False
 
 
 def _configure() -> None:
@@ -20,6 +28,31 @@ def _configure() -> None:
             os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
 
 
+def _nvidia_present() -> bool:
+    return os.path.exists("/proc/driver/nvidia/version") or bool(glob.glob("/dev/nvidia[0-9]*"))
+
+
+def _configure_gl() -> None:
+    """Headless offscreen rendering by default (`mujoco.Renderer`, read by `import mujoco`).
+
+    Linux only, and only where the user set nothing: MUJOCO_GL=egl (the NVIDIA driver's EGL on a GPU
+    machine; MuJoCo's GLFW default needs a display), and on a machine without an NVIDIA driver also
+    LIBGL_ALWAYS_SOFTWARE=1 (Mesa's software rasteriser, which works on any CPU-only host; a Mesa GPU
+    driver there may lack the EGL device platform MuJoCo needs). Explicit settings are never overridden.
+    """
+    global GL_DEFAULTED
+    if not sys.platform.startswith("linux") or "MUJOCO_GL" in os.environ:
+        return
+    # Without an EGL loader (libEGL, e.g. a bare CUDA image), MUJOCO_GL=egl would make `import mujoco`
+    # itself fail: keep MuJoCo's default there (rendering then falls back, simulation is unaffected).
+    if ctypes.util.find_library("EGL") is None:
+        return
+    os.environ["MUJOCO_GL"] = "egl"
+    GL_DEFAULTED = True
+    if "LIBGL_ALWAYS_SOFTWARE" not in os.environ and not _nvidia_present():
+        os.environ["LIBGL_ALWAYS_SOFTWARE"] = "1"
+
+
 def enable_compilation_cache(path: str | None = None) -> None:
     """Persistent XLA compilation cache (MJX steps take ~20 s to compile on a CPU)."""
     import jax
@@ -32,3 +65,4 @@ def enable_compilation_cache(path: str | None = None) -> None:
 
 
 _configure()
+_configure_gl()

@@ -6,7 +6,9 @@
 Episodes run batched (`num_envs` per compiled program); specs come from the scripted oracle's tracked
 keypoints at the chosen granularity (coil_jax/eval/specs.py). Prints the table, writes
 <out>/<task>_<granularity>.json (summary + per-episode results) and, with --videos, GIFs of the chosen
-episodes with the specified flow (targets, dashed) and the executed flow (ground-truth keypoints) drawn in.
+episodes (<out>/<task>_<granularity>_ep<i>.gif): the MuJoCo scene replayed offscreen (--video_camera) with the
+specified flow (spec c, blue) and the executed flow (ground-truth keypoints, orange) drawn in
+(coil_jax.data.render; a matplotlib plot when no OpenGL context can be created).
 `--checkpoint=random` evaluates an untrained tiny policy (pipeline smoke test).
 """
 from __future__ import annotations
@@ -24,30 +26,20 @@ _NUM_ENVS = flags.DEFINE_integer("num_envs", 10, "episodes per compiled batch")
 _SEED = flags.DEFINE_integer("seed", 0, "scene seed")
 _OUT = flags.DEFINE_string("out", "runs/eval", "output directory")
 _VIDEOS = flags.DEFINE_string("videos", "", "comma-separated episode indices to save as GIFs")
+_VIDEO_CAMERA = flags.DEFINE_string("video_camera", "overview", "camera of the videos: overview, cam_left, cam_right")
 
 
 def random_policy(seed: int = 0, preset: str = "tiny"):
-    """An untrained COIL policy with identity normalisation, as a LoadedPolicy (pipeline smoke tests)."""
-    import jax
-    import numpy as np
+    """An untrained COIL policy with identity normalisation (coil_jax.policy.inference.random_policy)."""
+    from coil_jax.policy.inference import random_policy as make
 
-    from coil_jax.policy import init_params, model_config
-    from coil_jax.policy.inference import LoadedPolicy, make_bundle, make_infer
-
-    cfg = model_config(preset)
-    variables = init_params(cfg, jax.random.key(seed))
-    stats = {"action_mean": np.zeros(10), "action_std": np.ones(10), "proprio_mean": np.zeros(cfg.proprio_dim),
-             "proprio_std": np.ones(cfg.proprio_dim)}
-    return LoadedPolicy(params=make_bundle(variables, cfg, stats), config=cfg, model_config=cfg,
-                        norm_stats=stats, infer=make_infer(cfg))
+    return make(seed, preset)
 
 
 def load(checkpoint: str, seed: int = 0):
-    if checkpoint == "random":
-        return random_policy(seed)
-    import coil_jax
+    from coil_jax.policy.inference import load_policy_or_random
 
-    return coil_jax.load_policy(checkpoint)
+    return load_policy_or_random(checkpoint, seed)
 
 
 def format_table(rows: list[dict], title: str = "") -> str:
@@ -61,47 +53,20 @@ def format_table(rows: list[dict], title: str = "") -> str:
     return "\n".join(lines)
 
 
-def save_video(path: str, record: dict, env_index: int, fps: int = 10, stride: int = 2) -> str:
-    """GIF of one episode: specified flow (targets, dashed, per keypoint) and executed keypoints / TCP path."""
-    import matplotlib
+def save_video(path: str, record: dict, env_index: int, fps: float | None = None, stride: int = 2, env=None,
+               camera: str = "overview", ctrl_dt: float = 0.05, title: str = "") -> str:
+    """GIF (or MP4) of one evaluated episode (coil_jax.data.render.render_eval_episode): the MuJoCo scene
+    replayed from the records' qpos, with the specified flow (spec c, blue) and the executed flow (ground-truth
+    keypoints, orange) drawn in, tracked keypoints as white rings. env: the Evaluator's sim.Env (template
+    model and rows); without it, or without an OpenGL context, a matplotlib plot (with a warning)."""
+    from coil_jax.data import render
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
-    e = env_index
-    km = np.asarray(record["spec_keypoint_mask"][e])
-    sm = np.asarray(record["spec_step_mask"][e])
-    targets = np.asarray(record["spec_targets"][e])[sm][:, km]  # [H, K, 3]
-    kp = np.asarray(record["keypoints"][e])[:, km]  # [T, K, 3]
-    tracked = np.asarray(record["tracked"][e])[:, km]
-    tcp = np.asarray(record["tcp"][e])
-    fig = plt.figure(figsize=(5, 4))
-    ax = fig.add_subplot(projection="3d")
-    allp = np.concatenate([targets.reshape(-1, 3), kp.reshape(-1, 3), tcp])
-    lo, hi = allp.min(0) - 0.02, allp.max(0) + 0.02
-    colors = plt.cm.viridis(np.linspace(0, 1, targets.shape[1]))
-
-    def draw(t):
-        ax.cla()
-        ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1]), ax.set_zlim(lo[2], hi[2])
-        ax.set_xlabel("x"), ax.set_ylabel("y"), ax.set_zlabel("z")
-        for k in range(targets.shape[1]):
-            ax.plot(*targets[:, k].T, "--", color=colors[k], lw=1)
-            ax.scatter(*targets[-1, k], color=colors[k], marker="x", s=12)
-            ax.plot(*kp[:t + 1, k].T, "-", color=colors[k], lw=1.5)
-        ax.scatter(*tracked[t].T, color="red", s=6, label="tracked")
-        ax.plot(*tcp[:t + 1].T, "k:", lw=1, label="TCP")
-        ax.set_title(f"t = {t}  specified (dashed) vs executed (solid)", fontsize=8)
-
-    anim = FuncAnimation(fig, draw, frames=range(0, kp.shape[0], stride))
-    anim.save(path, writer=PillowWriter(fps=fps))
-    plt.close(fig)
-    return path
+    return render.render_eval_episode(path, record, env_index, getattr(env, "mj_model", None),
+                                      getattr(env, "rows", None), camera=camera, stride=stride, fps=fps,
+                                      ctrl_dt=ctrl_dt, title=title)
 
 
-def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=()):
+def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview"):
     import numpy as np
 
     import coil_jax
@@ -125,7 +90,8 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
         for v in videos:
             b, e = divmod(int(v), num_envs)
             if b < len(res.get("records", [])):
-                path = save_video(os.path.join(out, f"{task}_{g}_ep{v}.gif"), res["records"][b], e)
+                path = save_video(os.path.join(out, f"{task}_{g}_ep{v}.gif"), res["records"][b], e, env=ev.env,
+                                  camera=video_camera, ctrl_dt=ev.config.ctrl_dt, title=f"{task} {g} ep {v}")
                 print("video:", path)
     table = format_table(rows, f"checkpoint {checkpoint}")
     print(table)
@@ -142,7 +108,8 @@ def main(argv):
         if g not in GRANULARITIES:
             raise ValueError(f"--granularity: expected one of {sorted(GRANULARITIES)} or 'all', got {g!r}")
     videos = [v for v in _VIDEOS.value.split(",") if v.strip()]
-    run(_CKPT.value, _TASK.value, grans, _EPISODES.value, _NUM_ENVS.value, _SEED.value, _OUT.value, videos)
+    run(_CKPT.value, _TASK.value, grans, _EPISODES.value, _NUM_ENVS.value, _SEED.value, _OUT.value, videos,
+        _VIDEO_CAMERA.value)
 
 
 if __name__ == "__main__":

@@ -79,9 +79,35 @@ def test_rollout_shapes_and_success_consistent_with_motion(col, shard0):
                         & out["why"]["nothing_fell"][e])
 
 
+def test_qpos_and_scene_rows_replay_the_episode_in_mujoco(col, shard0):
+    """The recorded qpos (before each frame's action) and the env's scene rows rebuild its MuJoCo model
+    from the metadata alone: forward kinematics at frame t gives the slot poses and the TCP recorded at t.
+
+    Up to one physics substep: mj_step computes positions (xpos, site_xpos: the recorded keypoints, TCP and
+    slot poses) before it integrates qpos, so those lag qpos by sim_dt = 5 ms (~0.3 mm at arm speed)."""
+    import mujoco
+
+    from coil_jax.data import render
+
+    out, cfg = shard0, col.cfg
+    E, T, nq = cfg.num_envs, col.T, col.env.mj_model.nq
+    assert out["qpos"].shape == (E, T, nq) and out["qpos"].dtype == np.float32
+    template, rows = render.template_from_metadata(col.metadata())
+    for e in range(E):
+        m = render.episode_model(template, rows, out["scene_fields"], e)
+        np.testing.assert_allclose(m.geom_size[rows.geom], out["scene_fields"]["geom_size"][e], atol=1e-7)
+        d = mujoco.MjData(m)
+        for t in (0, T // 2, int(col.lengths[out["primitive"][e]]) - 1):
+            d.qpos[:] = out["qpos"][e, t]
+            mujoco.mj_kinematics(m, d)
+            base = d.xpos[col.base_body]
+            np.testing.assert_allclose(d.xpos[col.slot_body] - base, out["slot_pos"][e, t], atol=2e-3)
+            np.testing.assert_allclose(d.site_xpos[col.tcp_site] - base, out["tcp_pose"][e, t, :3], atol=2e-3)
+
+
 def test_shard_is_deterministic(col, shard0):
     again = col.run_shard(0)
-    for k in ("keypoints", "joint_pos", "actions", "success", "primitive"):
+    for k in ("keypoints", "joint_pos", "actions", "success", "primitive", "qpos"):
         np.testing.assert_array_equal(again[k], shard0[k], err_msg=k)
 
 
@@ -105,7 +131,20 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
         g = a["actions"][..., 9]
         assert g.min() >= 0 and g.max() <= 1 and np.isin(1.0, g)
         assert np.all(np.isfinite(a["points"][a["points_mask"]].astype(np.float32)))
+        assert a["qpos"].shape == (len(a["length"]), col.T, col.env.mj_model.nq) and a["qpos"].dtype == np.float32
+        assert all(ds.SCENE_PREFIX + k in a for k in ds.SCENE_ROW_FIELDS)
     del writer
+    # the written episode replays in MuJoCo (skipped without an OpenGL context)
+    from coil_jax.data import render
+
+    if render.gl_error() is None:
+        ep = d.episode(0)
+        out = render.render_episode(str(tmp_path), 0, str(tmp_path / "ep0.gif"), frames=[0, len(ep["qpos"]) - 1],
+                                    camera="cam_left", width=160, height=90, backend="mujoco")
+        import imageio.v3 as iio
+
+        frames = iio.imread(out)
+        assert frames.shape == (2, 90, 160, 3) and frames[0].std() > 10
 
 
 def test_resume_real_generator_equals_uninterrupted(col, made, tmp_path):

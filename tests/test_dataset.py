@@ -1,4 +1,4 @@
-"""Dataset schema v1: round trip, validation errors naming file and field, crash/resume."""
+"""Dataset schema (v2): round trip, validation errors naming file and field, crash/resume, the scene fields."""
 import json
 import os
 
@@ -91,7 +91,12 @@ def test_metadata_validation(tmp_path):
     json.dump(m, open(path, "w"))
     with pytest.raises(ds.DatasetError, match=r"metadata\.json: field 'schema_version'.*v99"):
         ds.Dataset(root)
-    m["schema_version"] = 1
+    m["schema_version"] = 1   # a dataset collected before qpos / scene fields were recorded
+    json.dump(m, open(path, "w"))
+    with pytest.raises(ds.DatasetError, match=rf"field 'schema_version': this code reads schema v{ds.SCHEMA_VERSION}, "
+                                              r"the dataset is v1"):
+        ds.Dataset(root)
+    m["schema_version"] = ds.SCHEMA_VERSION
     del m["dims"]["N"]
     json.dump(m, open(path, "w"))
     with pytest.raises(ds.DatasetError, match=r"metadata\.json: field 'dims\.N'"):
@@ -148,3 +153,59 @@ def test_resume_registers_shard_renamed_before_metadata_update(tmp_path):
     w = ds.ShardWriter(root, meta())
     assert w.done(0)
     assert ds.Dataset(root).num_episodes == 2
+
+
+SCENE = ds.scene_metadata({"camera_width": 32}, nq=9, rows={"geom": [3, 4, 5], "body": [2], "subtree": [0, 1, 2],
+                                                            "dof": [0, 1, 2, 3, 4, 5]})
+SCENE_DIMS = {**DIMS, **ds.scene_dims(SCENE)}
+
+
+def scene_shard(index, num=2):
+    a, info = fake_shard(index, num)
+    rng = np.random.default_rng(index)
+    for k, v in ds.empty_arrays(num, SCENE_DIMS, ds.SCENE_FIELDS).items():
+        a[k] = rng.normal(size=v.shape).astype(v.dtype)
+    return a, info
+
+
+def test_scene_fields_round_trip_and_are_all_or_none(tmp_path):
+    assert ds.scene_dims(SCENE) == {"Q": 9, "G": 3, "B": 1, "A": 3, "D": 6}
+    meta = ds.make_metadata(SCENE_DIMS, cameras={}, config={"x": 1}, seed=0, extra={"scene": SCENE})
+    root = str(tmp_path / "d")
+    shards = [scene_shard(i) for i in range(2)]
+    ds.write_shards(root, meta, 2, lambda i: shards[i])
+    d = ds.Dataset(root)
+    assert d.metadata["scene"]["rows"]["dof"] == list(range(6))
+    ep = d.episode(3)                                   # the second episode of shard 1
+    n = shards[1][0]["length"][1]
+    np.testing.assert_array_equal(ep["qpos"], shards[1][0]["qpos"][1, :n])
+    fields = ds.episode_scene_fields(ep)
+    assert set(fields) == set(ds.SCENE_ROW_FIELDS) and fields["geom_aabb"].shape == (3, 6)
+    a, _ = scene_shard(0)
+    del a["scene_body_mass"]
+    with pytest.raises(ds.DatasetError, match=r"field 'scene_body_mass': missing .*all or none"):
+        ds.ShardWriter(str(tmp_path / "e"), meta).write(0, a)
+    a, _ = scene_shard(0)
+    a["qpos"][0, 0, 0] = np.nan
+    with pytest.raises(ds.DatasetError, match=r"field 'qpos': contains NaN"):
+        ds.ShardWriter(str(tmp_path / "f"), meta).write(0, a)
+    with pytest.raises(ds.DatasetError, match="cannot be replayed"):
+        ds.episode_scene_fields({k: v for k, v in ep.items() if k != "scene_geom_pos"})
+    # metadata with a scene entry needs its dims
+    m = json.load(open(os.path.join(root, "metadata.json")))
+    del m["dims"]["Q"]
+    json.dump(m, open(os.path.join(root, "metadata.json"), "w"))
+    with pytest.raises(ds.DatasetError, match=r"field 'dims\.Q'"):
+        ds.Dataset(root)
+
+
+def test_scene_fields_are_batch_models_rows():
+    from coil_jax.sim import batch_model
+
+    names = (batch_model.GEOM_FIELDS + batch_model.BODY_FIELDS + batch_model.DERIVED_GEOM_FIELDS
+             + batch_model.DERIVED_BODY_FIELDS + batch_model.DERIVED_DOF_FIELDS)
+    assert set(ds.SCENE_ROW_FIELDS) == set(names)
+    for k, shape in ds.SCENE_ROW_FIELDS.items():
+        assert tuple(shape[1:]) == batch_model._ROW_SHAPE[k], k
+        assert {"G": "geom", "B": "body", "A": "subtree", "D": "dof"}[shape[0]] == (
+            "subtree" if k == "body_subtreemass" else k.split("_")[0]), k

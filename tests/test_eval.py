@@ -137,7 +137,7 @@ def test_heuristic_flow_applies_the_rigid_fit_to_the_tcp_and_releases_at_the_end
                      keypoint_mask=jnp.ones((1, 4), bool))
     tcp = np.array([0.5, 0.0, 0.2])
     proprio = np.concatenate([np.zeros(8), tcp, [1, 0, 0], [0, -1, 0]]).astype(np.float32)[None]
-    pol = baselines.HeuristicFlowPolicy(horizon=2)
+    pol = baselines.HeuristicFlowPolicy(horizon=2, lookahead=0.0)  # target: the very next step
     extra = {"grasp_actions": jnp.zeros((1, 5, 10))}
     # at the start (u = c_0): the next target is step 1 -> TCP moves +5 cm in y, gripper stays closed
     obs = Observation(points=jnp.zeros((1, 8, 3)), points_mask=jnp.ones((1, 8), bool),
@@ -161,6 +161,159 @@ def test_compare_table_format():
              ("heuristic_flow", "sweeping", "sparse_real"): None}
     t = format_table(cells, ["heuristic_flow", "coil"], ["sweeping"], ["sparse_real"])
     assert "General-Flow" in t and "--" in t and "6/10" in t
+
+
+def test_kabsch_matches_an_independent_numpy_fit():
+    from scipy.spatial.transform import Rotation
+
+    from coil_jax.eval import baselines
+
+    rng = np.random.default_rng(0)
+    R = Rotation.random(random_state=3).as_matrix()
+    t = np.array([0.1, -0.2, 0.05])
+    p = rng.uniform(-0.05, 0.05, (12, 3)) + np.array([0.5, 0.0, 0.1])
+    q = p @ R.T + t
+    w = rng.uniform(0.2, 1.0, 12)
+    r_np, t_np = baselines.kabsch(p, q, w)  # exact data: exact transform, a proper rotation
+    np.testing.assert_allclose(r_np, R, atol=1e-12)
+    np.testing.assert_allclose(t_np, t, atol=1e-12)
+    # noisy data, zero-weight outliers: the weighted least-squares rotation of scipy's align_vectors
+    qn = q + rng.normal(0, 0.003, q.shape)
+    qn[:3] += 0.5
+    w[:3] = 0.0
+    r_np, t_np = baselines.kabsch(p, qn, w)
+    wn = w / w.sum()
+    pc, qc = wn @ p, wn @ qn
+    ref, _ = Rotation.align_vectors(qn - qc, p - pc, weights=w)
+    np.testing.assert_allclose(r_np, ref.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(t_np, qc - ref.as_matrix() @ pc, atol=1e-9)
+    assert np.linalg.det(r_np) > 0
+    r_j, t_j = baselines.kabsch(jnp.asarray(p, jnp.float32), jnp.asarray(qn, jnp.float32), jnp.asarray(w, jnp.float32))
+    np.testing.assert_allclose(np.asarray(r_j), r_np, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(t_j), t_np, atol=1e-4)
+
+
+def test_heuristic_flow_fits_the_grasped_object_and_locates_progress_by_the_closest_step():
+    from coil_jax.eval import baselines
+    from coil_jax.policy.types import Observation, SpecBatch
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    tool0 = rng.uniform(-0.04, 0.04, (10, 3)) + np.array([0.5, 0.1, 0.05])  # grasped (slot 0)
+    obj0 = rng.uniform(-0.02, 0.02, (3, 3)) + np.array([0.6, -0.1, 0.02])  # pushed object (slot 1)
+    rots = [Rotation.from_euler("z", a, degrees=True).as_matrix() for a in (0, 15, 30, 45)]
+    shifts = [np.array([0.0, -0.04 * j, 0.03 * j]) for j in range(4)]
+    c = tool0.mean(0)
+    tool = [(tool0 - c) @ r.T + c + s for r, s in zip(rots, shifts)]
+    obj = [obj0 + np.array([0.05 * j ** 2, 0, 0]) for j in range(4)]  # moves, but not with the tool
+    targets = np.stack([np.concatenate([a, b]) for a, b in zip(tool, obj)]).astype(np.float32)  # [4, 13, 3]
+    spec = SpecBatch(targets=jnp.asarray(targets[None]), step_mask=jnp.ones((1, 4), bool),
+                     keypoint_mask=jnp.ones((1, 13), bool))
+    tcp = c + np.array([0.0, 0.0, 0.1])
+    proprio = np.concatenate([np.zeros(8), tcp, [1, 0, 0], [0, -1, 0]]).astype(np.float32)[None]
+    # the keypoints are near step 1 (a little past it): the next target is step 2
+    u = targets[1] + np.float32(0.002)
+    obs = Observation(points=jnp.zeros((1, 8, 3)), points_mask=jnp.ones((1, 8), bool),
+                      keypoints=jnp.asarray(u[None]), proprio=jnp.asarray(proprio))
+    extra = {"grasp_actions": jnp.zeros((1, 5, 10)), "fit_mask": jnp.asarray([[True] * 10 + [False] * 3])}
+    for lookahead, target in ((0.0, 2), (0.08, 3)):  # the next step, or the first one >= lookahead away
+        pol = baselines.HeuristicFlowPolicy(horizon=2, lookahead=lookahead)
+        a = np.asarray(pol(obs, spec, None, 10, extra))[0, 0]
+        r, t = baselines.kabsch(u[:10].astype(np.float64), targets[target, :10].astype(np.float64), np.ones(10))
+        np.testing.assert_allclose(r, rots[target] @ rots[1].T, atol=1e-4)  # the tool's rotation from step 1
+        np.testing.assert_allclose(a[:3], r @ tcp + t, atol=1e-4)
+        np.testing.assert_allclose(a[3:6], r @ [1, 0, 0], atol=1e-4)
+        np.testing.assert_allclose(a[6:9], r @ [0, -1, 0], atol=1e-4)
+        assert a[9] == 1.0
+    # a lost keypoint (held at its start by the tracker) is rejected as an outlier of the rigid fit
+    u_lost = u.copy()
+    u_lost[0] = targets[0, 0]
+    a = np.asarray(pol(obs.replace(keypoints=jnp.asarray(u_lost[None])), spec, None, 10, extra))[0, 0]
+    r, t = baselines.kabsch(u[1:10].astype(np.float64), targets[3, 1:10].astype(np.float64), np.ones(9))
+    np.testing.assert_allclose(a[:3], r @ tcp + t, atol=1e-3)
+
+
+def test_interface_policies_transform_inputs_and_share_one_traced_infer():
+    from coil_jax.eval import baselines
+    from coil_jax.policy.inference import LoadedPolicy
+    from coil_jax.policy.types import Observation, SpecBatch
+
+    traces = []
+
+    def inner(params, obs, spec, keys):  # stands in for an InferFn: returns what the model would see
+        traces.append(1)
+        return {"u": obs.keypoints * params["scale"], "c": spec.targets}
+
+    loaded = LoadedPolicy(params={"scale": jnp.float32(1.0)}, config=None, model_config=None, norm_stats={},
+                          infer=inner)
+    pols = {m: baselines.wrap_interface(loaded, m) for m in baselines.INTERFACES}
+    assert len({id(p.infer) for p in pols.values()}) == 1  # one compiled rollout serves all interfaces
+    rng = np.random.default_rng(0)
+    kp = rng.uniform([0.3, -0.3, 0.0], [0.7, 0.3, 0.2], (2, 5, 3)).astype(np.float32)
+    tg = rng.uniform([0.3, -0.3, 0.0], [0.7, 0.3, 0.2], (2, 4, 5, 3)).astype(np.float32)
+    tcp = np.array([[0.5, 0.0, 0.2], [0.4, 0.1, 0.3]], np.float32)
+    opening = np.array([0.085, 0.03], np.float32)
+    proprio = np.zeros((2, 17), np.float32)
+    proprio[:, 7], proprio[:, 8:11] = opening, tcp
+    obs = Observation(points=jnp.zeros((2, 8, 3)), points_mask=jnp.ones((2, 8), bool), keypoints=jnp.asarray(kp),
+                      proprio=jnp.asarray(proprio))
+    spec = SpecBatch(targets=jnp.asarray(tg), step_mask=jnp.ones((2, 4), bool), keypoint_mask=jnp.ones((2, 5), bool))
+    run = jax.jit(lambda prm, o, s: pols["coil"].infer(prm, o, s, None))
+    out = {m: jax.tree_util.tree_map(np.asarray, run(p.params, obs, spec)) for m, p in pols.items()}
+    assert len(traces) == 1
+    cam = baselines.default_camera(0)
+    proj = lambda x: baselines.image_coords(x, cam.K, cam.T_base_cam, cam.width, cam.height)
+    np.testing.assert_array_equal(out["coil"]["u"], kp)
+    np.testing.assert_array_equal(out["coil"]["c"], tg)
+    np.testing.assert_allclose(out["object_flow_2d"]["u"], proj(kp), atol=1e-6)
+    np.testing.assert_allclose(out["object_flow_2d"]["c"], proj(tg), atol=1e-6)
+    assert np.all(out["object_flow_2d"]["c"][..., 2] == 0)  # depth dropped
+    ee = baselines.ee_pseudo_points(tcp, opening, cam.K, cam.T_base_cam, cam.width, cam.height)
+    np.testing.assert_allclose(out["ee_path_2d"]["u"], np.repeat(ee[:, None], 5, 1), atol=1e-6)
+    np.testing.assert_allclose(ee[:, 2], [0.0, baselines.GRIPPER_SCALE * (1 - 0.03 / 0.085)], atol=1e-6)
+    np.testing.assert_array_equal(out["ee_path_2d"]["c"], tg)  # its spec is built in the pseudo-space already
+    with pytest.raises(ValueError, match="mode"):
+        baselines.wrap_2d(loaded, "coil")
+
+
+def test_2d_baseline_datasets_and_ee_path_specs(tmp_path):
+    import os
+
+    from coil_jax.data import dataset as ds
+    from coil_jax.data.synthetic import make_synthetic_dataset
+    from coil_jax.eval import baselines
+
+    src = make_synthetic_dataset(str(tmp_path / "src"), num_episodes=4, T=12, N=16, M=4)
+    cam = baselines.default_camera(0)
+    a = ds.Dataset(src).load_all()
+    obj = ds.Dataset(baselines.make_2d_dataset(src, str(tmp_path / "obj"), "object_flow_2d")).load_all()
+    ee_root = baselines.make_2d_dataset(src, str(tmp_path / "ee"), "ee_path_2d")
+    ee = ds.Dataset(ee_root).load_all()
+    np.testing.assert_allclose(obj["keypoints"], baselines.image_coords(a["keypoints"], cam.K, cam.T_base_cam,
+                                                                        cam.width, cam.height), atol=1e-6)
+    np.testing.assert_array_equal(obj["visibility"], a["visibility"])
+    np.testing.assert_array_equal(obj["actions"], a["actions"])
+    assert ee["keypoints"].shape == a["keypoints"].shape[:2] + (1, 3) and ee["visibility"].all()
+    np.testing.assert_allclose(ee["keypoints"][:, :, 0], baselines.ee_pseudo_points(
+        a["tcp_pose"][..., :3], a["gripper"][..., 0], cam.K, cam.T_base_cam, cam.width, cam.height), atol=1e-6)
+    # idempotent: a complete dataset is kept as it is
+    mtime = os.path.getmtime(os.path.join(ee_root, "shard_00000.npz"))
+    baselines.make_2d_dataset(src, ee_root, "ee_path_2d")
+    assert os.path.getmtime(os.path.join(ee_root, "shard_00000.npz")) == mtime
+    # evaluation: the oracle's TCP path and gripper, in the same pseudo-space, resampled to each spec's H
+    from coil_jax.spec.spec import Spec
+
+    T = 30
+    tcp = np.stack([np.linspace([0.4, -0.1, 0.3], [0.6, 0.1, 0.1], T)] * 2)
+    grip = np.stack([np.where(np.arange(T) < 15, 0.085, 0.02)] * 2)
+    oracle = {"tcp": tcp, "gripper": grip, "length": np.array([T, 20])}
+    specs = [Spec(targets=np.zeros((h, 2, 3)) + np.arange(2)[:, None] * 0.01, workspace=None) for h in (3, 7)]
+    cond = baselines.ee_path_specs(oracle, specs)
+    assert [s.targets.shape for s in cond] == [(3, 1, 3), (7, 1, 3)]
+    full = baselines.ee_pseudo_points(tcp, grip, cam.K, cam.T_base_cam, cam.width, cam.height)
+    np.testing.assert_allclose(cond[0].targets[[0, -1], 0], full[0, [0, T - 1]], atol=1e-9)
+    np.testing.assert_allclose(cond[1].targets[-1, 0], full[1, 19], atol=1e-9)  # episode length respected
+    assert cond[0].targets[0, 0, 2] == 0.0 and cond[0].targets[-1, 0, 2] > 0.15  # open, then closed
 
 
 # ---------------------------------------------------------------------------------------------- MJX tasks
@@ -216,7 +369,7 @@ class _Replay:
         return self.actions[:, idx]
 
 
-def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking_error(evaluators):
+def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking_error(evaluators, tmp_path):
     ev = _evaluator(evaluators, "pick_place")
     batch = ev.make_batch(seed=0, num_envs=3)
     oracle = ev.run_oracle(batch)
@@ -233,6 +386,29 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
     vis = res["visible"] & np.asarray(res["spec_keypoint_mask"])[:, None, :]
     err = np.linalg.norm(res["tracked"] - res["keypoints"], axis=-1)[vis]
     assert 0.001 < err.mean() < 0.02
+    # the records replay in MuJoCo: qpos[:, t] is frame t's state (the TCP recorded at t, up to the one physics
+    # substep by which MuJoCo's positions lag qpos after mj_step), the scene rows
+    # rebuild each env's model; and the video of an episode renders (skipped without an OpenGL context)
+    import mujoco
+
+    from coil_jax.data import render
+
+    assert res["qpos"].shape == (3, ev.length, ev.env.mj_model.nq)
+    for e in range(3):
+        m = render.episode_model(ev.env.mj_model, ev.env.rows, res["scene_fields"], e)
+        d = mujoco.MjData(m)
+        for t in (0, ev.length // 2, ev.length - 1):
+            d.qpos[:] = res["qpos"][e, t]
+            mujoco.mj_kinematics(m, d)
+            np.testing.assert_allclose(d.site_xpos[ev.tcp_site] - d.xpos[ev.base_body], res["tcp"][e, t], atol=2e-3)
+    if render.gl_error() is None:
+        import imageio.v3 as iio
+
+        from experiments.evaluate import save_video
+
+        path = save_video(str(tmp_path / "ep0.gif"), res, 0, stride=ev.length // 2, env=ev.env, camera="cam_left")
+        frames = iio.imread(path)
+        assert frames.shape[0] == 2 and frames.shape[-1] == 3 and frames[0].std() > 10
 
 
 # ---------------------------------------------------------------------------------------------- ablation
@@ -265,3 +441,55 @@ def test_ablate_small_pipeline_and_resumability(tmp_path):
     assert not any(l.startswith("train ") or l.startswith("evaluate ") for l in logs2)
     assert sum(l.startswith("reuse ") for l in logs2) == 2
     assert [r["success_rate"] for r in rows2] == [r["success_rate"] for r in rows]
+
+
+# ---------------------------------------------------------------------------------------------- comparison
+@pytest.mark.slow
+def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):
+    """experiments.compare end to end at its cheapest real settings: all four methods (the learned ones
+    trained a few steps here on a synthetic dataset), one task, a sparse and a dense setting, the 3 scenes
+    whose oracle program is already compiled. Two rollout programs are compiled: one shared by the three
+    learned policies (one model config), one for the heuristic."""
+    from coil_jax.data import dataset as ds
+    from coil_jax.data.synthetic import make_synthetic_dataset
+    from experiments import compare
+    from experiments.configs import ablate_small
+
+    data = make_synthetic_dataset(str(tmp_path / "data"), num_episodes=8, T=24, N=64, M=8)
+    ev = _evaluator(evaluators, "pick_place")
+    programs = set(ev._policy_cache)
+    kw = dict(checkpoint="train", train_config=ablate_small.get_config().train, data_dir=data,
+              workdir=str(tmp_path / "cmp"), episodes=3, num_envs=3, tasks=["pick_place"],
+              grans=["sparse_real", "dense_real"], methods=list(compare.METHODS), seed=0,
+              evaluators={"pick_place": ev})
+    logs = []
+    cells = compare.run(log=logs.append, **kw)
+    assert sorted(l.split()[1] for l in logs if l.startswith("train ")) == sorted(
+        str(tmp_path / "cmp" / m) for m in ("coil", "ee_path_2d", "object_flow_2d"))
+    assert sum(l.startswith("evaluate ") for l in logs) == 7
+    assert len(set(ev._policy_cache) - programs) == 2
+    assert cells[("heuristic_flow", "pick_place", "sparse_real")] is None  # General-Flow: dense only
+    for (m, t, g), c in cells.items():
+        if c is not None:
+            assert c["n"] >= 1 and 0 <= c["successes"] <= c["n"] and c["episodes"] == 3, (m, g, c)
+    assert ds.Dataset(str(tmp_path / "cmp" / "data_ee_path_2d")).dims["M"] == 1
+    # the table: paper Table 1's layout (methods x tasks x settings, successes / episodes), then the paper's
+    table = logs[-1]
+    lines = table.splitlines()
+    assert lines[0].split("|")[1].strip() == "Pick-and-Place" and lines[1].split("|")[1].split() == ["Sparse", "Dense"]
+    rows = {l.split("|")[0].strip(): l.split("|")[1].split() for l in lines[3:7]}
+    assert list(rows) == ["RT-Trajectory", "General-Flow", "Im2Flow2Act", "COIL (Ours)"]
+    for m, name in compare.NAMES.items():
+        want = [("--" if cells[(m, "pick_place", g)] is None else
+                 f"{cells[(m, 'pick_place', g)]['successes']}/{cells[(m, 'pick_place', g)]['n']}")
+                for g in kw["grans"]]
+        assert rows[name] == want
+    assert "paper Table 1" in table and "9/10" in table
+    assert (tmp_path / "cmp" / "compare.txt").read_text().strip() == table.strip()
+    assert len(list((tmp_path / "cmp" / "results").glob("*.json"))) == 7
+    # a rerun trains and evaluates nothing and prints the same table
+    logs2 = []
+    cells2 = compare.run(log=logs2.append, **kw)
+    assert not any(l.startswith("train ") or l.startswith("evaluate ") for l in logs2)
+    assert sum(l.startswith("reuse ") for l in logs2) == 3
+    assert cells2 == cells and logs2[-1] == table

@@ -177,3 +177,16 @@ def test_infer_core_is_jittable_end_to_end(policy):
     eager = infer(params, obs, spec, jax.random.PRNGKey(2))
     jitted = jax.jit(lambda p, o, s, r: infer(p, o, s, r))(params, obs, spec, jax.random.PRNGKey(2))
     np.testing.assert_allclose(jitted, eager, atol=1e-5)
+
+
+def test_unrolled_loops_give_the_same_actions(policy):
+    """config.unroll_loops (FPS and the Euler steps as straight-line code, for GPU latency) changes how
+    the program is built, not what it computes."""
+    config, params = policy
+    unrolled = config_from_json(config_to_json(config))
+    unrolled.unroll_loops = True
+    bundle = make_bundle(params.model, unrolled, _norm_stats(config))
+    obs, spec = _inputs(config, N=64, H=4, K=3, seed=5)
+    a = np.asarray(infer(params, obs, spec, jax.random.PRNGKey(3)))
+    b = np.asarray(infer(bundle, obs, spec, jax.random.PRNGKey(3)))
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)

@@ -6,7 +6,11 @@ deterministic function of (seed, shard index): scenes are sampled with numpy fro
 `default_rng([seed, shard])`, jax keys are `fold_in(key(seed), shard)`; only successful episodes are kept.
 
 Per recorded frame t (control step, ctrl_dt): observation before the action, then the action a_t:
-  joint_pos, gripper (opening m), tcp_pose (pos + wxyz, base frame); keypoints (tracked ground truth);
+  joint_pos, gripper (opening m), tcp_pose (pos + wxyz, base frame); qpos (the whole scene model's, for
+  replaying the episode in MuJoCo, with the env's scene rows `scene_<field>`; positions derived from MjData,
+  i.e. tcp_pose, keypoints, visibility, points, are MuJoCo's from the start of the control step's last
+  physics substep, since mj_step computes them before it integrates, so they lag qpos by sim_dt);
+  keypoints (tracked ground truth);
   visibility per camera; points: ray-cast every `points_every`-th frame and held in between (frame t
   carries the cloud of frame points_every * floor(t / points_every)); actions: the TCP pose target + g
   the primitive sent to the controller at t (docs/ARCHITECTURE.md action space).
@@ -150,9 +154,15 @@ class Collector:
         self._rollout = jax.jit(self._rollout_batch)
 
     # ------------------------------------------------------------------ metadata
+    def scene_metadata(self) -> dict:
+        """metadata['scene']: the template (its SceneConfig) and the randomised row ids (dataset.scene_metadata)."""
+        r = self.env.rows
+        return ds.scene_metadata(dataclasses.asdict(self.env.scene_config), self.env.mj_model.nq,
+                                 {"geom": r.geom, "body": r.body, "subtree": r.subtree, "dof": r.dof})
+
     def dims(self) -> dict:
         return {"T": int(self.T), "N": int(self.cfg.num_points), "M": int(self.cfg.num_keypoints),
-                "C": len(self.cams), "S": int(self.scene_lib.N_SLOT)}
+                "C": len(self.cams), "S": int(self.scene_lib.N_SLOT), **ds.scene_dims(self.scene_metadata())}
 
     def metadata(self) -> dict:
         from franka_scene import assets as A
@@ -167,6 +177,7 @@ class Collector:
             "primitives": ["random_6dof", "tool_use"],
             "episode_length": {"random_6dof": int(self.lengths[0]), "tool_use": int(self.lengths[1])},
             "units": {"length": "m", "angle": "rad", "time": "control steps of ctrl_dt s"},
+            "scene": self.scene_metadata(),
         })
 
     # ------------------------------------------------------------------ device program
@@ -317,9 +328,11 @@ class Collector:
                 kp, vis = self._labels_one(m, st.data, inf)
                 bpos, brot = st.data.xpos[self.base_body], st.data.xmat[self.base_body]
                 slot_pos = (st.data.xpos[self.slot_body] - bpos) @ brot
+                qpos = st.data.qpos
                 st, ca, act = self._control_one(t, st, ca, inf, lb, k)
                 return st, ca, {"joint_pos": jp, "gripper": gr, "tcp_pose": tcp, "keypoints": kp,
-                                "visibility": vis, "actions": act, "slot_pos": slot_pos}
+                                "visibility": vis, "actions": act, "slot_pos": slot_pos,
+                                "qpos": qpos.astype(jnp.float32)}
 
             state, carry, out = jax.vmap(per_env)(state, carry, info, lab, jax.random.split(jax.random.fold_in(kt, 1), E))
             out["points"] = pts.astype(jnp.float16)
@@ -352,6 +365,7 @@ class Collector:
         t0 = time.perf_counter()
         params = self.sample(shard_index)
         scene = self.env.scene_from_params(params)
+        scene_fields = {k: np.asarray(v, np.float32) for k, v in scene.fields.items()}
         key = jax.random.fold_in(jax.random.key(int(self.cfg.seed)), int(shard_index))
         k_reset, k_roll = jax.random.split(key)
         lab = {k: jnp.asarray(getattr(params, k)) for k in LABEL_FIELDS}
@@ -363,11 +377,12 @@ class Collector:
         t2 = time.perf_counter()
         out["asset_kind"] = np.asarray(params.asset_kind, np.int32)
         out["seed"] = np.asarray(params.seed, np.int64)
+        out["scene_fields"] = scene_fields
         out["_time"] = {"reset": t1 - t0, "rollout": t2 - t1}
         return out
 
     def make_shard(self, shard_index: int) -> tuple[dict, dict]:
-        """(arrays of the successful episodes in schema v1, info with success counts per primitive)."""
+        """(arrays of the successful episodes in the dataset schema, info with success counts per primitive)."""
         out = self.run_shard(shard_index)
         ok = out["success"]
         keep = np.nonzero(ok)[0]
@@ -387,6 +402,8 @@ class Collector:
             "seed": out["seed"][keep].astype(np.int64),
             "target_slot": out["target_slot"][keep].astype(np.int32),
             "tool_slot": np.where(out["primitive"][keep] == prim.TOOL_USE, out["grasp_slot"][keep], -1).astype(np.int32),
+            "qpos": out["qpos"][keep].astype(np.float32),
+            **{ds.SCENE_PREFIX + k: out["scene_fields"][k][keep].astype(np.float32) for k in ds.SCENE_ROW_FIELDS},
         }
         info = {"attempts": {}, "success": {}, "time_s": out["_time"],
                 "failures": {k: int(np.sum(~np.asarray(v, bool))) for k, v in out["why"].items()

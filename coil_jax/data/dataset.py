@@ -1,4 +1,4 @@
-"""Sharded episode dataset, schema v1 (the contract is in docs/ARCHITECTURE.md).
+"""Sharded episode dataset, schema v2 (the contract is in docs/ARCHITECTURE.md).
 
 Layout of a dataset directory::
 
@@ -15,6 +15,13 @@ written. A shard file with its final name is complete even if the metadata updat
 
 The number of episodes E_i varies per shard (the collector keeps only successful episodes of a fixed batch
 of attempts), every other dim is fixed by the metadata ``dims``.
+
+Schema v2 adds what re-creates an episode in MuJoCo (coil_jax.data.render draws it): per-frame ``qpos``
+of the whole scene model and the per-env scene rows ``scene_<field>`` (the randomised model rows of
+coil_jax.sim.batch_model, which the env writes into the slot template), with ``metadata['scene']``
+naming the template (franka_scene.scene.SceneConfig) and the row ids. They are optional as a group (all
+or none): the collector always writes them, a dataset with no simulator behind it (coil_jax.data.synthetic)
+has none. A v1 dataset is refused with a DatasetError naming the schema version (re-collect it).
 
 Reader API (used by the trainer)::
 
@@ -35,13 +42,13 @@ from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 METADATA_FILE = "metadata.json"
 SHARD_RE = re.compile(r"^shard_(\d{5})\.npz$")
 
 
 class DatasetError(ValueError):
-    """A dataset file does not match schema v1; the message names the file and the field."""
+    """A dataset file does not match the schema; the message names the file and the field."""
 
 
 @dataclass(frozen=True)
@@ -75,12 +82,35 @@ FIELDS: dict[str, Field] = {
     "asset_kind": Field(("E", "S"), "int32", "-", "-", "asset id per slot (-1 = inactive)"),
     "seed": Field(("E",), "int64", "-", "-", "per-episode seed (seed, shard, env index folded)"),
 }
+# The per-env scene rows of coil_jax.sim.batch_model (its GEOM/BODY/DERIVED_* fields), each stored as
+# "scene_<name>" [E, rows, *row]. Row dims: G = randomised geoms (the slot geoms), B = randomised bodies
+# (the slot bodies), A = bodies whose subtree mass changes (the slot bodies and their ancestors, world
+# included), D = dofs of the slot bodies' free joints.
+SCENE_ROW_FIELDS: dict[str, tuple] = {
+    "geom_size": ("G", 3), "geom_pos": ("G", 3), "geom_quat": ("G", 4), "geom_rgba": ("G", 4),
+    "geom_friction": ("G", 3), "geom_rbound": ("G",), "geom_aabb": ("G", 6),
+    "body_mass": ("B",), "body_inertia": ("B", 3), "body_ipos": ("B", 3), "body_iquat": ("B", 4),
+    "body_subtreemass": ("A",), "body_invweight0": ("B", 2), "dof_invweight0": ("D",),
+}
+SCENE_PREFIX = "scene_"
+# Optional as a group: a shard holds all of these or none (see the module docstring).
+SCENE_FIELDS: dict[str, Field] = {
+    "qpos": Field(("E", "T", "Q"), "float32", "m, quat wxyz, rad", "world",
+                  "MjData.qpos of the whole scene model at the frame (before the frame's action): arm joints, "
+                  "fingers, then the slots' free joints (pos + wxyz quat); the frame's keypoints and poses "
+                  "lag it by one physics substep (mj_step computes positions before integrating)"),
+    **{SCENE_PREFIX + k: Field(("E",) + v, "float32", "MuJoCo model units", "model",
+                               f"per-env rows of MjModel.{k} (batch_model; ids in metadata scene.rows)")
+       for k, v in SCENE_ROW_FIELDS.items()},
+}
 OPTIONAL_FIELDS: dict[str, Field] = {
     "target_slot": Field(("E",), "int32", "-", "-", "slot the primitive grasped (6-DoF) or pushed (tool use)"),
     "tool_slot": Field(("E",), "int32", "-", "-", "slot of the grasped tool (-1 for random 6-DoF)"),
+    **SCENE_FIELDS,
 }
 ALL_FIELDS = {**FIELDS, **OPTIONAL_FIELDS}
 REQUIRED_DIMS = ("T", "N", "M", "C", "S")
+SCENE_DIMS = ("Q", "G", "B", "A", "D")  # required when metadata has a "scene" entry
 REQUIRED_METADATA = ("schema_version", "dims", "fields", "shards", "cameras", "config", "seed", "code_version")
 
 
@@ -141,6 +171,11 @@ def validate_arrays(path: str, arrays: Mapping[str, np.ndarray], dims: Mapping[s
     for name in arrays:
         if name not in ALL_FIELDS:
             raise DatasetError(f"{path}: field '{name}': not in schema v{SCHEMA_VERSION}")
+    present = [k for k in SCENE_FIELDS if k in arrays]
+    if present and len(present) != len(SCENE_FIELDS):
+        missing = next(k for k in SCENE_FIELDS if k not in arrays)
+        raise DatasetError(f"{path}: field '{missing}': missing (the scene fields {present[0]}, ... are "
+                           "present, and the group is all or none)")
     num = int(np.shape(arrays["length"])[0]) if np.ndim(arrays["length"]) == 1 else -1
     if num < 0:
         raise DatasetError(f"{path}: field 'length': expected shape [E], got {np.shape(arrays['length'])}")
@@ -156,8 +191,8 @@ def validate_arrays(path: str, arrays: Mapping[str, np.ndarray], dims: Mapping[s
     if num and (length.min() < 1 or length.max() > int(dims["T"])):
         raise DatasetError(f"{path}: field 'length': values must lie in [1, T={dims['T']}], "
                            f"got [{length.min()}, {length.max()}]")
-    for name in ("points", "keypoints", "joint_pos", "gripper", "tcp_pose", "actions"):
-        if num and not np.all(np.isfinite(arrays[name])):
+    for name in ("points", "keypoints", "joint_pos", "gripper", "tcp_pose", "actions", "qpos"):
+        if num and name in arrays and not np.all(np.isfinite(arrays[name])):
             raise DatasetError(f"{path}: field '{name}': contains NaN or inf")
     if num and not np.all(np.isin(arrays["primitive"], (0, 1))):
         raise DatasetError(f"{path}: field 'primitive': values must be 0 or 1")
@@ -174,7 +209,7 @@ def validate_metadata(path: str, meta: Mapping) -> None:
     if meta["schema_version"] != SCHEMA_VERSION:
         raise DatasetError(f"{path}: field 'schema_version': this code reads schema v{SCHEMA_VERSION}, "
                            f"the dataset is v{meta['schema_version']}")
-    for d in REQUIRED_DIMS:
+    for d in REQUIRED_DIMS + (SCENE_DIMS if meta.get("scene") else ()):
         if not isinstance(meta["dims"].get(d), int) or meta["dims"][d] <= 0:
             raise DatasetError(f"{path}: field 'dims.{d}': missing or not a positive int")
     for name, f in FIELDS.items():
@@ -260,18 +295,63 @@ class Dataset:
                     for k in (fields or FIELDS)}
         return {k: np.concatenate(v, 0) for k, v in parts.items()}
 
+    @staticmethod
+    def _episode(arrays: Mapping[str, np.ndarray], e: int) -> dict[str, np.ndarray]:
+        n = int(arrays["length"][e])
+        return {k: (v[e, :n] if ALL_FIELDS[k].shape[1:2] == ("T",) else v[e]) for k, v in arrays.items()}
+
     def episodes(self) -> Iterator[dict[str, np.ndarray]]:
         """One dict per episode; per-frame fields trimmed to the episode length."""
         for i in range(len(self.shards)):
             arrays = self.load_shard(i)
             for e in range(arrays["length"].shape[0]):
-                n = int(arrays["length"][e])
-                yield {k: (v[e, :n] if ALL_FIELDS[k].shape[1:2] == ("T",) else v[e]) for k, v in arrays.items()}
+                yield self._episode(arrays, e)
+
+    def episode(self, index: int) -> dict[str, np.ndarray]:
+        """Episode `index` (0-based over all shards, in shard order), loading only its shard."""
+        if not 0 <= index < self.num_episodes:
+            raise IndexError(f"{self.root}: episode {index} out of range [0, {self.num_episodes})")
+        for i, s in enumerate(self.shards):
+            if index < s["num_episodes"]:
+                return self._episode(self.load_shard(i), index)
+            index -= s["num_episodes"]
+        raise AssertionError("unreachable")
+
+
+def scene_metadata(scene_config: Mapping, nq: int, rows: Mapping[str, Sequence[int]],
+                   base_body: str = "fr3_link0") -> dict:
+    """metadata['scene']: how to rebuild an episode's MuJoCo model.
+
+    scene_config: the franka_scene.scene.SceneConfig of the template (as a dict); nq: its qpos size;
+    rows: the batch_model.FieldRows ids {'geom', 'body', 'subtree', 'dof'}. The model of episode e is the
+    template built from scene_config with the episode's scene_<field> rows written at these ids.
+    """
+    return {"template": "franka_scene.scene.build_scene_model(SceneConfig(**scene_config))",
+            "scene_config": json.loads(json.dumps(dict(scene_config))), "nq": int(nq),
+            "rows": {k: [int(i) for i in np.asarray(rows[k]).reshape(-1)] for k in ("geom", "body", "subtree", "dof")},
+            "fields": list(SCENE_ROW_FIELDS), "base_body": base_body}
+
+
+def scene_dims(scene: Mapping) -> dict:
+    """The SCENE_DIMS sizes of a scene_metadata entry."""
+    r = scene["rows"]
+    return {"Q": int(scene["nq"]), "G": len(r["geom"]), "B": len(r["body"]), "A": len(r["subtree"]),
+            "D": len(r["dof"])}
+
+
+def episode_scene_fields(episode: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The batch_model scene rows of one episode (a dict from `Dataset.episodes()`), keyed by model field."""
+    missing = [k for k in SCENE_FIELDS if k not in episode]
+    if missing:
+        raise DatasetError(f"episode: field '{missing[0]}': missing (a dataset without the scene fields, "
+                           "e.g. synthetic, cannot be replayed in MuJoCo)")
+    return {k: np.asarray(episode[SCENE_PREFIX + k]) for k in SCENE_ROW_FIELDS}
 
 
 def make_metadata(dims: Mapping[str, int], *, cameras: Mapping, config: Mapping, seed: int,
                   extra: Mapping | None = None) -> dict:
-    """Fresh metadata (no shards yet). `config` must be JSON-able (the collection config)."""
+    """Fresh metadata (no shards yet). `config` must be JSON-able (the collection config); `extra` may
+    carry a "scene" entry (`scene_metadata`), then dims must include SCENE_DIMS."""
     meta = {
         "schema_version": SCHEMA_VERSION,
         "dims": {k: int(v) for k, v in dims.items()},

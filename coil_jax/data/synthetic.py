@@ -1,4 +1,5 @@
-"""A tiny synthetic dataset in schema v1 (no simulator), for trainer tests and smoke runs.
+"""A tiny synthetic dataset in the dataset schema (no simulator, so none of the optional scene fields
+`qpos` / `scene_*`: it cannot be replayed in MuJoCo), for trainer tests and smoke runs.
 
 Each episode: a table (static grid of points) and one rigid object (a blob of points) that slides from a
 random start to a random goal on the table while turning about z, along a smooth ease-in-out path.
@@ -106,7 +107,7 @@ def make_episode(rng: np.random.Generator, T: int, N: int, M: int, C: int, S: in
 def make_synthetic_dataset(root: str, num_episodes: int = 8, episodes_per_shard: int = 4, T: int = 24,
                            N: int = 64, M: int = 8, C: int = 2, S: int = 7, min_length: int | None = None,
                            seed: int = 0) -> str:
-    """Writes a schema-v1 dataset of `num_episodes` synthetic episodes into `root`; returns root."""
+    """Writes a dataset of `num_episodes` synthetic episodes into `root`; returns root."""
     dims = {"T": T, "N": N, "M": M, "C": C, "S": S}
     min_length = max(2, T // 2) if min_length is None else min_length
     config = dict(kind="synthetic", num_episodes=num_episodes, episodes_per_shard=episodes_per_shard,

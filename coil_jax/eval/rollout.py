@@ -176,11 +176,14 @@ class Evaluator:
 
     def run_oracle(self, batch: Batch, key=None) -> dict:
         """Oracle rollout. Returns numpy: keypoints [E, T, M, 3] (ground truth; plus the final frame), tcp
-        [E, T, 3], actions [E, T, 10], qpos [E, T, nq], length [E], kp_slot [E, M], success [E], parts."""
+        [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before its action, like
+        keypoints) and qpos_end [E, nq] (after the last action), gripper [E, T] (the opening at frame t, m),
+        length [E], kp_slot [E, M], success [E], parts."""
         key = jax.random.key(batch.seed + 1) if key is None else key
         t0 = time.perf_counter()
         rec, ok, parts, grasp_ok = self._oracle(batch.state, batch.lab, batch.info, key)
-        out = jax.tree_util.tree_map(np.asarray, rec)
+        out = _align_qpos(jax.tree_util.tree_map(np.asarray, rec), batch)
+        out["gripper"] = out["qpos"][..., 7] + out["qpos"][..., 8]  # finger joints: the opening (proprio[7])
         out["success"] = np.asarray(ok)
         out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
         out["grasp_ok"] = np.asarray(grasp_ok)
@@ -292,7 +295,10 @@ class Evaluator:
         e.g. an end-effector path); `specs` still define the tracked keypoints and the tracking error.
         policy_id: hashable key of the compiled program cache (default id(policy_fn)).
         Returns numpy: success [E], tracking_error [E] (m), parts, and records keypoints / tracked [E, T, K, 3],
-        visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq], spec_targets [E, H, K, 3]."""
+        visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before
+        its action, like keypoints; qpos_end [E, nq] after the last), spec_targets [E, H, K, 3] with
+        spec_step_mask / spec_keypoint_mask, and scene_fields (the batch's per-env model rows, numpy
+        [E, ...]): with the env's template they rebuild each episode's MuJoCo model (coil_jax.data.render)."""
         if len(specs) != batch.num_envs:
             raise ValueError(f"specs: expected {batch.num_envs} specs (one per env), got {len(specs)}")
         key = jax.random.key(batch.seed + 2) if key is None else key
@@ -319,7 +325,8 @@ class Evaluator:
             run = self._policy_cache[pid]
         t0 = time.perf_counter()
         rec, ok, parts, te = run(batch.state, batch.lab, batch.info, spec_batch, cond_batch, extra, kp_idx, key)
-        out = jax.tree_util.tree_map(np.asarray, rec)
+        out = _align_qpos(jax.tree_util.tree_map(np.asarray, rec), batch)
+        out["scene_fields"] = {k: np.asarray(v) for k, v in batch.scene.fields.items()}
         out["success"] = np.asarray(ok)
         out["tracking_error"] = np.asarray(te)
         out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
@@ -330,12 +337,25 @@ class Evaluator:
         return out
 
 
+def _align_qpos(rec: dict, batch: Batch) -> dict:
+    """The scans record qpos after each step's action; shift it so qpos[:, t] is the state at frame t
+    (before action t, the frame keypoints[:, t] and tcp[:, t] describe) and keep the last as qpos_end."""
+    after = rec["qpos"]
+    rec["qpos_end"] = after[:, -1]
+    rec["qpos"] = np.concatenate([np.asarray(batch.state.data.qpos)[:, None].astype(after.dtype), after[:, :-1]], 1)
+    return rec
+
+
 # ---------------------------------------------------------------------------------------------- evaluation
+ORACLE_CACHE_KEYS = ("keypoints", "length", "kp_slot", "success", "actions", "tcp", "gripper")
+
+
 def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache_dir: str | None = None):
     """Yield (batch, oracle) for ceil(episodes / num_envs) batches (batch i uses seed * 1000 + i).
 
-    With cache_dir, the oracle's records (keypoints, length, kp_slot, success) are stored as npz and reused:
-    every policy and granularity of an experiment is evaluated on the same scenes and the same oracle tracks.
+    With cache_dir, the oracle's records (ORACLE_CACHE_KEYS) are stored as npz and reused: every policy and
+    granularity of an experiment is evaluated on the same scenes and the same oracle tracks (a cache file
+    missing one of the keys, written by an older version, is recomputed).
     """
     import os
 
@@ -344,15 +364,16 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
         bseed = int(seed) * 1000 + i
         batch = ev.make_batch(bseed, num_envs)
         path = None if cache_dir is None else os.path.join(cache_dir, f"oracle_{ev.task.name}_{bseed}_{num_envs}.npz")
+        oracle = None
         if path is not None and os.path.exists(path):
             with np.load(path) as z:
-                oracle = {k: z[k] for k in z.files}
-        else:
+                if all(k in z.files for k in ORACLE_CACHE_KEYS):
+                    oracle = {k: z[k] for k in z.files}
+        if oracle is None:
             oracle = ev.run_oracle(batch)
             if path is not None:
                 os.makedirs(cache_dir, exist_ok=True)
-                keep = ("keypoints", "length", "kp_slot", "success", "actions", "tcp")
-                np.savez_compressed(path + ".tmp.npz", **{k: oracle[k] for k in keep})
+                np.savez_compressed(path + ".tmp.npz", **{k: oracle[k] for k in ORACLE_CACHE_KEYS})
                 os.replace(path + ".tmp.npz", path)
         yield batch, oracle
 
@@ -366,14 +387,14 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict plus
     per-episode arrays (success, tracking_error, oracle_success) and, with keep_records, the rollout
     records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
-    extra_fn(oracle) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
+    extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
     succ, te, oracle_ok, records = [], [], [], []
     for i, (batch, oracle) in enumerate(oracle_batches(ev, episodes, num_envs, seed, cache_dir)):
         specs = specs_lib.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], granularity,
                                      seed=seed * 1000 + i)
         cond = None if cond_spec_fn is None else cond_spec_fn(oracle, specs)
-        extra = None if extra_fn is None else extra_fn(oracle)
+        extra = None if extra_fn is None else extra_fn(oracle, specs)
         res = ev.run_policy(batch, policy_fn, specs, key=jax.random.key(seed * 1000 + i), policy_id=policy_id,
                             cond_specs=cond, extra=extra)
         succ.append(res["success"])

@@ -48,6 +48,10 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.tau_beta_a = 1.5  # tau ~ Beta(1.5, 1.0)
     c.tau_beta_b = 1.0
 
+    # Unroll the two sequential loops (farthest-point sampling, the Euler steps) into straight-line code:
+    # identical results, longer compiles; meant for GPU latency (fewer launches and host round trips).
+    c.unroll_loops = False
+
     # Compute dtype of activations; parameters stay float32.
     c.dtype = "float32"
 

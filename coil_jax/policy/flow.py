@@ -38,10 +38,11 @@ def flow_matching_loss(velocity_fn, actions, rng, action_mask=None, tau_beta=(1.
     return loss, {"tau_mean": jnp.mean(tau), "target_sq": jnp.mean(target ** 2)}
 
 
-def euler_integrate(velocity_fn, x0, num_steps: int):
+def euler_integrate(velocity_fn, x0, num_steps: int, unroll: bool = False):
     """x(1) from x(0) = x0 by Euler steps: x += dt v(x, tau), tau = i dt, dt = 1/num_steps.
 
     velocity_fn(x [B, ...], tau [B]) -> [B, ...]. Works in x0's dtype (float64 when x64 is enabled).
+    unroll: one straight-line program instead of a loop (same result; lets XLA fuse across steps).
     """
     dt = 1.0 / num_steps
     B = x0.shape[0]
@@ -50,7 +51,7 @@ def euler_integrate(velocity_fn, x0, num_steps: int):
         tau = jnp.full((B,), i * dt, x.dtype)
         return x + dt * velocity_fn(x, tau).astype(x.dtype)
 
-    return jax.lax.fori_loop(0, num_steps, body, x0)
+    return jax.lax.fori_loop(0, num_steps, body, x0, unroll=bool(unroll))
 
 
 def loss(model, params, obs, spec, actions, rng, action_mask=None):
@@ -76,4 +77,5 @@ def sample_from_noise(model, params, obs, spec, x0, num_steps: int | None = None
     """As `sample`, from given A^0 = x0 [B, Ta, A] (lets `infer` draw per-sample noise)."""
     num_steps = model.config.num_sampling_steps if num_steps is None else num_steps
     cond = model.apply(params, obs, spec, False, method="encode")
-    return euler_integrate(lambda x, tau: model.apply(params, cond, x, tau, method="velocity"), x0, num_steps)
+    return euler_integrate(lambda x, tau: model.apply(params, cond, x, tau, method="velocity"), x0, num_steps,
+                           model.config.get("unroll_loops", False))

@@ -289,3 +289,22 @@ def load_policy(checkpoint_dir, *, num_steps: int | None = None,
     params = make_bundle(model_params, model_cfg, {k: np.asarray(v) for k, v in norm_stats.items()})
     return LoadedPolicy(params=params, config=config, model_config=model_cfg, norm_stats=dict(norm_stats),
                         infer=make_infer(model_cfg, num_steps))
+
+
+def random_policy(seed: int = 0, preset: str = "tiny") -> LoadedPolicy:
+    """An untrained policy of the `preset` model config with identity normalisation (pipeline smoke tests:
+    `--checkpoint=random` of experiments.evaluate / experiments.compare)."""
+    from coil_jax.policy.config import model_config
+    from coil_jax.policy.model import init_params
+
+    cfg = model_config(preset)
+    variables = init_params(cfg, jax.random.key(seed))
+    stats = {"action_mean": np.zeros(10), "action_std": np.ones(10), "proprio_mean": np.zeros(cfg.proprio_dim),
+             "proprio_std": np.ones(cfg.proprio_dim)}
+    return LoadedPolicy(params=make_bundle(variables, cfg, stats), config=cfg, model_config=cfg,
+                        norm_stats=stats, infer=make_infer(cfg))
+
+
+def load_policy_or_random(checkpoint_dir: str, seed: int = 0) -> LoadedPolicy:
+    """`load_policy(checkpoint_dir)`, or `random_policy(seed)` for checkpoint_dir == "random"."""
+    return random_policy(seed) if checkpoint_dir == "random" else load_policy(checkpoint_dir)

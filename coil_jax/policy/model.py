@@ -125,7 +125,8 @@ class COILPolicy(nn.Module):
         tok = jnp.concatenate([ut, ct], axis=1)  # [B, H+1, K, D]
         time_mask = jnp.concatenate([jnp.ones((B, 1), bool), step_mask], axis=1)  # [B, H+1]
         pt_feat = self.x_encoder(obs.points)  # [B, N, D]
-        ctx, ctx_mask, _ = tokenize(obs.points, pts_mask, pt_feat, c.num_context_tokens, c.knn_k)
+        ctx, ctx_mask, _ = tokenize(obs.points, pts_mask, pt_feat, c.num_context_tokens, c.knn_k,
+                                  c.get("unroll_loops", False))
 
         tok_mask = time_mask[:, :, None] & kp_mask[:, None, :]  # [B, H+1, K]
         if c.spatio_temporal:

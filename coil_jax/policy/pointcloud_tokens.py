@@ -18,10 +18,12 @@ import jax
 import jax.numpy as jnp
 
 
-def farthest_point_sampling(points, mask, num_samples: int):
+def farthest_point_sampling(points, mask, num_samples: int, unroll: bool = False):
     """Indices of `num_samples` farthest-point-sampled valid points.
 
     points: [B, N, 3], mask: [B, N] bool. Returns (idx [B, M] int32, token_mask [B, M] bool).
+    unroll: unroll the sequential loop (same result; on a GPU a rolled loop costs a host round trip and a
+    few small kernel launches per iteration).
     """
     points = points.astype(jnp.float32)
     B, N, _ = points.shape
@@ -40,7 +42,7 @@ def farthest_point_sampling(points, mask, num_samples: int):
         nxt = jnp.where(jnp.max(min_d, axis=-1) > 0, jnp.argmax(min_d, axis=-1), first).astype(jnp.int32)
         return idx.at[:, i].set(nxt), min_d
 
-    idx, _ = jax.lax.fori_loop(1, num_samples, body, (idx, min_d))
+    idx, _ = jax.lax.fori_loop(1, num_samples, body, (idx, min_d), unroll=bool(unroll))
     n_valid = jnp.sum(mask, axis=-1)
     token_mask = jnp.arange(num_samples)[None, :] < n_valid[:, None]
     return idx, token_mask
@@ -64,9 +66,9 @@ def knn_max_pool(points, mask, features, centre_idx, k: int):
     return centres, jnp.max(f, axis=2)
 
 
-def tokenize(points, mask, features, num_tokens: int, k: int):
+def tokenize(points, mask, features, num_tokens: int, k: int, unroll: bool = False):
     """FPS + kNN max-pool. Returns (tokens [B, M, D], token_mask [B, M], centres [B, M, 3])."""
-    idx, token_mask = farthest_point_sampling(points, mask, num_tokens)
+    idx, token_mask = farthest_point_sampling(points, mask, num_tokens, unroll)
     centres, pooled = knn_max_pool(points, mask, features, idx, k)
     # Invalid tokens (no valid point at all) would hold finfo.min; zero them to keep LayerNorm finite.
     pooled = jnp.where(token_mask[..., None], pooled, 0)

@@ -36,7 +36,7 @@ def default_config() -> ml_collections.ConfigDict:
     # franka_scene.scene.SceneConfig's for the full scene, 12 / unlimited for the reference). MJX evaluates
     # every candidate pair every step; max_geom_pairs keeps the nearest pairs per collision function and
     # max_contact_points the deepest contacts per condim, so together they set MJX's cost.
-    # Full-scene values from the H100 sweep at E = 4096 (benchmarks/bench_sim.py --sweep): 64 / 40
+    # Full-scene values from the H100 sweep at E = 4096 (benchmarks/bench_sim.py --variant): 64 / 40
     # (SceneConfig's) ran at 0.18x the reference, 32 / 16 at 0.31x with the same resting-object drift and
     # no NaN; 24 / 12 let resting objects slide (41 mm). nefc (set by max_contact_points) dominates.
     c.solver.max_contact_points = 32
