@@ -21,7 +21,6 @@ import time
 import coil_jax  # noqa: E402  (platform flags before jax initialises)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import ml_collections  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
@@ -113,13 +112,13 @@ def scene_config(name: str, overrides: dict | None = None):
     Playground's)."""
     cfg = default_config() if name == "full" else reference_config()
     for key, value in (overrides or {}).items():
-        node, *path = key.split(".")
+        *path, leaf = key.split(".")
         parent = cfg
-        for part in [node, *path][:-1]:
+        for part in path:
             if part not in parent:
-                parent[part] = ml_collections.ConfigDict()
+                raise KeyError(f"--variant key {key!r} is not in the env config")
             parent = parent[part]
-        leaf = [node, *path][-1]
+        # scene_config holds only overrides (SceneConfig checks their names when the Env builds it)
         if leaf not in parent and parent is not cfg.scene_config:
             raise KeyError(f"--variant key {key!r} is not in the env config")
         parent[leaf] = value

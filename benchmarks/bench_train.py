@@ -8,7 +8,7 @@ Training: the jitted data-parallel step of `coil_jax.train.loop` on a random bat
 of the program before backend optimisation: forward, backward and optimizer, no rematerialisation) and
 divided by the measured step time and by the card's *measured* bf16 matrix rate (a large matmul timed in
 the same run), giving model FLOPs utilisation. The compiled program's own count is reported beside it (on
-the GPU it omits the matmuls run as cuBLAS custom calls).
+the GPU it came out 5.4x lower, likely without the matmuls run as cuBLAS custom calls).
 
 Inference: `coil_jax.infer` at batch 1 for the Sparse (5 keypoints x 5 steps), Medium (8 x 12) and Dense
 (32 x 32) specs with 16 Euler steps, median wall time of repeated calls (host checks and padding included,
@@ -101,9 +101,9 @@ def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_
     lowered = step.lower(state, batch, norm, lr)
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    # Model FLOPs come from the program as written (before XLA's backend passes): on the GPU the compiled
-    # program's cost analysis leaves out the matmuls XLA hands to cuBLAS as custom calls (5.4x too low for
-    # the default model on an H100), so it would understate MFU. Both are reported.
+    # Model FLOPs come from the program as written (before XLA's backend passes): on an H100 the compiled
+    # program's count was 5.4x below it for the default model (likely the matmuls run as cuBLAS custom calls
+    # are not counted; on the CPU the two agree), so it would understate MFU. Both are reported.
     flops = _cost_flops(lowered)
     compiled_flops = _cost_flops(compiled)
     for _ in range(2):  # warm-up

@@ -67,16 +67,15 @@ Q_Z_TO_Y = np.array([_C45, -_C45, 0.0, 0.0])  # rotation about x by -90 deg: loc
 # small rotation helpers (wxyz quaternions)
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """(4,) wxyz quaternion -> (3, 3) rotation matrix."""
+    """[..., 4] wxyz quaternion(s), any norm -> [..., 3, 3] rotation matrices."""
     q = np.asarray(q, dtype=float)
-    if q[0] == 1.0 and not q[1:].any():
+    if q.shape == (4,) and q[0] == 1.0 and not q[1:].any():  # the common case of a geom's identity pose
         return _EYE3.copy()
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
 def mat_to_quat(r: np.ndarray) -> np.ndarray:

@@ -690,16 +690,6 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
 
 
-def _quat_to_mat_batch(q: np.ndarray) -> np.ndarray:
-    """[..., 4] wxyz -> [..., 3, 3]."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
-
-
 def free_body_invweight0(mass, inertia, ipos, iquat, quat, armature=None) -> tuple[np.ndarray, np.ndarray]:
     """body_invweight0 [..., 2] and dof_invweight0 [..., 6] of free bodies hanging off the world, computed
     the way mj_setConst does (at qpos0 = the given pose), vectorised over any leading axes.
@@ -715,8 +705,8 @@ def free_body_invweight0(mass, inertia, ipos, iquat, quat, armature=None) -> tup
     """
     mass = np.asarray(mass, float)
     c = np.asarray(ipos, float)
-    rot = _quat_to_mat_batch(np.asarray(quat, float))
-    qi = _quat_to_mat_batch(np.asarray(iquat, float))
+    rot = A.quat_to_mat(quat)
+    qi = A.quat_to_mat(iquat)
     i_b = qi @ (np.asarray(inertia, float)[..., :, None] * np.swapaxes(qi, -1, -2))
     cx = _skew(c)
     eye = np.broadcast_to(np.eye(3), rot.shape)

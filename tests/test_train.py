@@ -18,9 +18,10 @@ import optax
 import pytest
 
 from coil_jax.data.dataset import Dataset
-from coil_jax.data.synthetic import GRASP_HEIGHT, _rot_to_quat, make_synthetic_dataset
+from coil_jax.data.synthetic import GRASP_HEIGHT, make_synthetic_dataset
 from coil_jax.train import augment, checkpoints, loop, normalize, optim
 from coil_jax.train.sampler import Sampler
+from franka_scene import assets
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -111,7 +112,7 @@ def test_proprio_rot6d_is_first_two_columns():
     rng = np.random.default_rng(0)
     A = np.linalg.qr(rng.normal(size=(5, 3, 3)))[0]
     R = A * np.sign(np.linalg.det(A))[:, None, None]
-    q = _rot_to_quat(R) * rng.uniform(0.5, 2.0, (5, 1))  # not unit length
+    q = np.stack([assets.mat_to_quat(r) for r in R]) * rng.uniform(0.5, 2.0, (5, 1))  # not unit length
     r6 = normalize.quat_to_rot6d(q)
     np.testing.assert_allclose(r6, np.concatenate([R[:, :, 0], R[:, :, 1]], -1), atol=1e-12)
     p = normalize.proprio_features(rng.normal(size=(5, 7)), rng.normal(size=(5, 1)),

@@ -19,6 +19,7 @@ import numpy as np
 
 from coil_jax.data import dataset as ds
 from coil_jax.train.normalize import quat_to_rot6d
+from franka_scene import assets as A
 
 GRASP_HEIGHT = 0.1
 
@@ -27,30 +28,6 @@ def _rz(yaw):
     c, s = np.cos(yaw), np.sin(yaw)
     z, o = np.zeros_like(yaw), np.ones_like(yaw)
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
-def _rot_to_quat(R):
-    """[..., 3, 3] proper rotations -> quaternions (w, x, y, z) with w >= 0 (via the largest diagonal)."""
-    R = np.asarray(R, np.float64)
-    flat = R.reshape(-1, 3, 3)
-    out = np.zeros((flat.shape[0], 4))
-    for i, m in enumerate(flat):
-        tr = np.trace(m)
-        if tr > 0:
-            s = np.sqrt(tr + 1.0) * 2
-            q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-            q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-        elif m[1, 1] > m[2, 2]:
-            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-            q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-        else:
-            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-            q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-        q = np.asarray(q)
-        out[i] = q if q[0] >= 0 else -q
-    return out.reshape(R.shape[:-2] + (4,))
 
 
 def make_episode(rng: np.random.Generator, T: int, N: int, M: int, C: int, S: int, min_length: int):
@@ -78,7 +55,7 @@ def make_episode(rng: np.random.Generator, T: int, N: int, M: int, C: int, S: in
 
     down = np.diag([1.0, -1.0, -1.0])  # Rx(pi)
     tcp_R = R @ down
-    tcp_quat = _rot_to_quat(tcp_R)
+    tcp_quat = np.stack([A.mat_to_quat(r) for r in tcp_R.reshape(-1, 3, 3)]).reshape(tcp_R.shape[:-2] + (4,))
     tcp_pos = keypoints.mean(axis=1) + np.array([0, 0, GRASP_HEIGHT])
     nxt = np.minimum(np.arange(T) + 1, L - 1)
     g = (np.arange(T) < L - 1).astype(np.float64)[:, None]
