@@ -16,6 +16,7 @@ import json
 import time
 
 import coil_jax
+import numpy as np
 
 
 def _load_config(path):
@@ -43,13 +44,23 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
     t = time.perf_counter()
     first = col.run_shard(0)                                  # compiles reset/step + the rollout
     t_first = time.perf_counter() - t
+    print(f"batch {E}: first shard {t_first:.1f} s (compile included), kept {int(first['success'].sum())}/{E}",
+          flush=True)
     rollout, reset, kept, attempts = [], [], 0, 0
+    per_prim = {name: [0, 0] for name in ("random_6dof", "tool_use")}  # kept, attempted
+    failures = {}  # success check -> attempts that failed it
     for r in range(repeats):
         out = col.run_shard(1 + r)
         rollout.append(out["_time"]["rollout"])
         reset.append(out["_time"]["reset"])
         kept += int(out["success"].sum())
         attempts += E
+        for p_id, name in enumerate(per_prim):
+            sel = np.asarray(out["primitive"]) == p_id
+            per_prim[name][0] += int(np.asarray(out["success"])[sel].sum())
+            per_prim[name][1] += int(sel.sum())
+        for k, v in out["why"].items():
+            failures[k] = failures.get(k, 0) + int(np.sum(~np.asarray(v, bool)))
     t_roll, t_reset = sum(rollout) / repeats, sum(reset) / repeats
     compile_collect = max(0.0, t_first - (t_roll + t_reset))
     # physics only: the same scenes, T env.step calls holding the ctrl, one compiled scan
@@ -73,7 +84,9 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
             "episodes_per_s": kept / repeats / t_roll, "attempts_per_s": E / t_roll,
             "ctrl_steps_per_s": steps / t_roll, "physics_ctrl_steps_per_s": steps / t_phys,
             "outside_physics": 1.0 - t_phys / t_roll, "success_rate": kept / max(attempts, 1),
-            "first_shard_success": int(first["success"].sum())}
+            "first_shard_success": int(first["success"].sum()),
+            "kept_per_primitive": {k: {"kept": v[0], "attempted": v[1]} for k, v in per_prim.items()},
+            "failed_checks": failures}
 
 
 def main():
@@ -92,6 +105,7 @@ def main():
         r = rows[-1]
         print(f"batch {E}: compile collect {r['compile_collect_s']:.1f} s, physics {r['compile_physics_s']:.1f} s",
               flush=True)
+        print(json.dumps(r), flush=True)
     print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
     print(f"{'batch':>6} {'kept ep/s':>10} {'att ep/s':>9} {'ctrl st/s':>10} {'phys st/s':>10} {'outside':>8} "
           f"{'success':>8} {'compile s':>10}")

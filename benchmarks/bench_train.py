@@ -13,6 +13,11 @@ the GPU it came out 5.4x lower, likely without the matmuls run as cuBLAS custom 
 Inference: `coil_jax.infer` at batch 1 for the Sparse (5 keypoints x 5 steps), Medium (8 x 12) and Dense
 (32 x 32) specs with 16 Euler steps, median wall time of repeated calls (host checks and padding included,
 as a deployment loop sees it), with the model's loops rolled and unrolled (`unroll_loops`), side by side.
+
+Variants, side by side in one run: `--variant 'label:key=value;...'` (training config, `model.` keys for the
+model, e.g. 'cudnn:model.attention_impl=cudnn' or 'b256:per_device_batch_size=256;model.remat=True') and
+`--infer-variant 'label:key=value;...'` (model config of the infer rows). `--profile` adds, per training
+variant and for the Dense infer rows, a device-time breakdown per model scope (benchmarks/profile.py).
 """
 from __future__ import annotations
 
@@ -25,6 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import profile as profiling
+from benchmarks.common import apply_overrides, parse_variant
+from benchmarks.flops import model_flops
 from coil_jax.policy import inference
 from coil_jax.policy.config import model_config
 from coil_jax.policy.model import COILPolicy
@@ -84,7 +92,8 @@ def identity_norm(A=10, P=17):
             "proprio_mean": np.zeros(P, np.float32), "proprio_std": np.ones(P, np.float32)}
 
 
-def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_frames: int, peak: float):
+def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_frames: int, peak: float,
+                   profile: bool = False):
     mesh = sharding.make_mesh()
     model = COILPolicy(config.model)
     tx = optim.make_optimizer(config)
@@ -101,11 +110,12 @@ def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_
     lowered = step.lower(state, batch, norm, lr)
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    # Model FLOPs come from the program as written (before XLA's backend passes): on an H100 the compiled
-    # program's count was 5.4x below it for the default model (likely the matmuls run as cuBLAS custom calls
-    # are not counted; on the CPU the two agree), so it would understate MFU. Both are reported.
-    flops = _cost_flops(lowered)
+    # Model FLOPs: matmuls + convolutions of the step's jaxpr (benchmarks/flops.py). XLA's cost analysis is
+    # reported beside it: on the GPU it misses the cuBLAS/cuDNN custom calls (the H100 runs printed 0.5 and
+    # 1.3 TFLOP for this step) and gives nothing for the lowered program; on the CPU it is a cross-check.
+    flops = model_flops(step, state, batch, norm, lr)
     compiled_flops = _cost_flops(compiled)
+    lowered_flops = _cost_flops(lowered)
     for _ in range(2):  # warm-up
         state, metrics = compiled(state, batch, norm, lr)
     jax.block_until_ready(state)
@@ -114,22 +124,34 @@ def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_
         state, metrics = compiled(state, batch, norm, lr)
     jax.block_until_ready(state)
     dt = (time.perf_counter() - t0) / steps
-    # cost_analysis counts the per-device program: scale to all devices for the global rate
     n_dev = jax.device_count()
-    return {"global_batch": B, "devices": n_dev, "compile_s": compile_s, "step_s": dt,
-            "samples_per_s": B / dt, "flops_per_step_per_device": flops,
-            "xla_compiled_flops_per_step_per_device": compiled_flops,
-            "mfu": flops / dt / peak if peak > 0 else float("nan"), "loss": float(metrics["loss"])}
+    row = {"global_batch": B, "devices": n_dev, "compile_s": compile_s, "step_s": dt,
+           "samples_per_s": B / dt, "flops_per_step_per_device": flops,
+           "xla_compiled_flops_per_step_per_device": compiled_flops, "xla_lowered_flops": lowered_flops,
+           "mfu": flops / dt / peak if peak > 0 else float("nan"), "loss": float(metrics["loss"]),
+           "params": sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state["params"]))}
+    if profile:
+        box = [state]
+
+        def call():  # threads the (donated) state through the profiled steps
+            box[0], m = compiled(box[0], batch, norm, lr)
+            return m["loss"]
+
+        row["profile"] = profiling.device_time_breakdown(call, compiled.as_text(), calls=5, depth=4)
+        _print_profile("training step", row["profile"])
+    return row
 
 
-def bench_infer(mcfg, repeats: int, num_points: int = 1024, num_steps: int = 16):
+def bench_infer(mcfg, repeats: int, num_points: int = 1024, num_steps: int = 16, label: str = "",
+                profile: bool = False, specs=tuple(SPECS)):
     from coil_jax.policy.model import init_params
 
     params = init_params(mcfg, jax.random.PRNGKey(0))
     bundle = inference.make_bundle(params, mcfg, identity_norm(mcfg.action_dim, mcfg.proprio_dim))
     rng = np.random.default_rng(1)
     rows = {}
-    for name, (K, H) in SPECS.items():
+    for name in specs:
+        K, H = SPECS[name]
         obs = {"points": (rng.uniform(-0.3, 0.3, (num_points, 3)) + [0.5, 0, 0.1]).astype(np.float32),
                "keypoints": (rng.uniform(-0.1, 0.1, (K, 3)) + [0.5, 0, 0.1]).astype(np.float32),
                "proprio": rng.normal(0, 1, (mcfg.proprio_dim,)).astype(np.float32)}
@@ -140,8 +162,25 @@ def bench_infer(mcfg, repeats: int, num_points: int = 1024, num_steps: int = 16)
         jax.block_until_ready(call())
         first = time.perf_counter() - t0
         rows[name] = {"K": K, "H": H, "first_call_s": first, "latency_ms": 1e3 * _median_time(call, repeats)}
-        print(f"infer {name} (unroll_loops={mcfg.get('unroll_loops', False)}): {rows[name]}", flush=True)
+        if profile and name == "Dense":
+            hlo = inference.make_infer(mcfg, num_steps).lower(bundle, obs, spec, key).compile().as_text()
+            rows[name]["profile"] = profiling.device_time_breakdown(call, hlo, calls=10, depth=4)
+            _print_profile(f"infer {name} ({label})", rows[name]["profile"])
+        print(f"infer {name} ({label}): latency {rows[name]['latency_ms']:.2f} ms, first call {first:.1f} s",
+              flush=True)
     return rows
+
+
+
+def _write(path, result) -> None:
+    if path:
+        with open(path, "w") as f:
+            json.dump(result, f, indent=2)
+
+
+def _print_profile(title: str, rep: dict) -> None:
+    print(f"\nprofile: {title}")
+    print(profiling.format_report(rep))
 
 
 def main():
@@ -151,46 +190,77 @@ def main():
     p.add_argument("--batch", type=int, default=None, help="per-device batch (default: the preset config's)")
     p.add_argument("--infer-model", default=None, help="model preset for infer latency (default: 'default')")
     p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--variant", action="append", default=[],
+                   help="extra training row 'label:key=value;...' (train config; model.* keys), repeatable")
+    p.add_argument("--infer-variant", action="append", default=[],
+                   help="infer row 'label:key=value;...' over the model config, repeatable "
+                        "(default: 'rolled:unroll_loops=False' and 'unrolled:unroll_loops=True')")
+    p.add_argument("--profile", action="store_true", help="device-time breakdown per model scope")
+    p.add_argument("--specs", default=",".join(SPECS), help=f"infer specs, a subset of {','.join(SPECS)}")
+    p.add_argument("--skip-train", action="store_true")
+    p.add_argument("--skip-infer", action="store_true")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     a = p.parse_args()
     coil_jax.enable_compilation_cache()
     backend = jax.default_backend()
     preset = a.preset or ("gpu" if backend == "gpu" else "cpu")
-    config = train_gpu.get_config() if preset == "gpu" else train_default.get_config()
-    if a.batch:
-        config.per_device_batch_size = a.batch
+    base = train_gpu.get_config if preset == "gpu" else train_default.get_config
     steps = a.steps or (20 if preset == "gpu" else 3)
     repeats = a.repeats or (50 if preset == "gpu" else 5)
     device = jax.devices()[0].device_kind
     peak = matmul_rate(8192 if backend == "gpu" else 1024, repeats=10 if backend == "gpu" else 3)
     print(f"device {device}: measured bf16 matmul {peak / 1e12:.1f} TFLOP/s", flush=True)
-    train_row = bench_training(config, steps, num_points=1024, num_keypoints=64, num_frames=200, peak=peak)
-    print("train:", json.dumps(train_row), flush=True)
+
+    train_rows = {}
+    for label, overrides in ([] if a.skip_train else [("default", {})] + [parse_variant(v) for v in a.variant]):
+        config = base()
+        if a.batch:
+            config.per_device_batch_size = a.batch
+        apply_overrides(config, overrides)
+        try:
+            row = bench_training(config, steps, num_points=1024, num_keypoints=64, num_frames=200, peak=peak,
+                                 profile=a.profile)
+        except Exception as e:  # noqa: BLE001 -- e.g. out of memory: record it, go on with the next row
+            row = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+        train_rows[label] = {**row, "overrides": overrides, "dtype": config.model.dtype}
+        _write(a.out, {"device": device, "train": train_rows})  # partial results survive a timeout
+        print(f"train {label}:", json.dumps({k: v for k, v in row.items() if k != "profile"}), flush=True)
+
     infer_rows = {}
-    for unroll in (False, True):  # side by side: rolled loops vs straight-line (config.unroll_loops)
-        mcfg = model_config(a.infer_model or "default")
-        mcfg.unroll_loops = unroll
-        for name, row in bench_infer(mcfg, repeats).items():
-            infer_rows[name + (" unrolled" if unroll else "")] = {**row, "unroll_loops": unroll}
+    ivariants = [parse_variant(v) for v in a.infer_variant] or [
+        ("rolled", {"unroll_loops": False}), ("unrolled", {"unroll_loops": True})]
+    for label, overrides in ([] if a.skip_infer else ivariants):
+        mcfg = apply_overrides(model_config(a.infer_model or "default"), overrides)
+        try:
+            rows = bench_infer(mcfg, repeats, label=label, profile=a.profile, specs=a.specs.split(","))
+        except Exception as e:  # noqa: BLE001
+            rows = {"error": {"K": 0, "H": 0, "error": f"{type(e).__name__}: {str(e)[:300]}"}}
+        for name, row in rows.items():
+            infer_rows[f"{name} {label}"] = {**row, "variant": label, "overrides": overrides}
+        _write(a.out, {"device": device, "train": train_rows, "infer": infer_rows})
     result = {"device": device, "backend": backend, "preset": preset, "measured_bf16_matmul_flops": peak,
-              "model_dtype": config.model.dtype, "train": train_row, "infer": infer_rows}
+              "train": train_rows, "infer": infer_rows}
 
     print(f"\ndevice: {device} ({backend}), {jax.device_count()} device(s); measured bf16 matmul "
           f"{peak / 1e12:.1f} TFLOP/s")
-    print("| model | global batch | step (ms) | samples/s | model GFLOP/step/device | MFU | "
+    print("| training variant | params | global batch | step (ms) | samples/s | model GFLOP/step/device | MFU | "
           "XLA-compiled GFLOP | compile (s) |")
-    print("|---|---|---|---|---|---|---|---|")
-    t = train_row
-    print(f"| {preset} ({config.model.dtype}) | {t['global_batch']} | {1e3 * t['step_s']:.1f} | "
-          f"{t['samples_per_s']:.0f} | {t['flops_per_step_per_device'] / 1e9:.1f} | {100 * t['mfu']:.1f}% | "
-          f"{t['xla_compiled_flops_per_step_per_device'] / 1e9:.1f} | {t['compile_s']:.1f} |")
-    print("\n| infer spec (K x H) | latency (ms, batch 1, 16 flow steps) | first call (s) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for label, t in train_rows.items():
+        if "error" in t:
+            print(f"| {label} | {t['error'][:80]} |")
+            continue
+        print(f"| {label} ({t['dtype']}) | {t['params'] / 1e6:.1f} M | {t['global_batch']} | {1e3 * t['step_s']:.1f} | "
+              f"{t['samples_per_s']:.0f} | {t['flops_per_step_per_device'] / 1e9:.1f} | {100 * t['mfu']:.1f}% | "
+              f"{t['xla_compiled_flops_per_step_per_device'] / 1e9:.1f} | {t['compile_s']:.1f} |")
+    print("\n| infer spec (K x H), variant | latency (ms, batch 1, 16 flow steps) | first call (s) |")
     print("|---|---|---|")
     for name, r in infer_rows.items():
+        if "error" in r:
+            print(f"| {name} | {r['error'][:80]} | |")
+            continue
         print(f"| {name} ({r['K']} x {r['H']}) | {r['latency_ms']:.2f} | {r['first_call_s']:.1f} |")
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(result, f, indent=2)
+    _write(a.out, result)
 
 
 if __name__ == "__main__":

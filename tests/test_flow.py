@@ -162,10 +162,10 @@ def test_sampler_runs_encoder_once_and_head_per_step(tiny, monkeypatch):
     jaxpr = jax.make_jaxpr(lambda p, o, s, r: flow.sample(model, p, o, s, r, num_steps=16))(
         params, obs, spec, jax.random.PRNGKey(0)).jaxpr
     assert calls == {"encode": 1, "velocity": 1}  # one trace each: encode outside, the head in the loop body
-    # The Euler loop is the top-level loop whose body holds the UNet's convolutions; the encoder
-    # (kNN top_k, the FPS loop, attention softmax) must not be inside it.
+    # The Euler loop is the top-level loop whose body holds the UNet's convolutions (matmuls: unet.Conv1d);
+    # the encoder (kNN top_k, the FPS loop, attention softmax) must not be inside it.
     inner = lambda e: [n for sub in jax.extend.core.jaxprs_in_params(e.params) for n in _primitives(sub)]  # noqa: E731
-    euler = [e for e in jaxpr.eqns if e.primitive.name in ("scan", "while") and "conv_general_dilated" in inner(e)]
+    euler = [e for e in jaxpr.eqns if e.primitive.name in ("scan", "while") and "dot_general" in inner(e)]
     assert len(euler) == 1
     body = inner(euler[0])
     assert "top_k" not in body and "while" not in body and "scan" not in body and "reduce_max" not in body

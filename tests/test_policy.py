@@ -185,3 +185,89 @@ def test_config_validation():
         validate(c)
     with pytest.raises(ValueError, match="preset"):
         model_config("huge")
+    c = model_config("tiny")
+    c.attention_impl = "cudnn"  # float32: cuDNN flash attention is bf16/fp16 only
+    with pytest.raises(ValueError, match="attention_impl"):
+        validate(c)
+    c.attention_impl = "flash"
+    with pytest.raises(ValueError, match="attention_impl"):
+        validate(c)
+
+
+def _np_masked_attention(q, k, v, kv_mask):
+    """float64 reference: q [B, Lq, N, Dh], k/v [B, Lk, N, Dh], kv_mask [B, Lk] bool."""
+    q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
+    logits = np.einsum("bqnd,bknd->bnqk", q, k) / np.sqrt(q.shape[-1])
+    logits = np.where(kv_mask[:, None, None, :], logits, -np.inf)
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    return np.einsum("bnqk,bknd->bqnd", w, v)
+
+
+def test_attention_fn_matches_float64_reference_with_extra_batch_dims():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(2, 3, 5, 2, 4)).astype(np.float32)  # extra leading batch dim, as in temporal attn
+    k = rng.normal(size=(2, 3, 6, 2, 4)).astype(np.float32)
+    v = rng.normal(size=(2, 3, 6, 2, 4)).astype(np.float32)
+    kv_mask = rng.random((2, 3, 6)) < 0.6
+    kv_mask[..., 0] = True  # at least one key per sequence
+    ref = _np_masked_attention(q.reshape(6, 5, 2, 4), k.reshape(6, 6, 2, 4), v.reshape(6, 6, 2, 4),
+                               kv_mask.reshape(6, 6)).reshape(q.shape)
+    for impl in ("flax", "xla"):
+        out = layers.attention_fn(impl)(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v),
+                                        mask=jnp.asarray(kv_mask)[..., None, None, :])
+        np.testing.assert_allclose(np.asarray(out), ref, atol=1e-5, err_msg=impl)
+
+
+def test_attention_impl_and_remat_keep_the_function():
+    """attention_impl='xla' and remat=True change how, not what, the model computes (values and grads)."""
+    base = model_config("tiny")
+    obs, spec, _ = example_batch(base, B=2, N=64, H=5, K=3)
+    spec = spec.replace(step_mask=spec.step_mask.at[1, 3:].set(False),
+                        keypoint_mask=spec.keypoint_mask.at[0, 2:].set(False))
+    params = init_params(base, jax.random.PRNGKey(0), (obs, spec))
+    x, tau = _noise_tau(jax.random.PRNGKey(1))
+
+    def run(**kw):
+        c = model_config("tiny")
+        c.update(kw)
+        model = COILPolicy(c)
+        loss = lambda p: jnp.mean(model.apply(p, obs, spec, x, tau) ** 2)  # noqa: E731
+        return jax.jit(jax.value_and_grad(loss))(params)
+
+    l0, g0 = run()
+    for kw in ({"attention_impl": "xla"}, {"remat": True}):
+        l1, g1 = run(**kw)
+        np.testing.assert_allclose(l1, l0, rtol=1e-5, err_msg=str(kw))
+        for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):
+            np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4, err_msg=str(kw))
+
+
+@pytest.mark.parametrize("k,stride,padding,T", [(5, 1, "SAME", 16), (1, 1, "SAME", 8), (3, 2, (1, 1), 16),
+                                                 (3, 2, (1, 1), 4)])
+def test_conv1d_matches_float64_direct_convolution(k, stride, padding, T):
+    from coil_jax.policy.unet import Conv1d
+
+    rng = np.random.default_rng(k + T)
+    x = rng.normal(size=(2, T, 6))
+    w, b = rng.normal(size=(k, 6, 7)), rng.normal(size=7)
+    lo, hi = ((k - 1) // 2, k - 1 - (k - 1) // 2) if padding == "SAME" else padding
+    xp = np.pad(x, ((0, 0), (lo, hi), (0, 0)))
+    t_out = (T + lo + hi - k) // stride + 1
+    ref = np.stack([np.einsum("bkc,kcf->bf", xp[:, t * stride:t * stride + k], w) for t in range(t_out)], 1) + b
+    params = {"params": {"kernel": jnp.asarray(w, jnp.float32), "bias": jnp.asarray(b, jnp.float32)}}
+    out = Conv1d(7, k, strides=stride, padding=padding).apply(params, jnp.asarray(x, jnp.float32))
+    np.testing.assert_allclose(np.asarray(out), ref, atol=1e-4)
+
+
+def test_conv1d_upsampling_equals_flax_conv_transpose():
+    import flax.linen as nn
+    from coil_jax.policy.unet import Conv1d
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 4, 6)), jnp.float32)
+    ref = nn.ConvTranspose(7, (4,), strides=(2,), padding="SAME")
+    params = ref.init(jax.random.PRNGKey(1), x)
+    params = jax.tree.map(lambda a: a + 0.1, params)  # non-zero bias too
+    out = Conv1d(7, 4, padding=(2, 2), input_dilation=2).apply(params, x)
+    assert out.shape == (2, 8, 7)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref.apply(params, x)), atol=1e-5)

@@ -9,6 +9,7 @@ import ml_collections
 
 PRESETS = ("default", "tiny")
 POSITIONAL_ENCODINGS = ("normalized", "absolute")
+ATTENTION_IMPLS = ("flax", "xla", "cudnn")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -54,6 +55,11 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
 
     # Compute dtype of activations; parameters stay float32.
     c.dtype = "float32"
+    # Attention kernel (layers.attention_fn): "flax" einsum attention, "xla" or "cudnn" (fused, GPU + bf16,
+    # prefix key masks) through jax.nn.dot_product_attention.
+    c.attention_impl = "flax"
+    # Recompute each transformer layer in the backward pass (less activation memory, more FLOPs).
+    c.remat = False
 
     # Limits for `infer` (padding buckets and validation; base frame, metres).
     c.h_max = 32
@@ -93,6 +99,11 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError(f"positional_encoding must be one of {POSITIONAL_ENCODINGS}, got {c.positional_encoding!r}")
     if c.dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {DTYPES}, got {c.dtype!r}")
+    impl = c.get("attention_impl", "flax")
+    if impl not in ATTENTION_IMPLS:
+        raise ValueError(f"attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
+    if impl == "cudnn" and c.dtype != "bfloat16":
+        raise ValueError("attention_impl='cudnn' needs dtype='bfloat16' (cuDNN flash attention is bf16/fp16)")
     if c.embed_dim % c.num_heads:
         raise ValueError(f"embed_dim ({c.embed_dim}) must be divisible by num_heads ({c.num_heads})")
     factor = 2 ** (len(c.unet_down_dims) - 1)

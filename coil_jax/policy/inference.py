@@ -231,6 +231,11 @@ class InferFn:
         actions = self._core(params, o, s, keys)
         return actions if batched else actions[0]
 
+    def lower(self, params: PolicyParams, obs, spec, rng):
+        """The jitted program for these inputs, lowered (for its HLO, cost analysis or a profile)."""
+        o, s, batched = prepare_inputs(self.config, obs, spec)
+        return self._core.lower(params, o, s, _per_sample_keys(jnp.asarray(rng), o.points.shape[0], batched))
+
 
 @functools.lru_cache(maxsize=16)
 def _infer_fn_for(config_json: str, num_steps: int | None) -> InferFn:

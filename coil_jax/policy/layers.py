@@ -6,6 +6,7 @@ Masks are boolean, True = valid; masked keys get the most negative logit (never 
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -100,15 +101,46 @@ def _key_mask(kv_mask):
     return kv_mask[..., None, None, :]
 
 
+def attention_fn(impl: str):
+    """The attention kernel of every MHA block (config.attention_impl).
+
+    "flax": flax's einsum attention (any key mask). "xla" / "cudnn": jax.nn.dot_product_attention; cuDNN
+    is the fused (flash) kernel, GPU only, bf16/fp16 only, and takes key padding as per-sequence lengths:
+    it needs *prefix* key masks (valid keys first), which is what `infer`'s bucketing and the training
+    augmentation produce (coil_jax/train/augment.py), and reads only the mask's count of valid keys.
+    """
+    if impl == "flax":
+        return nn.dot_product_attention
+    if impl not in ("xla", "cudnn"):
+        raise ValueError(f"attention_impl must be 'flax', 'xla' or 'cudnn', got {impl!r}")
+
+    def attend(query, key, value, mask=None):
+        """query [..., Lq, N, Dh], key/value [..., Lk, N, Dh], mask [..., 1, 1, Lk] bool (keys only)."""
+        lead, (lq, n, dh), lk = query.shape[:-3], query.shape[-3:], key.shape[-3]
+        q, k, v = (a.reshape((-1,) + a.shape[-3:]) for a in (query, key, value))
+        kv_mask = jnp.ones(lead + (lk,), bool) if mask is None else jnp.broadcast_to(mask[..., 0, 0, :], lead + (lk,))
+        kv_mask = kv_mask.reshape(-1, lk)
+        if impl == "cudnn":
+            out = jax.nn.dot_product_attention(
+                q, k, v, key_value_seq_lengths=jnp.sum(kv_mask, -1).astype(jnp.int32), implementation="cudnn")
+        else:
+            out = jax.nn.dot_product_attention(q, k, v, mask=kv_mask[:, None, None, :], implementation="xla")
+        return out.reshape(lead + (lq, n, dh))
+
+    return attend
+
+
 class SelfAttentionBlock(nn.Module):
     """x + MHA(LN(x)) over axis -2, keys masked by `mask`. x: [..., L, D], mask: [..., L]."""
     num_heads: int
     dtype: Dtype = jnp.float32
+    attention_impl: str = "flax"
 
     @nn.compact
     def __call__(self, x, mask):
         h = nn.LayerNorm(dtype=self.dtype, name="ln")(x)
-        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype, name="attn")(
+        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype, name="attn",
+                                            attention_fn=attention_fn(self.attention_impl))(
             h, h, mask=_key_mask(mask))
         return x + h
 
@@ -117,12 +149,14 @@ class CrossAttentionBlock(nn.Module):
     """x + MHA(LN(x), LN(ctx)), ctx keys masked. x: [B, L, D], ctx: [B, M, D], ctx_mask: [B, M]."""
     num_heads: int
     dtype: Dtype = jnp.float32
+    attention_impl: str = "flax"
 
     @nn.compact
     def __call__(self, x, ctx, ctx_mask):
         q = nn.LayerNorm(dtype=self.dtype, name="ln_q")(x)
         kv = nn.LayerNorm(dtype=self.dtype, name="ln_kv")(ctx)
-        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype, name="attn")(
+        h = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype, name="attn",
+                                            attention_fn=attention_fn(self.attention_impl))(
             q, kv, mask=_key_mask(ctx_mask))
         return x + h
 

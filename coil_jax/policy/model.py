@@ -34,6 +34,7 @@ class SpatioTemporalLayer(nn.Module):
     num_heads: int
     mlp_ratio: int
     dtype: object = jnp.float32
+    attention_impl: str = "flax"
 
     @nn.compact
     def __call__(self, tok, time_mask, kp_mask, ctx, ctx_mask):
@@ -41,17 +42,17 @@ class SpatioTemporalLayer(nn.Module):
         B, T, K, D = tok.shape
         # (1) temporal self-attention, one sequence per keypoint: [B, K, T, D].
         x = jnp.swapaxes(tok, 1, 2)
-        x = layers.SelfAttentionBlock(self.num_heads, self.dtype, name="temporal")(
+        x = layers.SelfAttentionBlock(self.num_heads, self.dtype, self.attention_impl, name="temporal")(
             x, jnp.broadcast_to(time_mask[:, None, :], (B, K, T)))
         x = jnp.swapaxes(x, 1, 2).reshape(B, T * K, D)
-        x = layers.CrossAttentionBlock(self.num_heads, self.dtype, name="cross0")(x, ctx, ctx_mask)
+        x = layers.CrossAttentionBlock(self.num_heads, self.dtype, self.attention_impl, name="cross0")(x, ctx, ctx_mask)
         x = layers.MlpBlock(self.mlp_ratio, self.dtype, name="mlp0")(x)
         # (2) spatial self-attention, one set per step: [B, T, K, D].
         x = x.reshape(B, T, K, D)
-        x = layers.SelfAttentionBlock(self.num_heads, self.dtype, name="spatial")(
+        x = layers.SelfAttentionBlock(self.num_heads, self.dtype, self.attention_impl, name="spatial")(
             x, jnp.broadcast_to(kp_mask[:, None, :], (B, T, K)))
         x = x.reshape(B, T * K, D)
-        x = layers.CrossAttentionBlock(self.num_heads, self.dtype, name="cross1")(x, ctx, ctx_mask)
+        x = layers.CrossAttentionBlock(self.num_heads, self.dtype, self.attention_impl, name="cross1")(x, ctx, ctx_mask)
         x = layers.MlpBlock(self.mlp_ratio, self.dtype, name="mlp1")(x)
         return x.reshape(B, T, K, D)
 
@@ -61,10 +62,11 @@ class SelfAttentionLayer(nn.Module):
     num_heads: int
     mlp_ratio: int
     dtype: object = jnp.float32
+    attention_impl: str = "flax"
 
     @nn.compact
     def __call__(self, x, mask):
-        x = layers.SelfAttentionBlock(self.num_heads, self.dtype, name="attn")(x, mask)
+        x = layers.SelfAttentionBlock(self.num_heads, self.dtype, self.attention_impl, name="attn")(x, mask)
         return layers.MlpBlock(self.mlp_ratio, self.dtype, name="mlp")(x)
 
 
@@ -83,12 +85,16 @@ class COILPolicy(nn.Module):
         self.step_pe_proj = nn.Dense(D, dtype=dt)
         self.current_embed = self.param("current_embed", nn.initializers.normal(0.02), (D,))
         self.proprio_encoder = layers.Mlp(D, D, dt)
+        attn = c.get("attention_impl", "flax")
+        # remat: recompute each layer's activations in the backward pass (memory for batch size)
+        st_cls = nn.remat(SpatioTemporalLayer) if c.get("remat", False) else SpatioTemporalLayer
+        sa_cls = nn.remat(SelfAttentionLayer) if c.get("remat", False) else SelfAttentionLayer
         if c.spatio_temporal:
             self.ctx_norm = nn.LayerNorm(dtype=dt)
-            self.st_layers = [SpatioTemporalLayer(c.num_heads, c.mlp_ratio, dt) for _ in range(c.num_layers)]
+            self.st_layers = [st_cls(c.num_heads, c.mlp_ratio, dt, attn) for _ in range(c.num_layers)]
         else:
-            self.temporal_layers = [SelfAttentionLayer(c.num_heads, c.mlp_ratio, dt) for _ in range(c.num_layers)]
-            self.spatial_layers = [SelfAttentionLayer(c.num_heads, c.mlp_ratio, dt) for _ in range(c.num_layers)]
+            self.temporal_layers = [sa_cls(c.num_heads, c.mlp_ratio, dt, attn) for _ in range(c.num_layers)]
+            self.spatial_layers = [sa_cls(c.num_heads, c.mlp_ratio, dt, attn) for _ in range(c.num_layers)]
             self.point_mlp = layers.Mlp(D, D, dt)
         self.out_norm = nn.LayerNorm(dtype=dt)
         self.head = ConditionalUnet1D(

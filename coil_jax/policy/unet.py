@@ -13,6 +13,45 @@ from coil_jax.policy.layers import mish, time_embedding
 Dtype = Any
 
 
+class Conv1d(nn.Module):
+    """1D convolution as one matmul over the k shifted views of the input (im2col).
+
+    x [B, T, Cin] -> [B, T_out, features]; parameters as nn.Conv's ("kernel" [k, Cin, features], "bias"),
+    padding "SAME" or (lo, hi); input_dilation 2 with padding (2, 2) and k = 4 is nn.ConvTranspose's stride-2
+    "SAME" upsampling (zeros between the inputs, the kernel unflipped), same parameters. Why not nn.Conv: the head runs at T <= 16 and, at inference, batch 1, where
+    a generic convolution kernel is latency-bound (measured on the CPU: 160 ms for one 1024-channel k = 5
+    conv at batch 1); as a GEMM of [B * T_out, k * Cin] x [k * Cin, features] it is one matmul call that
+    streams the weights once.
+    """
+    features: int
+    kernel_size: int
+    strides: int = 1
+    padding: Any = "SAME"
+    input_dilation: int = 1
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        k, s = self.kernel_size, self.strides
+        if self.input_dilation > 1:  # zeros between the inputs: [x0, 0, x1, 0, ..., x_{T-1}]
+            d = self.input_dilation
+            x = jnp.zeros((x.shape[0], (x.shape[1] - 1) * d + 1, x.shape[2]), x.dtype).at[:, ::d].set(x)
+        B, T, cin = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, cin, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        if self.padding == "SAME":  # lax's SAME: out = ceil(T / s), extra padding on the high side
+            t_out = -(-T // s)
+            total = max((t_out - 1) * s + k - T, 0)
+            lo, hi = total // 2, total - total // 2
+        else:
+            lo, hi = self.padding
+        xp = jnp.pad(x.astype(self.dtype), ((0, 0), (lo, hi), (0, 0)))
+        t_out = (T + lo + hi - k) // s + 1
+        cols = jnp.stack([xp[:, i:i + s * (t_out - 1) + 1:s] for i in range(k)], axis=2)  # [B, T_out, k, Cin]
+        y = cols.reshape(B, t_out, k * cin) @ kernel.reshape(k * cin, self.features).astype(self.dtype)
+        return y + bias.astype(self.dtype)
+
+
 class Conv1dBlock(nn.Module):
     features: int
     kernel_size: int
@@ -21,7 +60,7 @@ class Conv1dBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = nn.Conv(self.features, (self.kernel_size,), padding="SAME", dtype=self.dtype, name="conv")(x)
+        x = Conv1d(self.features, self.kernel_size, dtype=self.dtype, name="conv")(x)
         x = nn.GroupNorm(num_groups=self.n_groups, dtype=self.dtype, name="gn")(x)
         return mish(x)
 
@@ -40,8 +79,8 @@ class ConditionalResidualBlock1D(nn.Module):
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         h = scale * h + bias
         h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block1")(h)
-        res = x if x.shape[-1] == self.features else nn.Conv(
-            self.features, (1,), dtype=self.dtype, name="residual")(x)
+        res = x if x.shape[-1] == self.features else Conv1d(
+            self.features, 1, dtype=self.dtype, name="residual")(x)
         return h + res
 
 
@@ -71,18 +110,18 @@ class ConditionalUnet1D(nn.Module):
             h = block(f, f"down{i}_res1")(h, g)
             skips.append(h)
             if i < n - 1:  # stride-2 conv halves T
-                h = nn.Conv(f, (3,), strides=(2,), padding=((1, 1),), dtype=self.dtype, name=f"down{i}_pool")(h)
+                h = Conv1d(f, 3, strides=2, padding=(1, 1), dtype=self.dtype, name=f"down{i}_pool")(h)
         mid = self.down_dims[-1]
         h = block(mid, "mid_res0")(h, g)
         h = block(mid, "mid_res1")(h, g)
         for i in reversed(range(n - 1)):
             f = self.down_dims[i]
             # Upsample back to the resolution of level i, then merge its skip.
-            h = nn.ConvTranspose(self.down_dims[i + 1], (4,), strides=(2,), padding="SAME", dtype=self.dtype,
-                                 name=f"up{i}_upsample")(h)
+            h = Conv1d(self.down_dims[i + 1], 4, padding=(2, 2), input_dilation=2, dtype=self.dtype,
+                       name=f"up{i}_upsample")(h)  # = nn.ConvTranspose(.., (4,), strides=(2,), padding="SAME")
             h = jnp.concatenate([h, skips[i]], axis=-1)
             h = block(f, f"up{i}_res0")(h, g)
             h = block(f, f"up{i}_res1")(h, g)
         h = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, name="final_block")(h)
-        out = nn.Conv(self.out_dim, (1,), dtype=self.dtype, name="final_conv")(h)
+        out = Conv1d(self.out_dim, 1, dtype=self.dtype, name="final_conv")(h)
         return out.astype(jnp.float32)

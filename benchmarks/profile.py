@@ -1,0 +1,144 @@
+"""Where a compiled program spends its device time: a jax.profiler trace, aggregated per model scope.
+
+    from benchmarks import profile
+    report = profile.device_time_breakdown(lambda: compiled(*args), compiled.as_text(), calls=5)
+    print(profile.format_report(report))
+
+The trace's device kernels (GPU: one event per kernel on the device plane; CPU: the XLA thunks) carry the
+HLO instruction that launched them; the optimized HLO text maps each instruction to its `op_name`
+metadata (the jax/flax name stack, e.g. `jit(step)/transpose(jvp(COILPolicy))/st_layers_0/temporal/attn/
+dot_general`). Kernel time is summed per scope (the module path, forward and backward apart), per HLO
+instruction, and in total, and compared with the wall time of the same calls: a device busy well below the
+wall time means launch or host overhead (few, small kernels), not arithmetic, is what costs.
+"""
+from __future__ import annotations
+
+import collections
+import glob
+import os
+import re
+import shutil
+import tempfile
+import time
+import warnings
+
+import jax
+
+_WRAPPER = re.compile(r"^(?:jvp|transpose|vmap|remat|checkpoint|while|body|cond|scan)\((.*)\)$")
+# name-stack entries that are program structure, not model scopes
+_STRUCTURAL = {"while", "body", "cond", "eval_jaxpr", "checkpoint", "remat", "rematted_computation", "scan",
+               "main", "step", "step_fn", "train_step", "_core_impl"}
+# container instructions: on the CPU their event spans their body's events (double counting)
+_CONTAINERS = ("while", "conditional", "call")
+_META = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*op_name=\"([^\"]+)\"")
+
+
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """Instruction name -> op_name metadata, from an (optimized) HLO module's text."""
+    out = {}
+    for line in hlo_text.splitlines():
+        m = _META.match(line)
+        if m:
+            out[m.group(1)] = m.group(2)
+    return out
+
+
+def scope_of(op_name: str, depth: int = 3) -> str:
+    """'jit(step)/transpose(jvp(COILPolicy))/st_layers_0/temporal/attn/dot_general' ->
+    'bwd COILPolicy/st_layers_0/temporal' (depth module levels; 'fwd' / 'bwd' from the transpose)."""
+    backward = "transpose(" in op_name
+    parts = []
+    for part in op_name.split("/"):
+        while True:  # peel jit(...)/jvp(...)/transpose(...) wrappers
+            m = _WRAPPER.match(part)
+            if not m:
+                break
+            part = m.group(1)
+        if part and not part.startswith(("jit(", "pjit(")) and part not in _STRUCTURAL:  # jit(f): a program
+            parts.append(part)
+    # keep module names (the name stack), drop the primitive at the end
+    mods = parts[:-1] if len(parts) > 1 else parts
+    return ("bwd " if backward else "fwd ") + "/".join(mods[:depth]) if mods else "(other)"
+
+
+def _device_events(xspace_path: str):
+    """(kernel name, hlo_op, duration_ns) of every device-side event in a trace."""
+    from jax.profiler import ProfileData
+
+    warnings.filterwarnings("ignore", message="builtin type event_stats", category=DeprecationWarning)
+    pd = ProfileData.from_file(xspace_path)
+    gpu = [p for p in pd.planes if p.name.startswith("/device:")]
+    events = []
+    if gpu:
+        for plane in gpu:
+            for line in plane.lines:
+                if "stream" not in line.name.lower():
+                    continue  # derived lines (XLA Modules / Ops) would double count
+                for e in line.events:
+                    stats = dict(e.stats)
+                    events.append((e.name, str(stats.get("hlo_op", e.name)), float(e.duration_ns)))
+    else:  # CPU: XLA thunks on the host threads
+        for plane in pd.planes:
+            for line in plane.lines:
+                for e in line.events:
+                    stats = dict(e.stats)
+                    if "hlo_op" in stats:
+                        events.append((e.name, str(stats["hlo_op"]), float(e.duration_ns)))
+    return events
+
+
+def device_time_breakdown(call, hlo_text: str, calls: int = 5, logdir: str | None = None,
+                          depth: int = 3) -> dict:
+    """Profiles `calls` calls of `call()` (a closure around one compiled program whose optimized HLO text
+    is `hlo_text`; a closure so that a step with donated state can thread it). Returns per-call totals,
+    scopes and instructions (ms per call)."""
+    jax.block_until_ready(call())  # warm
+    own = logdir is None
+    logdir = logdir or tempfile.mkdtemp(prefix="coil_prof_")
+    try:
+        t0 = time.perf_counter()
+        with jax.profiler.trace(logdir):
+            for _ in range(calls):
+                jax.block_until_ready(call())
+        wall = (time.perf_counter() - t0) / calls
+        paths = sorted(glob.glob(os.path.join(logdir, "**", "*.xplane.pb"), recursive=True), key=os.path.getmtime)
+        if not paths:
+            raise RuntimeError(f"no .xplane.pb trace written under {logdir}")
+        events = _device_events(paths[-1])
+    finally:
+        if own:
+            shutil.rmtree(logdir, ignore_errors=True)
+    names = hlo_op_names(hlo_text)
+    by_scope, by_op, count = collections.Counter(), collections.Counter(), collections.Counter()
+    for _, hlo_op, dur in events:
+        if hlo_op.split(".")[0] in _CONTAINERS:
+            continue
+        op_name = names.get(hlo_op, hlo_op)
+        by_scope[scope_of(op_name, depth)] += dur
+        by_op[(hlo_op, op_name)] += dur
+        count[hlo_op] += 1
+    total = sum(by_scope.values())
+    by_kind = collections.Counter()  # layers folded together: st_layers_0/temporal + st_layers_1/temporal
+    for scope, t in by_scope.items():
+        by_kind[re.sub(r"_\d+(?=/|$)", "_*", scope)] += t
+    ms = lambda ns: ns / 1e6 / calls  # noqa: E731
+    return {"calls": calls, "wall_ms": 1e3 * wall, "device_busy_ms": ms(total),
+            "kernels_per_call": len(events) / calls,
+            "scopes": [{"scope": s, "ms": ms(t), "share": t / total if total else 0.0}
+                       for s, t in by_scope.most_common()],
+            "scope_kinds": [{"scope": s, "ms": ms(t), "share": t / total if total else 0.0}
+                            for s, t in by_kind.most_common()],
+            "ops": [{"hlo_op": o, "op_name": n, "ms": ms(t), "launches_per_call": count[o] / calls}
+                    for (o, n), t in by_op.most_common(40)]}
+
+
+def format_report(r: dict, top_scopes: int = 25, top_ops: int = 15) -> str:
+    lines = [f"wall {r['wall_ms']:.2f} ms/call, device busy {r['device_busy_ms']:.2f} ms/call "
+             f"({100 * r['device_busy_ms'] / max(r['wall_ms'], 1e-9):.0f}%), "
+             f"{r['kernels_per_call']:.0f} kernels/call",
+             "| scope (layers folded) | ms/call | share |", "|---|---|---|"]
+    lines += [f"| {s['scope']} | {s['ms']:.3f} | {100 * s['share']:.1f}% |" for s in r["scope_kinds"][:top_scopes]]
+    lines += ["| HLO instruction | ms/call | launches | op_name |", "|---|---|---|---|"]
+    lines += [f"| {o['hlo_op']} | {o['ms']:.3f} | {o['launches_per_call']:.0f} | {o['op_name'][-90:]} |"
+              for o in r["ops"][:top_ops]]
+    return "\n".join(lines)

@@ -1,0 +1,58 @@
+"""benchmarks.profile: op_name -> scope parsing, HLO metadata parsing, and a real CPU trace breakdown."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import profile
+from benchmarks.common import apply_overrides, parse_variant
+from coil_jax.policy.config import model_config
+
+
+def test_scope_of_peels_wrappers_and_marks_backward():
+    fwd = "jit(step_fn)/jvp(COILPolicy.encode)/st_layers_0/temporal/attn/dot_general"
+    bwd = "jit(step_fn)/transpose(jvp(COILPolicy.encode))/st_layers_1/cross0/attn/dot_general"
+    loop = "jit(_core_impl)/while/body/eval_jaxpr/COILPolicy.velocity/head/up0_res1/add"
+    assert profile.scope_of(fwd, depth=3) == "fwd COILPolicy.encode/st_layers_0/temporal"
+    assert profile.scope_of(bwd, depth=2) == "bwd COILPolicy.encode/st_layers_1"
+    assert profile.scope_of(loop, depth=3) == "fwd COILPolicy.velocity/head/up0_res1"
+
+
+def test_hlo_op_names_reads_instruction_metadata():
+    text = ('  %fusion.3 = f32[4]{0} fusion(f32[4]{0} %p), kind=kLoop, calls=%fc, '
+            'metadata={op_name="jit(f)/mlp/add" source_file="x.py" source_line=3}\n'
+            '  ROOT %dot.1 = f32[2,2]{1,0} dot(%a, %b), metadata={op_name="jit(f)/out/dot_general"}\n'
+            '  %p = f32[4]{0} parameter(0)\n')
+    assert profile.hlo_op_names(text) == {"fusion.3": "jit(f)/mlp/add", "dot.1": "jit(f)/out/dot_general"}
+
+
+def test_breakdown_of_a_cpu_program_accounts_its_scopes():
+    def f(x):
+        with jax.named_scope("big"):
+            y = jnp.tanh(x @ x)
+        with jax.named_scope("small"):
+            z = jnp.sum(y[:8, :8])
+        return z
+
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(384, 384)), jnp.float32)
+    compiled = jax.jit(f).lower(x).compile()
+    rep = profile.device_time_breakdown(lambda: compiled(x), compiled.as_text(), calls=3)
+    assert rep["calls"] == 3 and rep["device_busy_ms"] > 0 and rep["wall_ms"] > 0
+    scopes = {s["scope"]: s["ms"] for s in rep["scopes"]}
+    assert "fwd big" in scopes  # the matmul's instruction was mapped to its name scope
+    assert abs(sum(s["share"] for s in rep["scopes"]) - 1.0) < 1e-6
+    assert "ms/call" in profile.format_report(rep)
+
+
+def test_variant_overrides_reach_nested_model_keys():
+    label, kv = parse_variant("cudnn:model.attention_impl=cudnn;per_device_batch_size=256")
+    assert label == "cudnn" and kv == {"model.attention_impl": "cudnn", "per_device_batch_size": 256}
+    import ml_collections
+    cfg = ml_collections.ConfigDict({"per_device_batch_size": 128, "model": model_config("tiny")})
+    apply_overrides(cfg, kv)
+    assert cfg.model.attention_impl == "cudnn" and cfg.per_device_batch_size == 256
+    try:
+        apply_overrides(cfg, {"model.not_a_key": 1})
+    except KeyError as e:
+        assert "model.not_a_key" in str(e)
+    else:
+        raise AssertionError("unknown key accepted")
