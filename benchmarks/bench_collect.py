@@ -59,8 +59,9 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
             sel = np.asarray(out["primitive"]) == p_id
             per_prim[name][0] += int(np.asarray(out["success"])[sel].sum())
             per_prim[name][1] += int(sel.sum())
-        for k, v in out["why"].items():
-            failures[k] = failures.get(k, 0) + int(np.sum(~np.asarray(v, bool)))
+        for k, v in out["why"].items():  # boolean checks, True = passed
+            if np.asarray(v).dtype == bool:
+                failures[k] = failures.get(k, 0) + int(np.sum(~np.asarray(v)))
     t_roll, t_reset = sum(rollout) / repeats, sum(reset) / repeats
     compile_collect = max(0.0, t_first - (t_roll + t_reset))
     # physics only: the same scenes, T env.step calls holding the ctrl, one compiled scan
@@ -82,6 +83,7 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
             "repeats": repeats, "compile_collect_s": compile_collect,
             "compile_physics_s": max(0.0, t_phys_first - t_phys), "reset_s": t_reset, "rollout_s": t_roll,
             "episodes_per_s": kept / repeats / t_roll, "attempts_per_s": E / t_roll,
+            "end_to_end_episodes_per_s": kept / repeats / (t_roll + t_reset),
             "ctrl_steps_per_s": steps / t_roll, "physics_ctrl_steps_per_s": steps / t_phys,
             "outside_physics": 1.0 - t_phys / t_roll, "success_rate": kept / max(attempts, 1),
             "first_shard_success": int(first["success"].sum()),
@@ -107,13 +109,16 @@ def main():
               flush=True)
         print(json.dumps(r), flush=True)
     print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
-    print(f"{'batch':>6} {'kept ep/s':>10} {'att ep/s':>9} {'ctrl st/s':>10} {'phys st/s':>10} {'outside':>8} "
+    print(f"{'batch':>6} {'kept ep/s':>10} {'+reset':>8} {'att ep/s':>9} {'ctrl st/s':>10} {'phys st/s':>10} {'outside':>8} "
           f"{'success':>8} {'compile s':>10}")
     for r in rows:
-        print(f"{r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
+        print(f"{r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['end_to_end_episodes_per_s']:>8.2f} "
+              f"{r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
               f"{r['physics_ctrl_steps_per_s']:>10.0f} {100 * r['outside_physics']:>7.1f}% "
               f"{100 * r['success_rate']:>7.0f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f}")
-    print("ctrl st/s = env control steps per second (x ctrl_dt/sim_dt physics steps each); compile excluded.")
+    print("ctrl st/s = env control steps per second (x ctrl_dt/sim_dt physics steps each); compile excluded; "
+          "+reset = kept ep/s including the shard's scene sampling and reset (the next shard's scenes are "
+          "sampled on a host thread while the device rolls out)")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

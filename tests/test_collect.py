@@ -48,7 +48,7 @@ def test_rollout_shapes_and_success_consistent_with_motion(col, shard0):
     E, T = cfg.num_envs, col.T
     assert out["keypoints"].shape == (E, T, cfg.num_keypoints, 3)
     assert out["points"].shape == (E, T, cfg.num_points, 3)
-    assert np.all(np.isfinite(out["keypoints"])) and not out["why"]["nan"].any()
+    assert np.all(np.isfinite(out["keypoints"])) and out["why"]["no_nan"].all()
     for e in range(E):
         p = out["primitive"][e]
         kt = prim.key_times(cfg.phases, p)
@@ -109,6 +109,19 @@ def test_shard_is_deterministic(col, shard0):
     again = col.run_shard(0)
     for k in ("keypoints", "joint_pos", "actions", "success", "primitive", "qpos"):
         np.testing.assert_array_equal(again[k], shard0[k], err_msg=k)
+
+
+def test_prefetched_scenes_equal_sampling_on_demand(col):
+    """run_shard samples the next shard's scenes on a host thread: the same scenes as sampling them later."""
+    col._prefetch_scenes(7)
+    params, scene = col._take_scenes(7)
+    again = col.sample(7)
+    for name in ("qpos", "asset_kind", "seed"):
+        np.testing.assert_array_equal(np.asarray(getattr(params, name)), np.asarray(getattr(again, name)))
+    ref = col.env.scene_from_params(again)
+    for k, v in scene.fields.items():
+        np.testing.assert_array_equal(np.asarray(v), np.asarray(ref.fields[k]), err_msg=k)
+    assert "_pending" not in col.__dict__  # consumed, not reused for another index
 
 
 def test_written_shards_validate(col, made, shard0, tmp_path):

@@ -192,6 +192,12 @@ def test_config_validation():
     c.attention_impl = "flash"
     with pytest.raises(ValueError, match="attention_impl"):
         validate(c)
+    from coil_jax.policy.config import unroll_loops
+    c = model_config("tiny")
+    assert c.unroll_loops is None and unroll_loops(c) == (jax.default_backend() != "cpu")
+    c.unroll_loops = "yes"
+    with pytest.raises(ValueError, match="unroll_loops"):
+        validate(c)
 
 
 def _np_masked_attention(q, k, v, kv_mask):

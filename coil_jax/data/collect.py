@@ -31,7 +31,6 @@ import mujoco
 import numpy as np
 
 from coil_jax.data import dataset as ds
-from coil_jax.data import grasp as grasp_lib
 from coil_jax.data import labels as labels_lib
 from coil_jax.data import pointcloud
 from coil_jax.data import primitives as prim
@@ -39,7 +38,7 @@ from coil_jax.data import trajectory as tr
 
 LABEL_FIELDS = ("active", "is_tool", "support", "surface_points", "bounds", "grasp_center", "grasp_axis",
                 "grasp_close_dir", "grasp_half_length", "grasp_width", "tool_points", "tool_dirs",
-                "tool_primitive")
+                "tool_primitive", "interior_center", "interior_half")
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -197,16 +196,19 @@ class Collector:
         on_table = lab["support"] == -1
         tools = active & is_obj & lab["is_tool"]
         targets = active & is_obj & ~lab["is_tool"] & on_table
-        # Prefer slots with a feasible top grasp (closing direction not vertical, width within the stroke):
-        # the scripted policy picks what it can grasp, falling back to any object when none can be.
-        bpos0, brot0 = d.xpos[self.base_body], d.xmat[self.base_body]
-        _, _, tcp0 = self._obs(None, d)
-        spos0 = (d.xpos[self.slot_body] - bpos0) @ brot0
-        srot0 = jnp.einsum("ji,sjk->sik", brot0, d.xmat[self.slot_body])
-        feasible = jax.vmap(lambda p, r, c, a, h, n, w: grasp_lib.plan_grasp(
-            k_obj, p, r, c, a, h, n, w, tr.quat_to_mat(tcp0[3:]), table_z=cfg.table_z,
-            stroke=cfg.gripper_stroke)["ok"])(spos0, srot0, lab["grasp_center"], lab["grasp_axis"],
-                                              lab["grasp_half_length"], lab["grasp_close_dir"], lab["grasp_width"])
+        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
+        slot_pos = (d.xpos[self.slot_body] - bpos) @ brot
+        slot_rot = jnp.einsum("ji,sjk->sik", brot, d.xmat[self.slot_body])
+        _, _, tcp = self._obs(None, d)
+        # Every object slot's grasp, planned with the key initial_plan would use (the chosen one is passed on;
+        # lax.map over the slots bounds the candidates' working memory at large batches).
+        # Prefer slots with a feasible top grasp (closing direction not vertical, width within the stroke,
+        # gripper clear of container walls and neighbours on the way down): the scripted policy picks what it
+        # can grasp, falling back to any object when none can be (that attempt is then not ok).
+        k_grasp = jax.random.split(k_plan, 5)[0]
+        grasps = jax.lax.map(lambda s: prim.plan_grasp_for(k_grasp, s, tcp[3:], slot_pos, slot_rot, lab, cfg),
+                             jnp.arange(self.n_obj))
+        feasible = jnp.concatenate([grasps["ok"], jnp.zeros(S - self.n_obj, bool)])
         prefer = lambda mask: jnp.where(jnp.any(mask & feasible), mask & feasible, mask)
         tools = prefer(tools)
         objs = prefer(active & is_obj)
@@ -219,12 +221,8 @@ class Collector:
         primitive = jnp.where(use_tool, prim.TOOL_USE, prim.RANDOM_6DOF).astype(jnp.int32)
         grasp_slot = jnp.where(use_tool, tool, obj).astype(jnp.int32)
         target_slot = jnp.where(use_tool, tgt, obj).astype(jnp.int32)
-        bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
-        slot_pos = (d.xpos[self.slot_body] - bpos) @ brot
-        slot_rot = jnp.einsum("ji,sjk->sik", brot, d.xmat[self.slot_body])
-        _, _, tcp = self._obs(None, d)
         plan = prim.initial_plan(k_plan, primitive, tcp[:3], tcp[3:], slot_pos, slot_rot, lab, grasp_slot,
-                                 cfg, cfg.phases)
+                                 cfg, cfg.phases, grasp=jax.tree_util.tree_map(lambda x: x[grasp_slot], grasps))
         focus = (jnp.arange(S) == grasp_slot) | (jnp.arange(S) == target_slot)
         kslot, kidx = labels_lib.sample_keypoints(k_kp, active, focus, cfg.num_keypoints,
                                                   lab["surface_points"].shape[1], cfg.keypoint_focus_frac)
@@ -298,7 +296,7 @@ class Collector:
         disp = jnp.linalg.norm(slot_pos[info["target_slot"], :2] - info["slot_pos0"][info["target_slot"], :2])
         moved = (info["primitive"] == prim.RANDOM_6DOF) | (disp > cfg.min_displacement)
         ok = carry["plan"]["grasp_ok"] & held & moved & nothing_fell & ~state.nan
-        return ok, {"held": held, "moved": moved, "nothing_fell": nothing_fell, "nan": state.nan,
+        return ok, {"held": held, "moved": moved, "nothing_fell": nothing_fell, "no_nan": ~state.nan,
                     "grasp_ok": carry["plan"]["grasp_ok"], "displacement": disp}
 
     def _rollout_batch(self, state, lab, key):
@@ -360,11 +358,32 @@ class Collector:
         sh = NamedSharding(mesh, PartitionSpec("envs"))
         return jax.device_put(tree, sh)
 
-    def run_shard(self, shard_index: int) -> dict:
-        """Rolls out one shard's attempts; returns host numpy outputs (all attempts) and timing."""
-        t0 = time.perf_counter()
+    def _host_scenes(self, shard_index: int):
+        """(SceneParams, Scene) of one shard: the host-side part of a shard (numpy sampling, ~3 ms per env)."""
         params = self.sample(shard_index)
-        scene = self.env.scene_from_params(params)
+        return params, self.env.scene_from_params(params)
+
+    def _take_scenes(self, shard_index: int):
+        pending = self.__dict__.pop("_pending", None)
+        if pending is not None and pending[0] == shard_index:
+            return pending[1].result()
+        return self._host_scenes(shard_index)
+
+    def _prefetch_scenes(self, shard_index: int) -> None:
+        """Samples shard `shard_index`'s scenes on a host thread while the device runs the current shard
+        (deterministic in (seed, shard): the same data as sampling it when it is needed)."""
+        if "_pool" not in self.__dict__:
+            from concurrent.futures import ThreadPoolExecutor
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="coil-scenes")
+        self._pending = (shard_index, self._pool.submit(self._host_scenes, shard_index))
+
+    def run_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
+        """Rolls out one shard's attempts; returns host numpy outputs (all attempts) and timing.
+
+        prefetch_next: sample shard_index + 1's scenes on a host thread while this shard runs on the device.
+        """
+        t0 = time.perf_counter()
+        params, scene = self._take_scenes(shard_index)
         scene_fields = {k: np.asarray(v, np.float32) for k, v in scene.fields.items()}
         key = jax.random.fold_in(jax.random.key(int(self.cfg.seed)), int(shard_index))
         k_reset, k_roll = jax.random.split(key)
@@ -372,7 +391,9 @@ class Collector:
         scene, lab = self._shard_batch((scene, lab))
         state = self.env.reset(jax.random.split(k_reset, int(self.cfg.num_envs)), scene)
         t1 = time.perf_counter()
-        out = self._rollout(state, lab, k_roll)
+        out = self._rollout(state, lab, k_roll)  # dispatched asynchronously
+        if prefetch_next:
+            self._prefetch_scenes(shard_index + 1)
         out = jax.tree_util.tree_map(np.asarray, out)
         t2 = time.perf_counter()
         out["asset_kind"] = np.asarray(params.asset_kind, np.int32)

@@ -67,17 +67,24 @@ def _yaw_quat(angle):
     return jnp.stack([jnp.cos(angle / 2), 0.0 * angle, 0.0 * angle, jnp.sin(angle / 2)])
 
 
-def initial_plan(key, primitive, tcp_pos, tcp_quat, slot_pos, slot_rot, scene, grasp_slot, cfg, phases) -> dict:
+def plan_grasp_for(key, slot, tcp_quat, slot_pos, slot_rot, scene, cfg) -> dict:
+    """The grasp of slot `slot` (grasp.plan_slot_grasp: clear of the container walls and neighbours)."""
+    from franka_scene.scene import N_OBJ
+
+    return grasp_lib.plan_slot_grasp(key, slot, slot_pos, slot_rot, scene, tr.quat_to_mat(tcp_quat), n_obj=N_OBJ,
+                                     table_z=cfg.table_z, stroke=cfg.gripper_stroke, pregrasp_dist=cfg.pregrasp_dist,
+                                     preshape_margin=cfg.preshape_margin)
+
+
+def initial_plan(key, primitive, tcp_pos, tcp_quat, slot_pos, slot_rot, scene, grasp_slot, cfg, phases,
+                 grasp: dict | None = None) -> dict:
     """The plan at t = 0. primitive [] int; tcp_pos [3], tcp_quat [4] (home TCP, base frame = world here);
     slot_pos [S, 3], slot_rot [S, 3, 3]; scene: dict of this env's SceneParams label arrays; grasp_slot []:
-    the object (6-DoF) or tool (tool use) to grasp.
+    the object (6-DoF) or tool (tool use) to grasp; grasp: its plan_grasp_for result if already computed
+    (else planned here with the first subkey of `key`).
     """
     k_grasp, k_wp, k_wn, k_rot, k_ang = jax.random.split(key, 5)
-    g = grasp_lib.plan_grasp(k_grasp, slot_pos[grasp_slot], slot_rot[grasp_slot], scene["grasp_center"][grasp_slot],
-                             scene["grasp_axis"][grasp_slot], scene["grasp_half_length"][grasp_slot],
-                             scene["grasp_close_dir"][grasp_slot], scene["grasp_width"][grasp_slot],
-                             tr.quat_to_mat(tcp_quat), table_z=cfg.table_z, stroke=cfg.gripper_stroke,
-                             pregrasp_dist=cfg.pregrasp_dist)
+    g = grasp if grasp is not None else plan_grasp_for(k_grasp, grasp_slot, tcp_quat, slot_pos, slot_rot, scene, cfg)
     lift_pos = g["pos"] + jnp.array([0.0, 0.0, cfg.lift_height])
     lift_pos = lift_pos.at[2].set(jnp.maximum(lift_pos[2], cfg.min_lift_z))
     # Random 6-DoF: 1-4 waypoints in the workspace (the last one low, so the release drops it gently).
@@ -100,10 +107,9 @@ def initial_plan(key, primitive, tcp_pos, tcp_quat, slot_pos, slot_rot, scene, g
     pos = jnp.stack([tcp_pos, g["pre_pos"], g["pos"], g["pos"], lift_pos] + [end_pos, end_pos, retreat] +
                     [retreat] * (NUM_KEYS - 8))
     quat = jnp.stack([tcp_quat, g["quat"], g["quat"], g["quat"], g["quat"]] + [end_quat] * (NUM_KEYS - 5))
-    # Pre-shape: approach with the fingers open only to the grasp width + margin (not the full stroke), so
-    # the open fingers do not hit container walls or neighbours on the way down.
-    opening = jnp.clip(scene["grasp_width"][grasp_slot] + cfg.preshape_margin, 0.0, cfg.gripper_stroke)
-    g_pre = 1.0 - opening / cfg.gripper_stroke
+    # Pre-shape: approach with the fingers open only to the grasp width + margin (not the full stroke; the
+    # planner narrows the margin where walls or neighbours are close), so they pass clear on the way down.
+    g_pre = 1.0 - g["opening"] / cfg.gripper_stroke
     grip = jnp.array([0, 0, 0, 1, 1, 1, 0, 0, 0, 0], jnp.float32).at[K_PRE].set(g_pre).at[K_GRASP].set(g_pre)
     bez = jnp.zeros(NUM_KEYS, bool).at[K6_MOVE].set(True)
     times6 = jnp.asarray(key_times(phases, RANDOM_6DOF), jnp.int32)

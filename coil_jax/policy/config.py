@@ -50,8 +50,9 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.tau_beta_b = 1.0
 
     # Unroll the two sequential loops (farthest-point sampling, the Euler steps) into straight-line code:
-    # identical results, longer compiles; meant for GPU latency (fewer launches and host round trips).
-    c.unroll_loops = False
+    # identical results, longer compiles. None (auto): unrolled on GPU/TPU (H100, Dense spec: 9.7 ms unrolled
+    # against 10.4 ms rolled, compile 26 s against 9 s), rolled on the CPU (no faster there, slower compile).
+    c.unroll_loops = None
 
     # Compute dtype of activations; parameters stay float32.
     c.dtype = "float32"
@@ -99,6 +100,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError(f"positional_encoding must be one of {POSITIONAL_ENCODINGS}, got {c.positional_encoding!r}")
     if c.dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {DTYPES}, got {c.dtype!r}")
+    if c.get("unroll_loops", False) not in (True, False, None):
+        raise ValueError(f"unroll_loops must be True, False or None (auto), got {c.unroll_loops!r}")
     impl = c.get("attention_impl", "flax")
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
@@ -115,6 +118,16 @@ def validate(c: ml_collections.ConfigDict) -> None:
             raise ValueError(f"unet_down_dims entry {d} must be divisible by unet_n_groups ({c.unet_n_groups})")
     if c.h_max < 2 or c.k_max < 1:
         raise ValueError(f"need h_max >= 2 and k_max >= 1, got h_max={c.h_max}, k_max={c.k_max}")
+
+
+def unroll_loops(c) -> bool:
+    """The model's `unroll_loops` setting resolved for the default backend (True / False / None = auto)."""
+    u = c.get("unroll_loops", False)
+    if u is None:
+        import jax
+
+        return jax.default_backend() != "cpu"
+    return bool(u)
 
 
 def config_to_json(c: ml_collections.ConfigDict) -> str:

@@ -8,6 +8,8 @@ Sampling integrates dA/dtau = v(A, tau) with Euler steps of 1/num_steps from tau
 import jax
 import jax.numpy as jnp
 
+from coil_jax.policy.config import unroll_loops
+
 
 def sample_tau(rng, shape, a: float = 1.5, b: float = 1.0):
     return jax.random.beta(rng, a, b, shape, dtype=jnp.float32)
@@ -78,4 +80,4 @@ def sample_from_noise(model, params, obs, spec, x0, num_steps: int | None = None
     num_steps = model.config.num_sampling_steps if num_steps is None else num_steps
     cond = model.apply(params, obs, spec, False, method="encode")
     return euler_integrate(lambda x, tau: model.apply(params, cond, x, tau, method="velocity"), x0, num_steps,
-                           model.config.get("unroll_loops", False))
+                           unroll_loops(model.config))

@@ -20,7 +20,7 @@ import ml_collections
 import numpy as np
 
 from coil_jax.policy import layers
-from coil_jax.policy.config import validate
+from coil_jax.policy.config import unroll_loops, validate
 from coil_jax.policy.pointcloud_tokens import tokenize
 from coil_jax.policy.types import Observation, SpecBatch, check_batch
 from coil_jax.policy.unet import ConditionalUnet1D
@@ -132,7 +132,7 @@ class COILPolicy(nn.Module):
         time_mask = jnp.concatenate([jnp.ones((B, 1), bool), step_mask], axis=1)  # [B, H+1]
         pt_feat = self.x_encoder(obs.points)  # [B, N, D]
         ctx, ctx_mask, _ = tokenize(obs.points, pts_mask, pt_feat, c.num_context_tokens, c.knn_k,
-                                  c.get("unroll_loops", False))
+                                  unroll_loops(c))
 
         tok_mask = time_mask[:, :, None] & kp_mask[:, None, :]  # [B, H+1, K]
         if c.spatio_temporal:
