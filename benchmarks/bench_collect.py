@@ -44,8 +44,11 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
     t = time.perf_counter()
     first = col.run_shard(0)                                  # compiles reset/step + the rollout
     t_first = time.perf_counter() - t
-    print(f"batch {E}: first shard {t_first:.1f} s (compile included), kept {int(first['success'].sum())}/{E}",
-          flush=True)
+    prims = np.asarray(first["primitive"])
+    per = ", ".join(f"{name} {int(np.asarray(first['success'])[prims == i].sum())}/{int((prims == i).sum())}"
+                    for i, name in enumerate(("random_6dof", "tool_use")))
+    print(f"batch {E}: first shard {t_first:.1f} s (compile included), kept {int(first['success'].sum())}/{E} "
+          f"({per})", flush=True)
     rollout, reset, kept, attempts = [], [], 0, 0
     per_prim = {name: [0, 0] for name in ("random_6dof", "tool_use")}  # kept, attempted
     failures = {}  # success check -> attempts that failed it
