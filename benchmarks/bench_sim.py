@@ -13,7 +13,6 @@ by max_geom_pairs, contact slots (ncon) and constraint rows (nefc).
 Defaults: --batch-sizes=1,8,64 on the CPU, 1,64,512,4096,8192 on a GPU.
 """
 import argparse
-import ast
 import json
 import platform
 import time
@@ -25,6 +24,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
 
+from benchmarks.common import apply_overrides, parse_variant  # noqa: E402
 from coil_jax.sim import Env, default_config, reference_config  # noqa: E402
 
 CPU_BATCHES = "1,8,64"
@@ -89,40 +89,11 @@ def max_drift_mm(env: Env, before, after, scene) -> float:
     return float(d.max() * 1e3)
 
 
-def parse_variant(text: str) -> tuple[str, dict]:
-    """'label:key=value;key=value' -> (label, {dotted env-config key: value}); values are Python literals
-    (ints, floats, strings without quotes), e.g. 'condim3:scene_config.pad_condim=3'."""
-    label, _, assigns = text.partition(":")
-    if not label or not assigns:
-        raise ValueError(f"--variant {text!r}: expected 'label:key=value[;key=value...]'")
-    out = {}
-    for item in assigns.split(";"):
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise ValueError(f"--variant {text!r}: {item!r} is not key=value")
-        try:
-            out[key.strip()] = ast.literal_eval(value.strip())
-        except (ValueError, SyntaxError):
-            out[key.strip()] = value.strip()
-    return label, out
-
-
 def scene_config(name: str, overrides: dict | None = None):
     """Env config of a benchmarked scene; overrides apply to the full scene only (the reference stays
-    Playground's)."""
+    Playground's). scene_config holds only overrides (SceneConfig checks their names when the Env builds it)."""
     cfg = default_config() if name == "full" else reference_config()
-    for key, value in (overrides or {}).items():
-        *path, leaf = key.split(".")
-        parent = cfg
-        for part in path:
-            if part not in parent:
-                raise KeyError(f"--variant key {key!r} is not in the env config")
-            parent = parent[part]
-        # scene_config holds only overrides (SceneConfig checks their names when the Env builds it)
-        if leaf not in parent and parent is not cfg.scene_config:
-            raise KeyError(f"--variant key {key!r} is not in the env config")
-        parent[leaf] = value
-    return cfg
+    return apply_overrides(cfg, overrides or {}, open_keys=("scene_config",))
 
 
 def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg) -> list:
