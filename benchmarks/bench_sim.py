@@ -47,11 +47,7 @@ def cost_drivers(env: Env) -> dict:
 
 def c_active_contacts(env: Env, state, scene) -> int:
     """Contacts MuJoCo C finds in env 0's settled state (how many of MJX's slots are really in use)."""
-    from coil_jax.sim import batch_model
-    import copy
-
-    m = batch_model.apply_fields_to_mjmodel(copy.deepcopy(env.mj_model), env.rows,
-                                            {k: np.asarray(v[0]) for k, v in scene.fields.items()})
+    m = env.c_model(scene, 0)
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(state.data.qpos[0])
     mujoco.mj_forward(m, d)

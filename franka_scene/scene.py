@@ -7,16 +7,27 @@ table's back edge, x points over the table. The floor is TABLE_HEIGHT below the 
 Slots (see docs/ARCHITECTURE.md): N_OBJ object slots `obj{i}` (free joint `obj{i}_free`, geoms `obj{i}_box`
 and `obj{i}_cap`) and N_CONT container slots `cont{j}` (free joint `cont{j}_free`, geoms `cont{j}_w0..w4`).
 Slot order everywhere is obj0..obj4, cont0, cont1 (S = N_SLOT = 7); slot geom order is obj0_box, obj0_cap,
-..., obj4_cap, cont0_w0..w4, cont1_w0..w4 (G = N_SLOT_GEOMS = 20). Inactive slots are parked on the floor
-behind the robot (PARK_POS) as a small cube / a flat plate.
+..., obj4_cap, cont0_w0..w4, cont1_w0..w4 (G = N_SLOT_GEOMS = 20). Inactive slots hold a small cube / a
+flat plate, parked behind the robot (PARK_XY) out of everything's way: by default (SceneConfig.parking =
+"float") PARK_FLOAT_Z above the table, beyond the arm's reach, weightless (body_gravcomp = 1, set per env
+in SceneParams.body_gravcomp) and touching nothing, so they add no contact; with parking = "floor" they
+rest on the floor, which then collides with slot bodies through frictionless condim-1 contacts.
 
-Collision bits (contype = own bit, conaffinity = what it hits): table 1 (hits 2|4|8|16), floor 0 (hit by
-8|16 only: the arm cannot reach it), arm 2,
+Collision bits (contype = own bit, conaffinity = what it hits): table 1 (hits 2|4|8|16), floor 0 (hits
+nothing with float parking, else 8|16: the arm cannot reach it), arm 2,
 gripper 4, objects 8 (hit 1|4|8|16), container bottom plates 16 (hit 1|2|4|8), container walls w1..w4
 32 (hit 2|4|8: never the table or floor): containers never collide with each other, the arm never
-touches objects (only the gripper does). Floor contacts are frictionless (condim 1, priority 1) so the
-parked slots use their own small contact group. The shoulder links fr3_link1/2 are excluded from the
-world body (table, floor), links 0-2 from the containers.
+touches objects (only the gripper does). The table's collision geom is by default (table_collision =
+"plane") a plane at the table top: MJX's plane functions are the cheapest it has and plane pairs skip
+the broad-phase cap; a plane is infinite for collisions, so an object pushed past the table's edge stays
+at table height, and the collector's "nothing fell" check tests the table's xy extent. The shoulder
+links fr3_link1/2 are excluded from the world body (table, floor), links 0-2 from the containers.
+
+Finger pads: condim 3 (SceneConfig.pad_condim) plus explicit condim-4 <pair>s of the first
+`pad_torsion_pads` pads with every object capsule (the tools' handles), their torsional coefficient
+scaled so that the pads together keep the torsional grip of two condim-4 pads. MJX allocates
+max_contact_points contacts per condim group, so condim-4 pads cost 6 * 32 constraint rows every step;
+the explicit pairs' condim-4 group holds only the few contacts they make.
 
 `sample_scenes` draws per env 0-2 containers on the table, then 1-5 objects/tools (at most `max_tools`
 tools), each on the table (p = 0.6) or inside a container (p = 0.4), non-overlapping, with a random
@@ -61,6 +72,10 @@ WALL_AFFINITY = ARM_BIT | GRIPPER_BIT | OBJ_BIT
 # parking spots on the floor behind the robot, one per slot (x, y), far apart
 PARK_XY = np.array([[-0.6, -0.6 + 0.3 * i] for i in range(N_OBJ)] + [[-1.0, -0.35 + 0.7 * j] for j in range(N_CONT)])
 PARK_CUBE_HALF = 0.02
+# float parking height: above anything the gripper reaches (the FR3 stretched upright ends ~1.3 m high)
+PARK_FLOAT_Z = TABLE_Z + 1.6
+PARKING_MODES = ("float", "floor")
+TABLE_COLLISION_MODES = ("plane", "box")
 EXCLUDED_ARM_LINKS = ("fr3_link0", "fr3_link1", "fr3_link2")
 TABLE_EXCLUDED_ARM_LINKS = ("fr3_link1", "fr3_link2")
 PAD_GEOMS = ("left_pad", "right_pad")
@@ -75,11 +90,15 @@ class SceneConfig:
     ls_iterations: int = 10
     # MJX custom numerics, kept equal to coil_jax/sim/config.py's (H100 sweep at E = 4096)
     max_contact_points: int = 32  # contacts kept per condim group
-    max_geom_pairs: int = 16  # pairs kept per collision function (broad phase)
-    # Finger pads' contact dimension. 4 (the robot's: torsional friction) keeps a held tool from pivoting in
-    # the grasp under a lever arm (the sweeping oracle fails with 3); 3 saves 6 * max_contact_points
-    # constraint rows per step for scenes without tool use.
-    pad_condim: int = 4
+    max_geom_pairs: int = 8  # pairs kept per collision function (broad phase)
+    # Finger pads' contact dimension. Torsional friction (condim 4) keeps a held tool from pivoting in the
+    # grasp under a lever arm (the sweeping oracle fails without it); condim-4 pads cost 6 *
+    # max_contact_points constraint rows per step, so by default the pads are condim 3 and torsion comes
+    # from explicit condim-4 pairs of `pad_torsion_pads` pads (0, 1 or 2) with every object capsule.
+    pad_condim: int = 3
+    pad_torsion_pads: int = 1
+    parking: str = "float"  # inactive slots: "float" (weightless, out of reach) or "floor" (see module doc)
+    table_collision: str = "plane"  # the table's collision geom: "plane" (cheap) or "box"
     camera_width: int = C.DEFAULT_WIDTH
     camera_height: int = C.DEFAULT_HEIGHT
     split: str = "train"  # asset split: "train", "eval" or "all"
@@ -163,19 +182,36 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
     wb.add_light(name="key_light", pos=[0.5, 0.0, TABLE_Z + 2.0], dir=[0, 0, -1],
                  type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
     wb.add_light(name="fill_light", pos=[0.5, 1.5, TABLE_Z + 1.5], dir=[0, -1, -1])
+    _check_choice("parking", config.parking, PARKING_MODES)
+    _check_choice("table_collision", config.table_collision, TABLE_COLLISION_MODES)
+    if config.pad_torsion_pads not in (0, 1, 2):
+        raise ValueError(f"SceneConfig.pad_torsion_pads must be 0, 1 or 2, got {config.pad_torsion_pads}")
     floor = wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.05],
                         pos=[0, 0, FLOOR_Z], rgba=[0.45, 0.45, 0.45, 1], material="scene_mat")
     table_half = [(TABLE_X[1] - TABLE_X[0]) / 2, (TABLE_Y[1] - TABLE_Y[0]) / 2, 0.02]
-    table = wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=table_half,
-                        pos=[(TABLE_X[0] + TABLE_X[1]) / 2, 0, TABLE_Z - 0.02], rgba=[0.72, 0.6, 0.45, 1],
-                        material="scene_mat")
-    # the arm cannot reach 0.75 m below the table top, so the floor only meets slot bodies: contype 0
-    # (the arm's conaffinity has the world bit), conaffinity objects | containers
-    floor.contype, floor.conaffinity = 0, OBJ_BIT | CONT_BIT
-    # floor contacts are frictionless (condim 1, and priority so the floor's condim decides): they hold
-    # the parked inactive slots, which would otherwise fill MJX's per-condim contact budget
-    # (max_contact_points) with 4 contacts each and crowd out the contacts of the real scene
-    floor.condim, floor.priority = 1, 1
+    table_xy = [(TABLE_X[0] + TABLE_X[1]) / 2, 0]
+    table_rgba = [0.72, 0.6, 0.45, 1]
+    box = wb.add_geom(name="table" if config.table_collision == "box" else "table_body",
+                      type=mujoco.mjtGeom.mjGEOM_BOX, size=table_half, pos=[*table_xy, TABLE_Z - 0.02],
+                      rgba=table_rgba, material="scene_mat")
+    if config.table_collision == "plane":
+        # the box stays for looks (and the rays of its side faces); a plane of the table's extent (what
+        # rays and renderers see of it) collides
+        box.contype = box.conaffinity = 0
+        table = wb.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[*table_half[:2], 0.05],
+                            pos=[*table_xy, TABLE_Z], rgba=table_rgba, material="scene_mat")
+    else:
+        table = box
+    if config.parking == "float":
+        floor.contype = floor.conaffinity = 0  # nothing rests on it (falling objects fall through)
+    else:
+        # the arm cannot reach 0.75 m below the table top, so the floor only meets slot bodies: contype 0
+        # (the arm's conaffinity has the world bit), conaffinity objects | containers. Its contacts are
+        # frictionless (condim 1, and priority so the floor's condim decides): they hold the parked
+        # slots, which would otherwise fill MJX's per-condim contact budget (max_contact_points) with 4
+        # contacts each and crowd out the contacts of the real scene
+        floor.contype, floor.conaffinity = 0, OBJ_BIT | CONT_BIT
+        floor.condim, floor.priority = 1, 1
     table.contype, table.conaffinity = WORLD_BIT, WORLD_AFFINITY
     C.add_mujoco_cameras(spec, C.make_cameras(config.camera_width, config.camera_height), BASE_POS)
 
@@ -186,16 +222,20 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
         spec.attach(robot_spec, frame=frame, prefix="")
 
     # pads: MJX allocates max_contact_points contacts per condim group, so a condim-4 group costs
-    # 6 * 32 constraint rows every step whether or not the gripper holds anything (SceneConfig.pad_condim)
+    # 6 * 32 constraint rows every step whether or not the gripper holds anything (module doc)
     for name in PAD_GEOMS:
         spec.geom(name).condim = config.pad_condim
     box_t, cap_t = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE
+    gravcomp = 1.0 if config.parking == "float" else 0.0  # the template's slots are parked
     for i in range(N_OBJ):
-        park = [*PARK_XY[i], FLOOR_Z + PARK_CUBE_HALF]
-        _slot_body(spec, f"obj{i}", park, [(f"obj{i}_box", box_t), (f"obj{i}_cap", cap_t)], "scene_mat")
+        park = _park_pose(i, config.parking)[:3]
+        body = _slot_body(spec, f"obj{i}", park, [(f"obj{i}_box", box_t), (f"obj{i}_cap", cap_t)], "scene_mat")
+        body.gravcomp = gravcomp
     for j in range(N_CONT):
-        park = [*PARK_XY[N_OBJ + j], FLOOR_Z]
-        _slot_body(spec, f"cont{j}", park, [(f"cont{j}_w{k}", box_t) for k in range(CONT_GEOMS)], "scene_mat")
+        park = _park_pose(N_OBJ + j, config.parking)[:3]
+        body = _slot_body(spec, f"cont{j}", park, [(f"cont{j}_w{k}", box_t) for k in range(CONT_GEOMS)], "scene_mat")
+        body.gravcomp = gravcomp
+    _add_pad_torsion_pairs(spec, config)
     # the base and shoulder links stay within ~0.15 m of the base axis, where no container can stand
     for link in EXCLUDED_ARM_LINKS:
         for j in range(N_CONT):
@@ -210,13 +250,50 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
     return spec
 
 
+def _check_choice(name: str, value, allowed: tuple) -> None:
+    if value not in allowed:
+        raise ValueError(f"SceneConfig.{name}={value!r}: expected one of {allowed}")
+
+
+def pad_pair_contact(pad, other) -> dict:
+    """solref / solimp / friction of a contact of `pad` with `other` (MjsGeom-like: condim, friction,
+    solmix, solref, solimp, priority) as MuJoCo mixes them for a dynamic pair: the higher priority
+    geom's, else solmix-weighted solref / solimp and the larger friction of each kind."""
+    if pad.priority != other.priority:
+        hi = pad if pad.priority > other.priority else other
+        return {"solref": list(hi.solref), "solimp": list(hi.solimp), "friction": list(hi.friction)}
+    w = pad.solmix / (pad.solmix + other.solmix) if pad.solmix + other.solmix > 0 else 0.5
+    mix = lambda a, b: [w * x + (1 - w) * y for x, y in zip(a, b)]
+    return {"solref": mix(pad.solref, other.solref), "solimp": mix(pad.solimp, other.solimp),
+            "friction": [max(x, y) for x, y in zip(pad.friction, other.friction)]}
+
+
+def _add_pad_torsion_pairs(spec, config: SceneConfig) -> None:
+    """Explicit condim-4 pairs of the first `pad_torsion_pads` finger pads with each object capsule.
+
+    A pair's friction is a model constant, not mixed per env from the object's randomised friction: the
+    pads' (1.5) exceeds every object's (assets.FRICTION_RANGE), so the mixed sliding friction is the
+    pads' anyway. Torsion is scaled by 2 / pads so the pads together keep two condim-4 pads' grip."""
+    n = config.pad_torsion_pads
+    if n == 0:
+        return
+    for name in PAD_GEOMS[:n]:
+        pad = spec.geom(name)
+        for i in range(N_OBJ):
+            mixed = pad_pair_contact(pad, spec.geom(f"obj{i}_cap"))
+            sliding, torsional, rolling = mixed["friction"]
+            spec.add_pair(name=f"{name}_obj{i}_torsion", geomname1=name, geomname2=f"obj{i}_cap", condim=4,
+                          friction=[sliding, sliding, torsional * 2.0 / n, rolling, rolling],
+                          solref=mixed["solref"], solimp=mixed["solimp"])
+
+
 def build_scene_model(config: SceneConfig = SceneConfig(), robot_spec=None) -> mujoco.MjModel:
     """Compiled scene with the parked default geometry written into the slots (a valid model as is)."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
         model = build_scene_spec(config, robot_spec).compile()
     layout = scene_layout(model)
-    parked = _parked_params(model, layout)
+    parked = _parked_params(model, layout, config.parking)
     data = mujoco.MjData(model)
     apply_scene(model, data, parked, 0, layout)
     _set_free_qpos0(model, layout, parked.qpos[0])
@@ -323,7 +400,8 @@ class SceneParams:
       geom_size, geom_pos [E, G, 3]; geom_quat [E, G, 4] (wxyz); geom_rgba [E, G, 4]; geom_friction [E, G, 3];
       geom_rbound [E, G]; geom_aabb [E, G, 6] (centre, half extents in the geom frame: MuJoCo's layout);
       body_mass [E, S]; body_inertia [E, S, 3] (principal); body_ipos [E, S, 3]; body_iquat [E, S, 4];
-      body_invweight0 [E, S, 2]; dof_invweight0 [E, S, 6] (constraint scaling MuJoCo derives from mass).
+      body_invweight0 [E, S, 2]; dof_invweight0 [E, S, 6] (constraint scaling MuJoCo derives from mass);
+      body_gravcomp [E, S] (1 = weightless: the inactive slots with float parking, else 0).
     Data: qpos [E, nq] (full initial qpos: robot home + slot free joints).
     Labels: active [E, S] bool; asset_kind [E, S] int32 (assets.KIND_NAMES id, -1 inactive);
       support [E, S] int32 (-2 inactive, -1 on the table, j = inside container slot cont{j});
@@ -347,6 +425,7 @@ class SceneParams:
     body_iquat: np.ndarray
     body_invweight0: np.ndarray
     dof_invweight0: np.ndarray
+    body_gravcomp: np.ndarray
     qpos: np.ndarray
     active: np.ndarray
     asset_kind: np.ndarray
@@ -380,7 +459,8 @@ class SceneParams:
 
 
 MODEL_FIELDS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_friction", "geom_rbound", "geom_aabb",
-                "body_mass", "body_inertia", "body_ipos", "body_iquat", "body_invweight0", "dof_invweight0")
+                "body_mass", "body_inertia", "body_ipos", "body_iquat", "body_invweight0", "dof_invweight0",
+                "body_gravcomp")
 
 
 def _empty_params(num_envs: int, nq: int, num_points: int) -> dict:
@@ -391,6 +471,7 @@ def _empty_params(num_envs: int, nq: int, num_points: int) -> dict:
         geom_rgba=z((E, G, 4)), geom_friction=z((E, G, 3)), geom_rbound=z((E, G)), geom_aabb=z((E, G, 6)),
         body_mass=z((E, S)), body_inertia=z((E, S, 3)), body_ipos=z((E, S, 3)),
         body_iquat=np.tile([1.0, 0, 0, 0], (E, S, 1)), body_invweight0=z((E, S, 2)), dof_invweight0=z((E, S, 6)),
+        body_gravcomp=z((E, S)),
         qpos=z((E, nq)), active=z((E, S), bool), asset_kind=np.full((E, S), -1, np.int32),
         support=np.full((E, S), -2, np.int32), rest_index=z((E, S), np.int32),
         surface_points=z((E, S, P, 3), np.float32), surface_normals=z((E, S, P, 3), np.float32),
@@ -490,18 +571,28 @@ def _parked_template(num_points: int) -> dict:
     return p
 
 
-def _park_pose(slot: int) -> np.ndarray:
-    z = FLOOR_Z + (PARK_CUBE_HALF if slot < N_OBJ else 0.0)
+def _park_pose(slot: int, parking: str = "float") -> np.ndarray:
+    """Free-joint qpos (pos, wxyz quat) of an inactive slot (SceneConfig.parking)."""
+    _check_choice("parking", parking, PARKING_MODES)
+    z = (PARK_FLOAT_Z if parking == "float" else FLOOR_Z) + (PARK_CUBE_HALF if slot < N_OBJ else 0.0)
     return np.array([*PARK_XY[slot], z, 1.0, 0.0, 0.0, 0.0])
 
 
-def _parked_params(model, layout, num_points: int = 8) -> SceneParams:
+def park_slot(p: dict, e: int, s: int, qpos_adr: int, parking: str, num_points: int, rng) -> None:
+    """Make slot s of env e inactive in the params dict p: the parked geometry, pose and gravity
+    compensation (weightless with float parking). qpos_adr: the slot's free-joint qpos address."""
+    _write_asset(p, e, s, _parked_asset(s), num_points, rng)
+    p["qpos"][e, qpos_adr:qpos_adr + 7] = _park_pose(s, parking)
+    p["body_gravcomp"][e, s] = float(parking == "float")
+    p["active"][e, s] = False
+
+
+def _parked_params(model, layout, parking: str, num_points: int = 8) -> SceneParams:
     p = _empty_params(1, model.nq, num_points)
     rng = np.random.default_rng(0)
     p["qpos"][0] = layout.home_qpos
     for s in range(N_SLOT):
-        _write_asset(p, 0, s, _parked_asset(s), num_points, rng)
-        p["qpos"][0, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s)
+        park_slot(p, 0, s, layout.slot_qpos_adr[s], parking, num_points, rng)
     params = SceneParams(**p)
     _fill_invweight(model, layout, params)
     return params
@@ -765,7 +856,8 @@ def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
             p[k][:] = v
     p["qpos"][:] = layout.home_qpos
     for s in range(N_SLOT):
-        p["qpos"][:, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s)
+        p["qpos"][:, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s, config.parking)
+    p["body_gravcomp"][:] = float(config.parking == "float")  # active slots get 0 below
     surf = []  # (env, slot, asset, env rng): surface points are sampled for the whole batch at once
     for e in range(num_envs):
         seed = int(rng.integers(2 ** 62))
@@ -779,6 +871,7 @@ def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
             quat = A.quat_mul(A.axis_angle_quat([0, 0, 1], q.yaw), q.asset.rest_quats[q.rest])
             p["qpos"][e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = np.concatenate([q.pos, quat])
             p["active"][e, s] = True
+            p["body_gravcomp"][e, s] = 0.0
             p["asset_kind"][e, s] = A.kind_id(q.asset.kind)
             p["support"][e, s] = q.support
             p["rest_index"][e, s] = q.rest
@@ -807,6 +900,7 @@ def _write_model_fields(m, params: SceneParams, e: int, layout: SceneLayout, wit
     m.body_inertia[b] = params.body_inertia[e]
     m.body_ipos[b] = params.body_ipos[e]
     m.body_iquat[b] = params.body_iquat[e]
+    m.body_gravcomp[b] = params.body_gravcomp[e]
     if with_invweight:
         m.body_invweight0[b] = params.body_invweight0[e]
         m.dof_invweight0[layout.slot_dof_adr[:, None] + np.arange(6)] = params.dof_invweight0[e]

@@ -40,7 +40,11 @@ def test_model_structure_and_options(model, layout):
     mujoco.mj_forward(model, d)
     assert np.allclose(d.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")], S.BASE_POS)
     table = layout.table_geom_id
-    assert np.isclose(d.geom_xpos[table][2] + model.geom_size[table][2], S.TABLE_Z)
+    assert model.geom_type[table] == mujoco.mjtGeom.mjGEOM_PLANE  # SceneConfig.table_collision = "plane"
+    assert np.isclose(d.geom_xpos[table][2], S.TABLE_Z)
+    box = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "table_body")  # visual only, top flush
+    assert np.isclose(d.geom_xpos[box][2] + model.geom_size[box][2], S.TABLE_Z)
+    assert model.geom_contype[box] == 0 and model.geom_conaffinity[box] == 0
     # slots: names, types, free joints
     for i in range(S.N_OBJ):
         box, cap = layout.obj_geom_ids[i]
@@ -84,15 +88,17 @@ def test_scene_counts_and_placement(model, layout, scenes):
     for e in range(E):
         n_obj, n_cont = p.active[e, :S.N_OBJ].sum(), p.active[e, S.N_OBJ:].sum()
         assert 1 <= n_obj <= 5 and 0 <= n_cont <= 2
-        # slots fill in order; inactive slots are marked and parked on the floor
+        # slots fill in order; inactive slots are marked and parked
         assert p.active[e, :n_obj].all() and p.active[e, S.N_OBJ:S.N_OBJ + n_cont].all()
         assert ((p.asset_kind[e] >= 0) == p.active[e]).all()
         assert p.is_tool[e].sum() <= S.SceneConfig().max_tools
         for s in range(S.N_SLOT):
             pos = p.qpos[e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 3]
             if not p.active[e, s]:
-                assert pos[2] < S.TABLE_Z - 0.5
+                # parked out of reach (SceneConfig.parking = "float") and weightless
+                assert pos[2] > S.TABLE_Z + 1.5 and p.body_gravcomp[e, s] == 1.0
                 continue
+            assert p.body_gravcomp[e, s] == 0.0
             kind = A.KIND_NAMES[p.asset_kind[e, s]]
             assert A.KINDS[kind].split == "train"
             assert A.KINDS[kind].category == ("container" if s >= S.N_OBJ else "object") or \
@@ -416,3 +422,67 @@ def test_condim3_pads_hold_half_kilogram_box_in_scene(model, layout):
     # the scene's pyramidal cone (impratio 1) creeps ~1 mm / 0.5 s with either condim (the robot test's
     # elliptic cone, impratio 10, creeps < 0.5 mm): condim 3 must not make it worse
     assert creep3 < 1.5e-3 and creep3 <= creep4 + 1e-4 and drop3 <= drop4 + 1e-4, result
+
+
+def _held_capsule_rotation(cfg: S.SceneConfig, torque: float, seconds: float = 0.5) -> tuple[float, np.ndarray]:
+    """A 0.3 kg horizontal capsule (a tool handle, 14 mm radius, along the pads' width) squeezed by the
+    closed gripper at home, then a torque about the closing axis for `seconds` (MuJoCo C): the rotation it
+    causes (deg) and the capsule's final quaternion."""
+    from franka_scene import kinematics, robot
+
+    model = S.build_scene_model(cfg)
+    layout = S.scene_layout(model)
+    p = S.sample_scenes(model, 1, np.random.default_rng(0), S.SceneConfig(
+        num_containers=(0, 0), num_objects=(1, 1), num_surface_points=4))
+    r, hl, mass = 0.014, 0.05, 0.3
+    box, cap = 0, 1  # slot 0's geoms in the SceneParams geom axis
+    p.geom_size[0, box], p.geom_pos[0, box] = A.TINY, 0.0
+    p.geom_size[0, cap], p.geom_pos[0, cap], p.geom_quat[0, cap] = [r, hl, 0], 0.0, A.Q_Z_TO_X
+    p.geom_friction[0, :2] = [1.0, 0.005, 0.0001]
+    rb, ab = S._slot_geom_bounds(p.geom_size[0])
+    p.geom_rbound[0, :2], p.geom_aabb[0, :2] = rb[:2], ab[:2]
+    p.body_mass[0, 0] = mass
+    p.body_inertia[0, 0] = [mass * r * r / 2] + [mass * (3 * r * r + 4 * hl * hl) / 12] * 2
+    p.body_ipos[0, 0], p.body_iquat[0, 0] = 0.0, [1, 0, 0, 0]
+    tcp = kinematics.fk_tcp(robot.HOME_QPOS)
+    assert abs(abs(tcp[1, 1]) - 1) < 1e-6  # the closing direction (TCP y) is the base's y at home
+    a = layout.slot_qpos_adr[0]
+    p.qpos[0, a:a + 7] = [*(tcp[:3, 3] + S.BASE_POS), 1, 0, 0, 0]
+    p.qpos[0, layout.robot_qpos_adr[7:]] = r
+    S._fill_invweight(model, layout, p)
+    d = mujoco.MjData(model)
+    S.apply_scene(model, d, p, 0, layout)
+    d.ctrl[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "act_gripper")] = 0.0  # close
+    body = layout.slot_body_ids[0]
+    for _ in range(int(0.3 / model.opt.timestep)):  # squeeze
+        mujoco.mj_step(model, d)
+    q0 = d.xquat[body].copy()
+    d.xfrc_applied[body, 3:] = [0.0, torque, 0.0]
+    for _ in range(int(seconds / model.opt.timestep)):
+        mujoco.mj_step(model, d)
+    assert np.all(np.isfinite(d.qpos))
+    return float(np.degrees(2 * np.arccos(min(1.0, abs(float(q0 @ d.xquat[body])))))), d.xquat[body].copy()
+
+
+def test_pad_torsion_pairs_hold_a_tool_like_condim4_pads():
+    """The default pads (condim 3 + explicit condim-4 pairs of one pad with the object capsules, torsion
+    doubled) resist a torque about the closing axis at least as well as condim-4 pads and better than plain
+    condim 3; the pairs on both pads at the pads' own torsion reproduce condim-4 pads exactly, i.e. the
+    pairs' friction / solref / solimp equal what MuJoCo mixes for the dynamic contacts."""
+    model = S.build_scene_model()
+    pairs = [model.pair(i) for i in range(model.npair)]
+    left, cap0 = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("left_pad", "obj0_cap"))
+    assert len(pairs) == S.N_OBJ and all(int(q.dim[0]) == 4 for q in pairs)
+    assert {int(q.geom1[0]) for q in pairs} == {left} and cap0 in {int(q.geom2[0]) for q in pairs}
+    assert np.isclose(pairs[0].friction[2], 2 * model.geom_friction[left][1])
+    torque = 0.1  # N m
+    default, _ = _held_capsule_rotation(S.SceneConfig(), torque)
+    cond3, _ = _held_capsule_rotation(S.SceneConfig(pad_torsion_pads=0), torque)
+    cond4, q4 = _held_capsule_rotation(S.SceneConfig(pad_condim=4, pad_torsion_pads=0), torque)
+    pairs2, q2 = _held_capsule_rotation(S.SceneConfig(pad_torsion_pads=2), torque)
+    np.testing.assert_allclose(q2, q4, atol=1e-6)
+    assert default <= cond4 + 0.5 and default < 0.6 * cond3, (default, cond3, cond4)
+    with pytest.raises(ValueError, match="pad_torsion_pads"):
+        S.build_scene_model(S.SceneConfig(pad_torsion_pads=3))
+    with pytest.raises(ValueError, match="parking"):
+        S.build_scene_model(S.SceneConfig(parking="shelf"))

@@ -20,16 +20,6 @@ JOINT_TOL = 1e-3  # rad
 OBJECT_TOL = 1e-3  # m
 
 
-def _np_fields(scene, i):
-    return {k: np.asarray(v[i]) for k, v in scene.fields.items()}
-
-
-def _c_model(env, scene, i):
-    """MuJoCo C model of env i: the template (same solver options) with env i's randomised rows."""
-    m = copy.deepcopy(env.mj_model)
-    return batch_model.apply_fields_to_mjmodel(m, env.rows, _np_fields(scene, i))
-
-
 def _slot_adr(env):
     """[S] qpos addresses of the object/container free joints (the reference scene: the cube)."""
     if env.layout is not None:
@@ -151,7 +141,7 @@ def test_reset_is_settled(setup):
     qvel = np.asarray(state.data.qvel)
     active = _active(env, scene)
     for i in range(E):
-        m = _c_model(env, scene, i)
+        m = env.c_model(scene, i)
         d = mujoco.MjData(m)
         d.qpos[:] = np.asarray(state.data.qpos[i])
         mujoco.mj_forward(m, d)
@@ -197,7 +187,7 @@ def test_mjx_matches_mujoco_c(setup):
         mjx_q.append(np.asarray(st.data.qpos))
     adr = _slot_adr(env)
     for i in range(E):
-        m = _c_model(env, scene, i)
+        m = env.c_model(scene, i)
         d = mujoco.MjData(m)
         d.qpos[:] = np.asarray(state.data.qpos[i])
         d.qvel[:] = np.asarray(state.data.qvel[i])

@@ -1,4 +1,4 @@
-"""Sharded episode dataset, schema v2 (the contract is in docs/ARCHITECTURE.md).
+"""Sharded episode dataset, schema v3 (the contract is in docs/ARCHITECTURE.md).
 
 Layout of a dataset directory::
 
@@ -21,7 +21,9 @@ of the whole scene model and the per-env scene rows ``scene_<field>`` (the rando
 coil_jax.sim.batch_model, which the env writes into the slot template), with ``metadata['scene']``
 naming the template (franka_scene.scene.SceneConfig) and the row ids. They are optional as a group (all
 or none): the collector always writes them, a dataset with no simulator behind it (coil_jax.data.synthetic)
-has none. A v1 dataset is refused with a DatasetError naming the schema version (re-collect it).
+has none. Schema v3 adds ``scene_body_gravcomp`` (the parked slots float weightless; franka_scene.scene
+SceneConfig.parking). A dataset of an older schema is refused with a DatasetError naming the schema
+version (re-collect it).
 
 Reader API (used by the trainer)::
 
@@ -42,7 +44,7 @@ from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 METADATA_FILE = "metadata.json"
 SHARD_RE = re.compile(r"^shard_(\d{5})\.npz$")
 
@@ -90,7 +92,7 @@ SCENE_ROW_FIELDS: dict[str, tuple] = {
     "geom_size": ("G", 3), "geom_pos": ("G", 3), "geom_quat": ("G", 4), "geom_rgba": ("G", 4),
     "geom_friction": ("G", 3), "geom_rbound": ("G",), "geom_aabb": ("G", 6),
     "body_mass": ("B",), "body_inertia": ("B", 3), "body_ipos": ("B", 3), "body_iquat": ("B", 4),
-    "body_subtreemass": ("A",), "body_invweight0": ("B", 2), "dof_invweight0": ("D",),
+    "body_gravcomp": ("B",), "body_subtreemass": ("A",), "body_invweight0": ("B", 2), "dof_invweight0": ("D",),
 }
 SCENE_PREFIX = "scene_"
 # Optional as a group: a shard holds all of these or none (see the module docstring).

@@ -162,9 +162,7 @@ def sample_task_scenes(task: str, mj_model, num_envs: int, seed: int,
             filled.add(s)
         for s in range(scene_lib.N_SLOT):
             if s not in filled:
-                scene_lib._write_asset(p, e, s, scene_lib._parked_asset(s), P, rng)
-                adr = layout.slot_qpos_adr[s]
-                p["qpos"][e, adr:adr + 7] = scene_lib._park_pose(s)
+                scene_lib.park_slot(p, e, s, layout.slot_qpos_adr[s], config.parking, P, rng)
         i = 0
         for s, count in td.keypoint_share:
             idx = rng.choice(P, size=count, replace=False)

@@ -10,7 +10,8 @@ axis. So the scene MJCF is a single structural *template* with fixed slots (fran
 scene is a set of values for the slot rows of a few numeric fields:
 
 * sampled per env (franka_scene.scene.SceneParams): `geom_size, geom_pos, geom_quat, geom_rgba,
-  geom_friction` of the slot geoms, `body_mass, body_inertia, body_ipos, body_iquat` of the slot bodies;
+  geom_friction` of the slot geoms, `body_mass, body_inertia, body_ipos, body_iquat, body_gravcomp` of the
+  slot bodies (gravcomp makes the parked inactive slots weightless);
 * derived here so the model stays self-consistent (what MuJoCo's compiler / mj_setConst would give):
   `geom_rbound` (read by MJX's `max_geom_pairs` broadphase and by the C engine's broadphase),
   `geom_aabb` (C midphase), `body_subtreemass`, `body_invweight0` (contact regulariser R),
@@ -49,7 +50,7 @@ from mujoco import mjx
 
 # Sampled per env.
 GEOM_FIELDS = ("geom_size", "geom_pos", "geom_quat", "geom_rgba", "geom_friction")
-BODY_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_iquat")
+BODY_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_iquat", "body_gravcomp")
 # Derived from the sampled ones (kept consistent with what MuJoCo would compute).
 DERIVED_GEOM_FIELDS = ("geom_rbound", "geom_aabb")
 DERIVED_BODY_FIELDS = ("body_subtreemass", "body_invweight0")
@@ -59,7 +60,7 @@ DERIVED_DOF_FIELDS = ("dof_invweight0",)
 _ROW_SHAPE = {
     "geom_size": (3,), "geom_pos": (3,), "geom_quat": (4,), "geom_rgba": (4,), "geom_friction": (3,),
     "geom_rbound": (), "geom_aabb": (6,),
-    "body_mass": (), "body_inertia": (3,), "body_ipos": (3,), "body_iquat": (4,),
+    "body_mass": (), "body_inertia": (3,), "body_ipos": (3,), "body_iquat": (4,), "body_gravcomp": (),
     "body_subtreemass": (), "body_invweight0": (2,),
     "dof_invweight0": (),
 }

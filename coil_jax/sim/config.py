@@ -36,11 +36,13 @@ def default_config() -> ml_collections.ConfigDict:
     # franka_scene.scene.SceneConfig's for the full scene, 12 / unlimited for the reference). MJX evaluates
     # every candidate pair every step; max_geom_pairs keeps the nearest pairs per collision function and
     # max_contact_points the deepest contacts per condim, so together they set MJX's cost.
-    # Full-scene values from the H100 sweep at E = 4096 (benchmarks/bench_sim.py --variant): 64 / 40
-    # (SceneConfig's) ran at 0.18x the reference, 32 / 16 at 0.31x with the same resting-object drift and
-    # no NaN; 24 / 12 let resting objects slide (41 mm). nefc (set by max_contact_points) dominates.
+    # Full-scene values from the H100 sweep at E = 4096 (benchmarks/bench_sim.py --variant): 64 / 40 ran
+    # at 0.18x the reference, 32 / 16 at 0.31x with the same resting-object drift and no NaN; 24 / 12 let
+    # resting objects slide (41 mm). nefc (set by max_contact_points) dominates. With the parked slots
+    # floating out of the way (franka_scene.scene.SceneConfig.parking) the nearest 8 pairs per collision
+    # function cover every real contact of a 5-object scene, so 16 -> 8 (README, bench-sim).
     c.solver.max_contact_points = 32
-    c.solver.max_geom_pairs = 16
+    c.solver.max_geom_pairs = 8
 
     # reset: hold the arm at home and run physics for this long (on device) so objects come to rest.
     c.settle_time = 0.6  # s

@@ -179,6 +179,14 @@ class Env:
         qpos = reference.sample_qpos(self.mj_model, rng, num_envs).astype(np.float32)
         return Scene(qpos=jnp.asarray(qpos), fields={}, active=jnp.zeros((num_envs, 0), bool))
 
+    def c_model(self, scene: Scene, i: int) -> mujoco.MjModel:
+        """MuJoCo C model of env i of a batched `scene`: a copy of the template (same solver options) with
+        env i's randomised rows written in (for checking against the C engine, rendering)."""
+        import copy
+
+        fields = {k: np.asarray(v[i]) for k, v in scene.fields.items()}
+        return batch_model.apply_fields_to_mjmodel(copy.deepcopy(self.mj_model), self.rows, fields)
+
     # ------------------------------------------------------------------ device side: pure functions
     def model_for(self, scene: Scene) -> mjx.Model:
         """The closed-over template with one env's randomised rows written in (traceable)."""
