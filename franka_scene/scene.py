@@ -23,11 +23,12 @@ the broad-phase cap; a plane is infinite for collisions, so an object pushed pas
 at table height, and the collector's "nothing fell" check tests the table's xy extent. The shoulder
 links fr3_link1/2 are excluded from the world body (table, floor), links 0-2 from the containers.
 
-Finger pads: condim 3 (SceneConfig.pad_condim) plus explicit condim-4 <pair>s of the first
-`pad_torsion_pads` pads with every object capsule (the tools' handles), their torsional coefficient
-scaled so that the pads together keep the torsional grip of two condim-4 pads. MJX allocates
-max_contact_points contacts per condim group, so condim-4 pads cost 6 * 32 constraint rows every step;
-the explicit pairs' condim-4 group holds only the few contacts they make.
+Finger pads: condim 4 (SceneConfig.pad_condim; torsional friction). MJX allocates max_contact_points
+contacts per condim group, so they cost 6 * 32 constraint rows every step, but cheaper pads lose grasps:
+on the CPU, 72 attempts each (shards 1-3 of experiments/configs/collect_default.py, 24 envs), condim-4
+pads kept 44, condim-3 pads 35, condim-3 pads with explicit condim-4 <pair>s of one pad and the object
+capsules (torsion doubled) 38, the same pairs on the object boxes too 36 ("held" failures 27 / 37 / 33 /
+35); the pairs on both pads reproduce condim-4 pads exactly and save no rows.
 
 `sample_scenes` draws per env 0-2 containers on the table, then 1-5 objects/tools (at most `max_tools`
 tools), each on the table (p = 0.6) or inside a container (p = 0.4), non-overlapping, with a random
@@ -91,12 +92,10 @@ class SceneConfig:
     # MJX custom numerics, kept equal to coil_jax/sim/config.py's (H100 sweep at E = 4096)
     max_contact_points: int = 32  # contacts kept per condim group
     max_geom_pairs: int = 8  # pairs kept per collision function (broad phase)
-    # Finger pads' contact dimension. Torsional friction (condim 4) keeps a held tool from pivoting in the
-    # grasp under a lever arm (the sweeping oracle fails without it); condim-4 pads cost 6 *
-    # max_contact_points constraint rows per step, so by default the pads are condim 3 and torsion comes
-    # from explicit condim-4 pairs of `pad_torsion_pads` pads (0, 1 or 2) with every object capsule.
-    pad_condim: int = 3
-    pad_torsion_pads: int = 1
+    # Finger pads' contact dimension. 4 (the robot's: torsional friction) keeps a held tool from pivoting in
+    # the grasp under a lever arm (the sweeping oracle fails with 3) and keeps more random 6-DoF grasps held
+    # (module doc); 3 saves 6 * max_contact_points constraint rows per step.
+    pad_condim: int = 4
     parking: str = "float"  # inactive slots: "float" (weightless, out of reach) or "floor" (see module doc)
     table_collision: str = "plane"  # the table's collision geom: "plane" (cheap) or "box"
     camera_width: int = C.DEFAULT_WIDTH
@@ -184,8 +183,6 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
     wb.add_light(name="fill_light", pos=[0.5, 1.5, TABLE_Z + 1.5], dir=[0, -1, -1])
     _check_choice("parking", config.parking, PARKING_MODES)
     _check_choice("table_collision", config.table_collision, TABLE_COLLISION_MODES)
-    if config.pad_torsion_pads not in (0, 1, 2):
-        raise ValueError(f"SceneConfig.pad_torsion_pads must be 0, 1 or 2, got {config.pad_torsion_pads}")
     floor = wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.05],
                         pos=[0, 0, FLOOR_Z], rgba=[0.45, 0.45, 0.45, 1], material="scene_mat")
     table_half = [(TABLE_X[1] - TABLE_X[0]) / 2, (TABLE_Y[1] - TABLE_Y[0]) / 2, 0.02]
@@ -235,7 +232,6 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
         park = _park_pose(N_OBJ + j, config.parking)[:3]
         body = _slot_body(spec, f"cont{j}", park, [(f"cont{j}_w{k}", box_t) for k in range(CONT_GEOMS)], "scene_mat")
         body.gravcomp = gravcomp
-    _add_pad_torsion_pairs(spec, config)
     # the base and shoulder links stay within ~0.15 m of the base axis, where no container can stand
     for link in EXCLUDED_ARM_LINKS:
         for j in range(N_CONT):
@@ -253,38 +249,6 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
 def _check_choice(name: str, value, allowed: tuple) -> None:
     if value not in allowed:
         raise ValueError(f"SceneConfig.{name}={value!r}: expected one of {allowed}")
-
-
-def pad_pair_contact(pad, other) -> dict:
-    """solref / solimp / friction of a contact of `pad` with `other` (MjsGeom-like: condim, friction,
-    solmix, solref, solimp, priority) as MuJoCo mixes them for a dynamic pair: the higher priority
-    geom's, else solmix-weighted solref / solimp and the larger friction of each kind."""
-    if pad.priority != other.priority:
-        hi = pad if pad.priority > other.priority else other
-        return {"solref": list(hi.solref), "solimp": list(hi.solimp), "friction": list(hi.friction)}
-    w = pad.solmix / (pad.solmix + other.solmix) if pad.solmix + other.solmix > 0 else 0.5
-    mix = lambda a, b: [w * x + (1 - w) * y for x, y in zip(a, b)]
-    return {"solref": mix(pad.solref, other.solref), "solimp": mix(pad.solimp, other.solimp),
-            "friction": [max(x, y) for x, y in zip(pad.friction, other.friction)]}
-
-
-def _add_pad_torsion_pairs(spec, config: SceneConfig) -> None:
-    """Explicit condim-4 pairs of the first `pad_torsion_pads` finger pads with each object capsule.
-
-    A pair's friction is a model constant, not mixed per env from the object's randomised friction: the
-    pads' (1.5) exceeds every object's (assets.FRICTION_RANGE), so the mixed sliding friction is the
-    pads' anyway. Torsion is scaled by 2 / pads so the pads together keep two condim-4 pads' grip."""
-    n = config.pad_torsion_pads
-    if n == 0:
-        return
-    for name in PAD_GEOMS[:n]:
-        pad = spec.geom(name)
-        for i in range(N_OBJ):
-            mixed = pad_pair_contact(pad, spec.geom(f"obj{i}_cap"))
-            sliding, torsional, rolling = mixed["friction"]
-            spec.add_pair(name=f"{name}_obj{i}_torsion", geomname1=name, geomname2=f"obj{i}_cap", condim=4,
-                          friction=[sliding, sliding, torsional * 2.0 / n, rolling, rolling],
-                          solref=mixed["solref"], solimp=mixed["solimp"])
 
 
 def build_scene_model(config: SceneConfig = SceneConfig(), robot_spec=None) -> mujoco.MjModel:

@@ -225,6 +225,32 @@ def test_attention_fn_matches_float64_reference_with_extra_batch_dims():
         np.testing.assert_allclose(np.asarray(out), ref, atol=1e-5, err_msg=impl)
 
 
+def test_cudnn_attention_pads_odd_lengths_and_masks_by_prefix_length(monkeypatch):
+    """The cuDNN path (GPU only) hands the kernel sequence lengths padded to CUDNN_SEQ_MULTIPLE and the
+    per-sequence count of valid keys; with a stand-in kernel that applies that length mask, the output
+    equals the float64 reference on the unpadded, prefix-masked inputs (odd lengths, as the temporal axis)."""
+    calls, xla_attention = [], jax.nn.dot_product_attention
+
+    def kernel(q, k, v, key_value_seq_lengths=None, implementation=None):
+        assert implementation == "cudnn"
+        calls.append((q.shape, k.shape))
+        valid = jnp.arange(k.shape[1])[None] < key_value_seq_lengths[:, None]
+        return xla_attention(q, k, v, mask=valid[:, None, None, :], implementation="xla")
+
+    monkeypatch.setattr(layers.jax.nn, "dot_product_attention", kernel)
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(4, 33, 2, 8)).astype(np.float32)
+    k = rng.normal(size=(4, 33, 2, 8)).astype(np.float32)
+    v = rng.normal(size=(4, 33, 2, 8)).astype(np.float32)
+    lengths = np.array([33, 5, 1, 17])
+    kv_mask = np.arange(33)[None] < lengths[:, None]  # prefix masks, as the bucketing produces
+    out = layers.attention_fn("cudnn")(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v),
+                                       mask=jnp.asarray(kv_mask)[:, None, None, :])
+    m = layers.CUDNN_SEQ_MULTIPLE
+    assert calls == [((4, 40, 2, 8), (4, 40, 2, 8))] and 40 % m == 0
+    np.testing.assert_allclose(np.asarray(out), _np_masked_attention(q, k, v, kv_mask), atol=1e-5)
+
+
 def test_attention_impl_and_remat_keep_the_function():
     """attention_impl='xla' and remat=True change how, not what, the model computes (values and grads)."""
     base = model_config("tiny")

@@ -424,10 +424,10 @@ def test_condim3_pads_hold_half_kilogram_box_in_scene(model, layout):
     assert creep3 < 1.5e-3 and creep3 <= creep4 + 1e-4 and drop3 <= drop4 + 1e-4, result
 
 
-def _held_capsule_rotation(cfg: S.SceneConfig, torque: float, seconds: float = 0.5) -> tuple[float, np.ndarray]:
+def _held_capsule_rotation(cfg: S.SceneConfig, torque: float, seconds: float = 0.5) -> float:
     """A 0.3 kg horizontal capsule (a tool handle, 14 mm radius, along the pads' width) squeezed by the
     closed gripper at home, then a torque about the closing axis for `seconds` (MuJoCo C): the rotation it
-    causes (deg) and the capsule's final quaternion."""
+    causes (deg)."""
     from franka_scene import kinematics, robot
 
     model = S.build_scene_model(cfg)
@@ -461,28 +461,17 @@ def _held_capsule_rotation(cfg: S.SceneConfig, torque: float, seconds: float = 0
     for _ in range(int(seconds / model.opt.timestep)):
         mujoco.mj_step(model, d)
     assert np.all(np.isfinite(d.qpos))
-    return float(np.degrees(2 * np.arccos(min(1.0, abs(float(q0 @ d.xquat[body])))))), d.xquat[body].copy()
+    return float(np.degrees(2 * np.arccos(min(1.0, abs(float(q0 @ d.xquat[body]))))))
 
 
-def test_pad_torsion_pairs_hold_a_tool_like_condim4_pads():
-    """The default pads (condim 3 + explicit condim-4 pairs of one pad with the object capsules, torsion
-    doubled) resist a torque about the closing axis at least as well as condim-4 pads and better than plain
-    condim 3; the pairs on both pads at the pads' own torsion reproduce condim-4 pads exactly, i.e. the
-    pairs' friction / solref / solimp equal what MuJoCo mixes for the dynamic contacts."""
-    model = S.build_scene_model()
-    pairs = [model.pair(i) for i in range(model.npair)]
-    left, cap0 = (mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("left_pad", "obj0_cap"))
-    assert len(pairs) == S.N_OBJ and all(int(q.dim[0]) == 4 for q in pairs)
-    assert {int(q.geom1[0]) for q in pairs} == {left} and cap0 in {int(q.geom2[0]) for q in pairs}
-    assert np.isclose(pairs[0].friction[2], 2 * model.geom_friction[left][1])
-    torque = 0.1  # N m
-    default, _ = _held_capsule_rotation(S.SceneConfig(), torque)
-    cond3, _ = _held_capsule_rotation(S.SceneConfig(pad_torsion_pads=0), torque)
-    cond4, q4 = _held_capsule_rotation(S.SceneConfig(pad_condim=4, pad_torsion_pads=0), torque)
-    pairs2, q2 = _held_capsule_rotation(S.SceneConfig(pad_torsion_pads=2), torque)
-    np.testing.assert_allclose(q2, q4, atol=1e-6)
-    assert default <= cond4 + 0.5 and default < 0.6 * cond3, (default, cond3, cond4)
-    with pytest.raises(ValueError, match="pad_torsion_pads"):
-        S.build_scene_model(S.SceneConfig(pad_torsion_pads=3))
+def test_condim4_pads_resist_twisting_a_held_tool():
+    """The default condim-4 pads (torsional friction) let a held handle turn about the closing axis under a
+    0.1 N m torque less than condim-3 pads do (measured 9.7 vs 22.7 degrees in 0.5 s)."""
+    assert S.SceneConfig().pad_condim == 4
+    cond4 = _held_capsule_rotation(S.SceneConfig(), 0.1)
+    cond3 = _held_capsule_rotation(S.SceneConfig(pad_condim=3), 0.1)
+    assert cond4 < 0.7 * cond3, (cond4, cond3)
     with pytest.raises(ValueError, match="parking"):
         S.build_scene_model(S.SceneConfig(parking="shelf"))
+    with pytest.raises(ValueError, match="table_collision"):
+        S.build_scene_model(S.SceneConfig(table_collision="mesh"))

@@ -64,6 +64,25 @@ def full_setup():
 
 # ---------------------------------------------------------------- host-side model fields (no compile)
 
+def test_apply_solver_writes_config_and_names_bad_fields():
+    from coil_jax.sim.env import apply_solver
+    from franka_scene import reference
+
+    cfg = default_config()
+    cfg.sim_dt, cfg.solver.iterations, cfg.solver.jacobian, cfg.solver.max_geom_pairs = 0.004, 7, "sparse", 5
+    m = apply_solver(reference.build_reference_model(), cfg)
+    assert m.opt.timestep == 0.004 and m.opt.iterations == 7
+    assert m.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP  # eulerdamp False
+    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs")
+    assert m.numeric_data[m.numeric_adr[i]] == 5
+    del cfg.solver["jacobian"]  # a config saved before the option existed: MJX's auto
+    assert apply_solver(reference.build_reference_model(), cfg).opt.jacobian == mujoco.mjtJacobian.mjJAC_AUTO
+    cfg.solver.cone = "round"
+    with pytest.raises(ValueError, match=r"config.solver.cone='round' not in"):
+        apply_solver(reference.build_reference_model(), cfg)
+
+
 def test_rbound_aabb_match_mujoco_compiler():
     xml = """<mujoco><worldbody><body><freejoint/>
       <geom type="box" size=".03 .02 .05"/><geom type="capsule" size=".02 .04"/>
@@ -216,7 +235,8 @@ def test_resample_scenes_without_recompiling(setup):
 
 
 def test_resting_objects_stay_put(full_setup):
-    """1000 physics steps of a settled scene: every active object within 2 mm of where it settled, no NaN."""
+    """1000 physics steps of a settled scene: every active object within 2 mm of where it settled, the
+    parked (weightless, untouched) slots within 0.1 mm of their parking spot, no NaN."""
     env, scene, state = full_setup
     ctrl = jnp.asarray(state.data.ctrl)
     st = state
@@ -227,9 +247,11 @@ def test_resting_objects_stay_put(full_setup):
     q0, q1 = np.asarray(state.data.qpos), np.asarray(st.data.qpos)
     for i in range(E):
         for s, a in enumerate(env.layout.slot_qpos_adr):
+            drift = np.linalg.norm(q1[i, a:a + 3] - q0[i, a:a + 3])
             if active[i, s]:
-                drift = np.linalg.norm(q1[i, a:a + 3] - q0[i, a:a + 3])
                 assert drift < 2e-3, f"env {i} slot {s} drifted {drift * 1e3:.2f} mm"
+            else:
+                assert drift < 1e-4 and q1[i, a + 2] > 1.5, f"env {i} parked slot {s} moved {drift * 1e3:.3f} mm"
 
 
 def test_nan_in_one_env_is_flagged_and_isolated(full_setup):

@@ -101,6 +101,20 @@ def _key_mask(kv_mask):
     return kv_mask[..., None, None, :]
 
 
+CUDNN_SEQ_MULTIPLE = 8  # cuDNN's fused attention needs even lengths when training; 8 keeps tiles aligned
+
+
+def _pad_axis(x, axis: int, multiple: int):
+    """x zero-padded at the end of `axis` to a multiple of `multiple` (no copy if it already is one)."""
+    n = x.shape[axis]
+    extra = -n % multiple
+    if extra == 0:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, extra)
+    return jnp.pad(x, widths)
+
+
 def attention_fn(impl: str):
     """The attention kernel of every MHA block (config.attention_impl).
 
@@ -108,6 +122,9 @@ def attention_fn(impl: str):
     is the fused (flash) kernel, GPU only, bf16/fp16 only, and takes key padding as per-sequence lengths:
     it needs *prefix* key masks (valid keys first), which is what `infer`'s bucketing and the training
     augmentation produce (coil_jax/train/augment.py), and reads only the mask's count of valid keys.
+    cuDNN also refuses odd sequence lengths when training (the temporal axis is H_max + 1 = 33 by
+    default), so its queries and keys are zero-padded to a multiple of CUDNN_SEQ_MULTIPLE: padded keys lie
+    past every sequence length (never attended), padded query rows are dropped.
     """
     if impl == "flax":
         return nn.dot_product_attention
@@ -121,8 +138,10 @@ def attention_fn(impl: str):
         kv_mask = jnp.ones(lead + (lk,), bool) if mask is None else jnp.broadcast_to(mask[..., 0, 0, :], lead + (lk,))
         kv_mask = kv_mask.reshape(-1, lk)
         if impl == "cudnn":
+            pad = lambda a: _pad_axis(a, 1, CUDNN_SEQ_MULTIPLE)
             out = jax.nn.dot_product_attention(
-                q, k, v, key_value_seq_lengths=jnp.sum(kv_mask, -1).astype(jnp.int32), implementation="cudnn")
+                pad(q), pad(k), pad(v), key_value_seq_lengths=jnp.sum(kv_mask, -1).astype(jnp.int32),
+                implementation="cudnn")[:, :lq]
         else:
             out = jax.nn.dot_product_attention(q, k, v, mask=kv_mask[:, None, None, :], implementation="xla")
         return out.reshape(lead + (lq, n, dh))

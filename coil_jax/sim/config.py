@@ -11,6 +11,7 @@ import ml_collections
 INTEGRATORS = ("euler", "implicitfast", "rk4")
 SOLVERS = ("newton", "cg")
 CONES = ("pyramidal", "elliptic")
+JACOBIANS = ("auto", "dense", "sparse")
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -26,6 +27,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.solver.integrator = "implicitfast"
     c.solver.solver = "newton"
     c.solver.cone = "pyramidal"
+    # mass matrix / constraint Jacobian layout; MJX's "auto" is dense below nv = 60 (except on TPU)
+    c.solver.jacobian = "auto"
     c.solver.iterations = 5
     c.solver.ls_iterations = 8
     c.solver.tolerance = 1e-8

@@ -71,8 +71,8 @@ def apply_solver(mj_model: mujoco.MjModel, config: ml_collections.ConfigDict) ->
     """
     s = config.solver
     for key, allowed in (("integrator", config_lib.INTEGRATORS), ("solver", config_lib.SOLVERS),
-                         ("cone", config_lib.CONES)):
-        if s[key] not in allowed:
+                         ("cone", config_lib.CONES), ("jacobian", config_lib.JACOBIANS)):
+        if s.get(key, allowed[0]) not in allowed:  # jacobian: configs saved before it existed mean "auto"
             raise ValueError(f"config.solver.{key}={s[key]!r} not in {allowed}")
     o = mj_model.opt
     o.timestep = config.sim_dt
@@ -81,6 +81,8 @@ def apply_solver(mj_model: mujoco.MjModel, config: ml_collections.ConfigDict) ->
                     "rk4": mujoco.mjtIntegrator.mjINT_RK4}[s.integrator]
     o.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[s.solver]
     o.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[s.cone]
+    o.jacobian = {"auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mjJAC_DENSE,
+                  "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}[s.get("jacobian", "auto")]
     o.iterations = int(s.iterations)
     o.ls_iterations = int(s.ls_iterations)
     o.tolerance = float(s.tolerance)
