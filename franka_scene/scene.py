@@ -70,7 +70,7 @@ CONT_AFFINITY = WORLD_BIT | ARM_BIT | GRIPPER_BIT | OBJ_BIT
 # table or the floor (the plate's edge touches first however the container tilts, short of flipping over)
 WALL_AFFINITY = ARM_BIT | GRIPPER_BIT | OBJ_BIT
 
-# parking spots on the floor behind the robot, one per slot (x, y), far apart
+# parking spots behind the robot, one per slot (x, y), far apart (on the floor or PARK_FLOAT_Z high)
 PARK_XY = np.array([[-0.6, -0.6 + 0.3 * i] for i in range(N_OBJ)] + [[-1.0, -0.35 + 0.7 * j] for j in range(N_CONT)])
 PARK_CUBE_HALF = 0.02
 # float parking height: above anything the gripper reaches (the FR3 stretched upright ends ~1.3 m high)
