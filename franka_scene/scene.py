@@ -181,7 +181,6 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
     wb.add_light(name="key_light", pos=[0.5, 0.0, TABLE_Z + 2.0], dir=[0, 0, -1],
                  type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
     wb.add_light(name="fill_light", pos=[0.5, 1.5, TABLE_Z + 1.5], dir=[0, -1, -1])
-    _check_choice("parking", config.parking, PARKING_MODES)
     _check_choice("table_collision", config.table_collision, TABLE_COLLISION_MODES)
     floor = wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.05],
                         pos=[0, 0, FLOOR_Z], rgba=[0.45, 0.45, 0.45, 1], material="scene_mat")
@@ -223,7 +222,7 @@ def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mu
     for name in PAD_GEOMS:
         spec.geom(name).condim = config.pad_condim
     box_t, cap_t = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE
-    gravcomp = 1.0 if config.parking == "float" else 0.0  # the template's slots are parked
+    gravcomp = _park_gravcomp(config.parking)  # the template's slots are parked
     for i in range(N_OBJ):
         park = _park_pose(i, config.parking)[:3]
         body = _slot_body(spec, f"obj{i}", park, [(f"obj{i}_box", box_t), (f"obj{i}_cap", cap_t)], "scene_mat")
@@ -535,7 +534,12 @@ def _parked_template(num_points: int) -> dict:
     return p
 
 
-def _park_pose(slot: int, parking: str = "float") -> np.ndarray:
+def _park_gravcomp(parking: str) -> float:
+    """body_gravcomp of an inactive slot: weightless (1) when it floats, else 0."""
+    return float(parking == "float")
+
+
+def _park_pose(slot: int, parking: str) -> np.ndarray:
     """Free-joint qpos (pos, wxyz quat) of an inactive slot (SceneConfig.parking)."""
     _check_choice("parking", parking, PARKING_MODES)
     z = (PARK_FLOAT_Z if parking == "float" else FLOOR_Z) + (PARK_CUBE_HALF if slot < N_OBJ else 0.0)
@@ -547,7 +551,7 @@ def park_slot(p: dict, e: int, s: int, qpos_adr: int, parking: str, num_points: 
     compensation (weightless with float parking). qpos_adr: the slot's free-joint qpos address."""
     _write_asset(p, e, s, _parked_asset(s), num_points, rng)
     p["qpos"][e, qpos_adr:qpos_adr + 7] = _park_pose(s, parking)
-    p["body_gravcomp"][e, s] = float(parking == "float")
+    p["body_gravcomp"][e, s] = _park_gravcomp(parking)
     p["active"][e, s] = False
 
 
@@ -821,7 +825,7 @@ def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
     p["qpos"][:] = layout.home_qpos
     for s in range(N_SLOT):
         p["qpos"][:, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s, config.parking)
-    p["body_gravcomp"][:] = float(config.parking == "float")  # active slots get 0 below
+    p["body_gravcomp"][:] = _park_gravcomp(config.parking)  # active slots get 0 below
     surf = []  # (env, slot, asset, env rng): surface points are sampled for the whole batch at once
     for e in range(num_envs):
         seed = int(rng.integers(2 ** 62))

@@ -19,6 +19,7 @@ only ever holds states that passed the check.
 """
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import jax
@@ -70,10 +71,12 @@ def apply_solver(mj_model: mujoco.MjModel, config: ml_collections.ConfigDict) ->
     the values of ones its MJCF declares (None in the config keeps the scene's own value; -1 = no limit).
     """
     s = config.solver
+    # configs saved before `jacobian` existed mean MJX's "auto"
+    choice = {"integrator": s.integrator, "solver": s.solver, "cone": s.cone, "jacobian": s.get("jacobian", "auto")}
     for key, allowed in (("integrator", config_lib.INTEGRATORS), ("solver", config_lib.SOLVERS),
                          ("cone", config_lib.CONES), ("jacobian", config_lib.JACOBIANS)):
-        if s.get(key, allowed[0]) not in allowed:  # jacobian: configs saved before it existed mean "auto"
-            raise ValueError(f"config.solver.{key}={s[key]!r} not in {allowed}")
+        if choice[key] not in allowed:
+            raise ValueError(f"config.solver.{key}={choice[key]!r} not in {allowed}")
     o = mj_model.opt
     o.timestep = config.sim_dt
     o.integrator = {"euler": mujoco.mjtIntegrator.mjINT_EULER,
@@ -82,7 +85,7 @@ def apply_solver(mj_model: mujoco.MjModel, config: ml_collections.ConfigDict) ->
     o.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[s.solver]
     o.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[s.cone]
     o.jacobian = {"auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mjJAC_DENSE,
-                  "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}[s.get("jacobian", "auto")]
+                  "sparse": mujoco.mjtJacobian.mjJAC_SPARSE}[choice["jacobian"]]
     o.iterations = int(s.iterations)
     o.ls_iterations = int(s.ls_iterations)
     o.tolerance = float(s.tolerance)
@@ -184,8 +187,6 @@ class Env:
     def c_model(self, scene: Scene, i: int) -> mujoco.MjModel:
         """MuJoCo C model of env i of a batched `scene`: a copy of the template (same solver options) with
         env i's randomised rows written in (for checking against the C engine, rendering)."""
-        import copy
-
         fields = {k: np.asarray(v[i]) for k, v in scene.fields.items()}
         return batch_model.apply_fields_to_mjmodel(copy.deepcopy(self.mj_model), self.rows, fields)
 
