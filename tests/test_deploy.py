@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from coil_jax.deploy import LatencyTracker, LoopConfig, RobotObservation, fuse_point_cloud, run_episode
-from coil_jax.spec import Workspace, sparse_spec
+from coil_jax.spec import DEFAULT_WORKSPACE, Workspace, sparse_spec
 from coil_jax.tracking import MultiViewTracker, SyntheticTracker, backproject, project, sample_depth
 
 IMG = (64, 80)
@@ -154,12 +154,15 @@ def _spec_for(robot):
 def test_fuse_point_cloud_back_projects_crops_and_masks():
     robot = FakeRobot()
     views = robot.observe().views()
-    pts, mask = fuse_point_cloud(views, 4096, rng=0)
+    pts, mask = fuse_point_cloud(views, 4096, workspace=DEFAULT_WORKSPACE, rng=0)  # keeps the table
     assert pts.shape == (4096, 3) and pts.dtype == np.float32 and mask.all()
     on_table = np.abs(pts[:, 2]) < 1e-6
     on_cube = np.all(np.abs(pts - robot.cube) <= HALF + 1e-6, axis=1)
     assert (on_table | on_cube).all()  # every point is on a true surface
     assert on_cube.sum() > 10
+    # The default crop (the training data's) drops the table: only the cube's points are left.
+    pts_d, mask_d = fuse_point_cloud(views, 4096, rng=0)
+    assert 10 < mask_d.sum() < 4096 and np.all(np.abs(pts_d[mask_d] - robot.cube) <= HALF + 1e-6)
     ws = Workspace((0.45, -0.05, 0.01), (0.55, 0.05, 0.2))  # only the cube survives the crop
     pts, mask = fuse_point_cloud(views, 4096, workspace=ws, rng=0)
     n_valid = mask.sum()

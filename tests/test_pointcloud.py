@@ -7,6 +7,7 @@ from mujoco import mjx
 
 from coil_jax.data import labels, pointcloud
 from coil_jax.data import trajectory as tr
+from franka_scene.cameras import Camera
 
 BASE_POS = np.array([0.1, -0.05, 0.2])
 BASE_YAW = np.deg2rad(30.0)
@@ -119,6 +120,91 @@ def test_sample_points_and_crop():
     assert got == {tuple(np.round(p, 5)) for p in np.asarray(pts)[np.asarray(valid)]}
     inf_pts = pts.at[0].set(jnp.inf)
     assert not bool(pointcloud.crop_mask(inf_pts, jnp.array([[-9.0] * 3, [9.0] * 3]))[0])
+
+
+def test_weighted_sample_points_draws_in_proportion_to_weights():
+    # 400 points of weight 1 and 400 of weight 3, draws of 40: the share of heavy points in a draw is
+    # ~0.75 (sequential draws without replacement barely deplete the pools); without weights, 0.5.
+    idx = jnp.arange(800)
+    pts = jnp.stack([idx, idx, idx], -1).astype(jnp.float32)   # a point's coordinates are its index
+    valid = jnp.ones(800, bool).at[::10].set(False)
+    w = jnp.where(idx >= 400, 3.0, 1.0)
+    keys = jax.random.split(jax.random.key(0), 500)
+    for weights, share in ((w, 0.75), (None, 0.5)):
+        out, mask = jax.jit(jax.vmap(lambda k: pointcloud.sample_points(pts, valid, 40, k, weights)))(keys)
+        picked = np.asarray(out[..., 0]).astype(int)
+        assert np.asarray(mask).all() and np.all(np.asarray(valid)[picked])
+        assert all(len(set(p)) == 40 for p in picked)                  # without replacement
+        assert abs(float(np.mean(picked >= 400)) - share) < 0.02
+
+
+def test_cell_rays_cover_the_marked_cells_uniformly():
+    nx, ny = pointcloud.ROI_CELLS
+    cells = np.zeros((2, ny, nx), bool)
+    cells[0, 2:4, 5:9] = True          # 8 cells
+    cells[1] = True                    # the whole image
+    Wc, Hc = 32, 18
+    Ks = jnp.asarray(np.stack([K, K]), jnp.float32)
+    dirs, area = pointcloud.cell_rays(jnp.asarray(cells), Ks, Wc, Hc, jax.random.key(3))
+    dirs, area = np.asarray(dirs), np.asarray(area)
+    assert dirs.shape == (2, Wc * Hc, 3) and area.shape == (2, Wc * Hc)
+    np.testing.assert_allclose(dirs[..., 2], 1.0)
+    u = dirs[..., 0] * K[0, 0] + K[0, 2]
+    v = dirs[..., 1] * K[1, 1] + K[1, 2]
+    ci, cj = np.floor(u / (Wc / nx)).astype(int), np.floor(v / (Hc / ny)).astype(int)
+    for c in range(2):
+        assert np.all(cells[c, cj[c], ci[c]])                          # every ray inside a marked cell
+        counts = np.zeros((ny, nx))
+        np.add.at(counts, (cj[c], ci[c]), 1)
+        n = cells[c].sum()
+        assert set(np.unique(counts[cells[c]])) <= {Wc * Hc // n, Wc * Hc // n + 1}
+        # each ray's area is its cell's area over the cell's ray count: the areas sum to the marked area
+        np.testing.assert_allclose(area[c].sum(), n * (Wc / nx) * (Hc / ny), rtol=1e-5)
+    # uniform inside a cell: the mean position of the whole-image camera's rays is the image centre
+    np.testing.assert_allclose([u[1].mean(), v[1].mean()], [Wc / 2, Hc / 2], atol=0.5)
+
+
+CROP_LO = np.array([0.1, -0.3, -0.19])   # base frame: around the box, above the floor (z = -0.2), off the base
+CROP_HI = np.array([0.6, 0.3, 0.1])
+
+
+def _rig(mj, roi, scale=1):
+    cams = [Camera(f"c{i}", W * scale, H * scale, np.diag([scale, scale, 1.0]) @ K, T) for i, T in enumerate(CAMS)]
+    return pointcloud.make_rig(mj, cams, crop_low=CROP_LO, crop_high=CROP_HI, num_points=64,
+                               base_body=mj.body("base").id, roi=roi)
+
+
+def test_roi_point_cloud_lies_on_the_box_and_its_cells_hold_every_valid_pixel():
+    mj, m, d = setup()
+    roi, full = _rig(mj, True), _rig(mj, False)
+    assert roi.roi_geoms is not None and mj.geom("floor").id not in roi.roi_geoms
+    # a dense (6x) full-image cast: every pixel whose hit is inside the crop lies in a marked cell
+    S = 6
+    dense = _rig(mj, False, scale=S)
+    dirs, _ = pointcloud.rays(m, d, dense, None)
+    Tb = jnp.asarray(dense.T_base_cam)
+    depth, _ = pointcloud.depth_images(m, d, Tb, dirs, dense.base_body)
+    valid = np.asarray(pointcloud.crop_mask(pointcloud.backproject(depth, dirs, Tb), jnp.asarray(dense.bounds)))
+    cells = np.asarray(pointcloud.roi_cells(m, d, roi))
+    nx, ny = pointcloud.ROI_CELLS
+    for c in range(2):
+        vv, uu = np.divmod(np.flatnonzero(valid[c]), W * S)
+        assert len(vv) > 50
+        ci, cj = ((uu + 0.5) / S / (W / nx)).astype(int), ((vv + 0.5) / S / (H / ny)).astype(int)
+        assert np.all(cells[c, cj, ci])
+        assert cells[c].mean() < 0.6          # and the ROI is a real cut, not the whole image
+    # every sampled point lies on the box's surface (float64 geometry), and the ROI finds more of them
+    Rb = rz(BASE_YAW)
+    got = {}
+    for name, rig in (("roi", roi), ("full", full)):
+        pts, mask = jax.jit(lambda d, k: pointcloud.point_cloud(m, d, k, rig))(d, jax.random.key(1))
+        pts, mask = np.asarray(pts, np.float64), np.asarray(mask)
+        w = BASE_POS + pts[mask] @ Rb.T - BOX_POS                       # box frame (the box is not rotated)
+        assert np.all(np.abs(w) <= BOX_HALF + 1e-3)
+        np.testing.assert_allclose(np.abs(w).max(-1), BOX_HALF, atol=1e-3)
+        assert np.all((pts[mask] >= CROP_LO - 1e-6) & (pts[mask] <= CROP_HI + 1e-6))
+        got[name] = int(mask.sum())
+    assert got["roi"] > 2 * got["full"], got
 
 
 def test_keypoint_tracks_equal_rigid_transform():

@@ -35,6 +35,7 @@ from coil_jax.data import labels as labels_lib
 from coil_jax.data import pointcloud
 from coil_jax.data import primitives as prim
 from coil_jax.data import trajectory as tr
+from coil_jax.spec.spec import POINT_CLOUD_CROP
 
 LABEL_FIELDS = ("active", "is_tool", "support", "surface_points", "bounds", "grasp_center", "grasp_axis",
                 "grasp_close_dir", "grasp_half_length", "grasp_width", "tool_points", "tool_dirs",
@@ -52,8 +53,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.keypoint_focus_frac = 0.5  # share of keypoints on the grasped object (+ target in tool use)
     c.camera_width, c.camera_height = 64, 36   # 16:9 (franka_scene.cameras); low res keeps ray casting cheap
     c.points_every = 1          # ray-cast the point cloud every k-th frame (held in between)
-    c.crop_low = (0.1, -0.65, 0.004)   # workspace crop, base frame (z > table top: the table is dropped)
-    c.crop_high = (1.0, 0.65, 0.7)
+    c.crop_low = POINT_CLOUD_CROP.lo   # workspace crop, base frame (z > table top: the table is dropped)
+    c.crop_high = POINT_CLOUD_CROP.hi
+    c.point_roi = True          # cast the rays over the image region of what is inside the crop (pointcloud.py)
     c.visibility_tol = 0.01     # m
     c.p_tool_use = 0.5          # share of tool-use episodes when the scene has a tool and a target
     c.phases = prim.default_phases()
@@ -137,12 +139,14 @@ class Collector:
         self.cams = cam_lib.make_cameras(cfg.camera_width, cfg.camera_height)
         self.K = np.stack([c.K for c in self.cams]).astype(np.float32)
         self.T_base_cam = np.stack([c.T_base_cam for c in self.cams]).astype(np.float32)
-        self.dirs = pointcloud.pixel_dirs(self.cams[0].K, cfg.camera_width, cfg.camera_height)
-        if cfg.num_points > 2 * len(self.dirs):
-            raise ValueError(f"config.num_points={cfg.num_points} exceeds the cameras' pixel count")
         self.tcp_site = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, robot_lib.TCP_SITE)
         self.hand_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_hand")
         self.base_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")
+        try:
+            self.rig = pointcloud.make_rig(mj, self.cams, crop_low=cfg.crop_low, crop_high=cfg.crop_high,
+                                           num_points=cfg.num_points, base_body=self.base_body, roi=cfg.point_roi)
+        except ValueError as e:
+            raise ValueError(f"collect config (num_points, camera_width/height, crop_low/high): {e}") from None
         self.slot_body = np.asarray(self.layout.slot_body_ids, np.int32)
         self.n_obj = scene_lib.N_OBJ
         self.T = max(prim.episode_length(cfg.phases, p) for p in (prim.RANDOM_6DOF, prim.TOOL_USE))
@@ -242,10 +246,7 @@ class Collector:
         return kp, vis
 
     def _points_one(self, m, d, key):
-        return pointcloud.point_cloud(m, d, key, T_base_cam=jnp.asarray(self.T_base_cam),
-                                      dirs_cam=jnp.asarray(self.dirs), base_body=self.base_body,
-                                      bounds=jnp.asarray([self.cfg.crop_low, self.cfg.crop_high], jnp.float32),
-                                      num_points=self.cfg.num_points)
+        return pointcloud.point_cloud(m, d, key, self.rig)
 
     def _control_one(self, t, state, carry, info, lab, key):
         """Replan (tool use, end of lift), compute the action, step the env, update success monitors."""

@@ -26,11 +26,11 @@ import numpy as np
 
 from coil_jax.deploy.latency import LatencyTracker
 from coil_jax.deploy.robot import Robot, RobotObservation
-from coil_jax.spec.spec import DEFAULT_WORKSPACE, Spec, Workspace
+from coil_jax.spec.spec import POINT_CLOUD_CROP, Spec, Workspace
 from coil_jax.tracking.fusion import CameraView, FusedKeypoints, MultiViewTracker, backproject
 
 
-def fuse_point_cloud(views: list[CameraView], num_points: int, workspace: Workspace = DEFAULT_WORKSPACE,
+def fuse_point_cloud(views: list[CameraView], num_points: int, workspace: Workspace = POINT_CLOUD_CROP,
                      rng: np.random.Generator | int | None = None, stride: int = 1,
                      min_depth: float = 0.05, max_depth: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Multi-camera depth -> base-frame cloud of exactly num_points: points [N, 3] float32, mask [N] bool.
@@ -60,14 +60,15 @@ def fuse_point_cloud(views: list[CameraView], num_points: int, workspace: Worksp
 @dataclasses.dataclass
 class LoopConfig:
     """execute_steps: n actions of each chunk executed before re-planning; max_steps: control ticks;
-    num_points: cloud size N; goal_tolerance: m (None: never stop early); realtime: sleep to the control rate
+    num_points, workspace: cloud size N and crop, by default those the collector trains the policy on
+    (1024 points, coil_jax.spec.spec.POINT_CLOUD_CROP: the table is dropped); goal_tolerance: m (None: never stop early); realtime: sleep to the control rate
     (False for simulators that step on command); log_dir: writes latency.json (+ TensorBoard if
     tensorboard=True) and episode.npz; seed: for point sampling and the policy's rng."""
 
     execute_steps: int = 8
     max_steps: int = 300
-    num_points: int = 2048
-    workspace: Workspace = DEFAULT_WORKSPACE
+    num_points: int = 1024
+    workspace: Workspace = POINT_CLOUD_CROP
     goal_tolerance: float | None = 0.02
     realtime: bool = True
     point_stride: int = 1

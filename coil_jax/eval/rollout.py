@@ -29,6 +29,7 @@ from coil_jax.data import pointcloud
 from coil_jax.data import trajectory as tr
 from coil_jax.eval import metrics, oracle as oracle_lib, tasks as tasks_lib, tracker as tracker_lib
 from coil_jax.eval import specs as specs_lib
+from coil_jax.spec.spec import POINT_CLOUD_CROP
 
 
 @dataclasses.dataclass
@@ -38,8 +39,9 @@ class EvalConfig:
     camera_width: int = 64
     camera_height: int = 36
     num_points: int = 1024
-    crop_low: tuple = (0.1, -0.65, 0.004)
-    crop_high: tuple = (1.0, 0.65, 0.7)
+    crop_low: tuple = POINT_CLOUD_CROP.lo
+    crop_high: tuple = POINT_CLOUD_CROP.hi
+    point_roi: bool = True  # as the collector's config.point_roi (coil_jax.data.pointcloud)
     n_exec: int = 8
     visibility_tol: float = 0.01
     tracker: tracker_lib.TrackerConfig = tracker_lib.TrackerConfig()
@@ -88,9 +90,13 @@ class Evaluator:
         self.cams = cam_lib.make_cameras(config.camera_width, config.camera_height)
         self.K = jnp.asarray(np.stack([c.K for c in self.cams]), jnp.float32)
         self.T_base_cam = jnp.asarray(np.stack([c.T_base_cam for c in self.cams]), jnp.float32)
+        # every pixel of the image: the simulated real camera of coil_jax.deploy.sim_robot
         self.dirs = jnp.asarray(pointcloud.pixel_dirs(self.cams[0].K, config.camera_width, config.camera_height))
         self.tcp_site = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, robot_lib.TCP_SITE)
         self.base_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")
+        self.rig = pointcloud.make_rig(mj, self.cams, crop_low=config.crop_low, crop_high=config.crop_high,
+                                       num_points=config.num_points, base_body=self.base_body,
+                                       roi=config.point_roi)
         self.slot_body = jnp.asarray(self.env.layout.slot_body_ids, jnp.int32)
         self.length = int(config.episode_length or self.task.length)
         self._oracle = jax.jit(self._oracle_impl)
@@ -211,7 +217,6 @@ class Evaluator:
         E = state.nan.shape[0]
         kp_slot = jnp.take_along_axis(info["kp_slot"], kp_idx, 1)
         kp_local = jnp.take_along_axis(info["kp_local"], kp_idx[..., None], 1)
-        bounds = jnp.asarray([cfg.crop_low, cfg.crop_high], jnp.float32)
 
         def vis_one(st, kp):
             m = self.env.model_for(st.scene)
@@ -238,9 +243,7 @@ class Evaluator:
 
             def obs_one(st, k):
                 m = self.env.model_for(st.scene)
-                pts, mask = pointcloud.point_cloud(m, st.data, k, T_base_cam=self.T_base_cam, dirs_cam=self.dirs,
-                                                   base_body=self.base_body, bounds=bounds,
-                                                   num_points=cfg.num_points)
+                pts, mask = pointcloud.point_cloud(m, st.data, k, self.rig)
                 _, _, tcp_pos, tcp_rot = self._poses(st.data)
                 return pts, mask, self._proprio(st.data, tcp_pos, tcp_rot)
 

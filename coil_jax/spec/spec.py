@@ -51,6 +51,9 @@ class Workspace:
 
 
 DEFAULT_WORKSPACE = Workspace()
+# The crop of the point clouds the policy is trained on (the collector's and the evaluator's default, and
+# the deployment loop's): above the table top (z > 4 mm, so the table is dropped), within the arm's reach.
+POINT_CLOUD_CROP = Workspace(lo=(0.1, -0.65, 0.004), hi=(1.0, 0.65, 0.7))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
