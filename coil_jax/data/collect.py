@@ -137,8 +137,6 @@ class Collector:
         mj = self.env.mj_model
         self.layout = self.env.layout
         self.cams = cam_lib.make_cameras(cfg.camera_width, cfg.camera_height)
-        self.K = np.stack([c.K for c in self.cams]).astype(np.float32)
-        self.T_base_cam = np.stack([c.T_base_cam for c in self.cams]).astype(np.float32)
         self.tcp_site = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, robot_lib.TCP_SITE)
         self.hand_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_hand")
         self.base_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")
@@ -240,7 +238,7 @@ class Collector:
     def _labels_one(self, m, d, info):
         bpos, brot = d.xpos[self.base_body], d.xmat[self.base_body]
         kp = labels_lib.track(d.xpos, d.xmat, jnp.asarray(self.slot_body), info["kslot"], info["local"], bpos, brot)
-        vis = labels_lib.visibility(m, d, kp, K=jnp.asarray(self.K), T_base_cam=jnp.asarray(self.T_base_cam),
+        vis = labels_lib.visibility(m, d, kp, K=jnp.asarray(self.rig.K), T_base_cam=jnp.asarray(self.rig.T_base_cam),
                                     width=self.cfg.camera_width, height=self.cfg.camera_height,
                                     base_body=self.base_body, tol=self.cfg.visibility_tol)
         return kp, vis

@@ -262,7 +262,6 @@ def sample_points(points: jax.Array, valid: jax.Array, num: int, key: jax.Array,
 
 def rays(m: mjx.Model, d: mjx.Data, rig: Rig, key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The rays a rig casts in this state: dirs [C, P, 3] (z = 1) and the pixel area each ray stands for [C, P]."""
-    C = rig.K.shape[0]
     if rig.roi_geoms is None:
         dirs = jnp.asarray(np.stack([pixel_dirs(k, rig.width, rig.height) for k in rig.K]))
         return dirs, jnp.ones(dirs.shape[:2])

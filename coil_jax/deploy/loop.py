@@ -61,7 +61,8 @@ def fuse_point_cloud(views: list[CameraView], num_points: int, workspace: Worksp
 class LoopConfig:
     """execute_steps: n actions of each chunk executed before re-planning; max_steps: control ticks;
     num_points, workspace: cloud size N and crop, by default those the collector trains the policy on
-    (1024 points, coil_jax.spec.spec.POINT_CLOUD_CROP: the table is dropped); goal_tolerance: m (None: never stop early); realtime: sleep to the control rate
+    (1024 points, coil_jax.spec.spec.POINT_CLOUD_CROP: the table is dropped); goal_tolerance: m (None:
+    never stop early); realtime: sleep to the control rate
     (False for simulators that step on command); log_dir: writes latency.json (+ TensorBoard if
     tensorboard=True) and episode.npz; seed: for point sampling and the policy's rng."""
 

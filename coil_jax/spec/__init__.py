@@ -9,8 +9,8 @@ from coil_jax.spec.spec import (DEFAULT_WORKSPACE, MIN_SEPARATION, POINT_CLOUD_C
                                 Workspace, stack_specs)
 
 __all__ = [
-    "DEFAULT_WORKSPACE", "MIN_SEPARATION", "POINT_CLOUD_CROP", "SCHEMA_VERSION", "PlannerObservation", "Region", "ScriptedPlanner",
-    "Spec", "SpecError", "SpecPlanner", "VLMPlanner", "Workspace", "dense_spec_from_tracks",
+    "DEFAULT_WORKSPACE", "MIN_SEPARATION", "POINT_CLOUD_CROP", "SCHEMA_VERSION", "PlannerObservation", "Region",
+    "ScriptedPlanner", "Spec", "SpecError", "SpecPlanner", "VLMPlanner", "Workspace", "dense_spec_from_tracks",
     "farthest_point_sampling", "kabsch", "resample_keypoints", "resample_steps", "sample_surface_keypoints",
     "sparse_spec", "stack_specs",
 ]
