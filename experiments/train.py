@@ -36,6 +36,10 @@ def main(argv):
         logging.info("done: step %d loss %.5f (%.1f samples/s)", last["step"], last["loss"],
                      last["samples_per_s"])
         print(f"final step {last['step']} loss {last['loss']:.5f} samples/s {last['samples_per_s']:.1f}")
+    for v in out["val_history"]:
+        print(f"validation step {v['step']}: loss {v['loss']:.4f}, TCP position error {1e3 * v['pos_err']:.1f} mm "
+              f"(holding still: {1e3 * v['pos_err_hold']:.1f} mm), rotation {v['rot_err_deg']:.1f} deg, "
+              f"gripper {v['grip_err']:.3f}")
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ import pytest
 
 from coil_jax.data.dataset import Dataset
 from coil_jax.data.synthetic import GRASP_HEIGHT, make_synthetic_dataset
-from coil_jax.train import augment, checkpoints, loop, normalize, optim
+from coil_jax.train import augment, checkpoints, loop, normalize, optim, validate
 from coil_jax.train.sampler import Sampler
 from franka_scene import assets
 
@@ -171,6 +171,58 @@ def test_sampler_deterministic_and_padded(data_dir):
     # Uniform over valid frames: every episode is drawn in proportion to its length.
     counts = np.bincount(np.concatenate([s.indices(k)[0] for k in range(200)]), minlength=8)
     np.testing.assert_allclose(counts / counts.sum(), arrays["length"] / arrays["length"].sum(), atol=0.02)
+
+
+def test_sampler_draws_only_the_chosen_episodes(data_dir):
+    arrays = Dataset(data_dir).load_all()
+    chosen = np.array([1, 4, 6])
+    s = Sampler(arrays, batch_size=64, action_horizon=8, seed=5, episodes=chosen)
+    eps = np.concatenate([s.indices(k)[0] for k in range(200)])
+    assert set(np.unique(eps)) == set(chosen)
+    L = arrays["length"]
+    counts = np.array([(eps == e).sum() for e in chosen])
+    np.testing.assert_allclose(counts / counts.sum(), L[chosen] / L[chosen].sum(), atol=0.03)
+    ep, t = s.indices(3)
+    assert np.all(t >= 0) and np.all(t < L[ep])
+    with pytest.raises(ValueError, match="episodes"):
+        Sampler(arrays, batch_size=4, action_horizon=8, seed=5, episodes=[9])
+
+
+def test_split_episodes():
+    tr, va = validate.split_episodes(40, 0.1, seed=3)
+    assert va.size == 4 and tr.size == 36 and not set(tr) & set(va) and set(tr) | set(va) == set(range(40))
+    tr2, va2 = validate.split_episodes(40, 0.1, seed=3)
+    np.testing.assert_array_equal(va, va2)
+    assert not np.array_equal(va, validate.split_episodes(40, 0.1, seed=4)[1])
+    assert validate.split_episodes(8, 0.05, seed=0)[1].size == 0  # floor: too few episodes, no validation
+    assert validate.split_episodes(2, 0.9, seed=0)[0].size == 1  # one is always left for training
+    with pytest.raises(ValueError, match="val_fraction"):
+        validate.split_episodes(10, 1.0, seed=0)
+
+
+def test_chunk_errors_match_numpy():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    B, Ta = 3, 5
+    r_t = Rotation.random(B * Ta, random_state=1)
+    delta = Rotation.from_rotvec(rng.normal(size=(B * Ta, 3)) * 0.3)
+    r_p = delta * r_t
+    def r6(r):
+        m = r.as_matrix()
+        return np.concatenate([m[:, :, 0], m[:, :, 1]], -1).reshape(B, Ta, 6)
+    target = np.concatenate([rng.normal(size=(B, Ta, 3)), r6(r_t), rng.uniform(0, 1, (B, Ta, 1))], -1)
+    pred = np.concatenate([target[..., :3] + rng.normal(size=(B, Ta, 3)) * 0.01, 2.0 * r6(r_p),  # any scale
+                           rng.uniform(-0.5, 1.5, (B, Ta, 1))], -1)
+    mask = rng.random((B, Ta)) > 0.3
+    got = jax.device_get(validate.chunk_errors(jnp.asarray(pred, jnp.float32), jnp.asarray(target, jnp.float32),
+                                               jnp.asarray(mask)))
+    pos = np.linalg.norm(pred[..., :3] - target[..., :3], axis=-1)
+    ang = np.degrees(delta.magnitude()).reshape(B, Ta)
+    grip = np.abs(np.clip(pred[..., 9], 0, 1) - target[..., 9])
+    assert got["pos_err"] == pytest.approx(pos[mask].mean(), rel=1e-5)
+    assert got["rot_err_deg"] == pytest.approx(ang[mask].mean(), abs=0.05)
+    assert got["grip_err"] == pytest.approx(grip[mask].mean(), rel=1e-5)
 
 
 # ----------------------------------------------------------------------------------------- augmentation
@@ -371,6 +423,32 @@ def test_two_devices_match_one(data_dir, tmp_path):
         tiny_config(data_dir), tiny_config(data_dir).model, optim.make_optimizer(tiny_config(data_dir)),
         loop.sharding.make_mesh())["params"])
     assert _max_diff(init, a["params"]) > 1e-4  # the step moved the parameters
+
+
+def test_validation_on_held_out_episodes(data_dir, tmp_path):
+    workdir = str(tmp_path / "val")
+    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6)
+    out = loop.train(cfg, workdir)
+    with open(os.path.join(workdir, "checkpoints", "split.json")) as f:
+        split = json.load(f)
+    _, held_out = validate.split_episodes(8, 0.25, cfg.seed)
+    assert split == {"num_episodes": 8, "val_episodes": held_out.tolist()} and len(held_out) == 2
+    assert [r["step"] for r in out["val_history"]] == [3, 6]
+    for r in out["val_history"]:
+        assert all(np.isfinite(r[k]) for k in validate.METRICS)
+        assert 0 < r["pos_err_hold"] < 1.0 and r["pos_err"] > 0 and 0 <= r["grip_err"] <= 1
+    # The held-out validation frames are fixed: the hold-still reference does not depend on the parameters.
+    assert out["val_history"][0]["pos_err_hold"] == pytest.approx(out["val_history"][1]["pos_err_hold"], rel=1e-6)
+    # Normalisation statistics come from the training split only.
+    arrays = Dataset(data_dir).load_all()
+    tr = np.setdiff1d(np.arange(8), held_out)
+    ref = normalize.compute_norm_stats([{k: arrays[k][tr] for k in ("length", "actions")}
+                                        | {"proprio": normalize.proprio_features(
+                                            arrays["joint_pos"][tr], arrays["gripper"][tr], arrays["tcp_pose"][tr])}])
+    np.testing.assert_allclose(out["norm_stats"]["action_mean"], ref["action_mean"], rtol=1e-6)
+    # Resuming on a dataset whose split differs is refused, naming the file.
+    with pytest.raises(ValueError, match="split.json"):
+        loop.train(tiny_config(data_dir, val_fraction=0.4, val_every=3, val_batches=2, num_steps=9), workdir)
 
 
 def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):

@@ -21,6 +21,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from coil_jax.policy.types import Observation, SpecBatch
+from coil_jax.train import normalize
+
 
 def _pad_to(x, n, fill):
     """x [L] -> [n] (truncate or pad with `fill`)."""
@@ -142,3 +145,13 @@ def augment_batch(key, batch, cfg):
     B = batch["length"].shape[0]
     keys = jax.random.split(key, B)
     return jax.vmap(lambda k, e: augment_example(k, e, cfg))(keys, ex)
+
+
+def make_policy_batch(batch, key, norm, aug_config):
+    """Host batch (sampler.py) on device -> (Observation, SpecBatch, normalised actions [B,Ta,A], mask)."""
+    obs_d, spec_d = augment_batch(key, batch, aug_config)
+    obs = Observation(points=obs_d["points"], points_mask=obs_d["points_mask"], keypoints=obs_d["keypoints"],
+                      proprio=normalize.normalize(obs_d["proprio"], norm["proprio_mean"], norm["proprio_std"]))
+    spec = SpecBatch(**spec_d)
+    actions = normalize.normalize(batch["actions"], norm["action_mean"], norm["action_std"])
+    return obs, spec, actions, batch["action_mask"]

@@ -4,6 +4,7 @@ Layout of `checkpoint_dir`::
 
     config.json        the full training config (model config under "model")
     norm_stats.json    action / proprio mean and std (coil_jax.train.normalize)
+    split.json         the held-out validation episodes (coil_jax.train.validate)
     <step>/state/      orbax PyTree: step, params, ema_params, opt_state, rng
     <step>/sampler/    JSON: the sampler position ({"seed", "next_step", ...})
 
@@ -24,6 +25,7 @@ from coil_jax.train import normalize
 
 CONFIG_FILE = "config.json"
 NORM_FILE = "norm_stats.json"
+SPLIT_FILE = "split.json"  # the held-out episodes (coil_jax/train/validate.py)
 
 
 class Checkpointer:
@@ -72,6 +74,24 @@ def write_sidecars(directory: str, config: ml_collections.ConfigDict, norm_stats
     os.makedirs(directory, exist_ok=True)
     _atomic_write(os.path.join(directory, CONFIG_FILE), config.to_json_best_effort(indent=1, sort_keys=True))
     normalize.save_norm_stats(os.path.join(directory, NORM_FILE), norm_stats)
+
+
+def check_or_write_split(directory: str, num_episodes: int, val_episodes, resuming: bool) -> None:
+    """Records the held-out episodes in split.json; on resume, refuses a dataset whose split differs
+    (episodes added or removed since the run started would silently move frames between the splits)."""
+    path = os.path.join(directory, SPLIT_FILE)
+    rec = {"num_episodes": int(num_episodes), "val_episodes": [int(i) for i in val_episodes]}
+    if resuming and os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        if old != rec:
+            raise ValueError(f"{path}: the run started with {old['num_episodes']} episodes, "
+                             f"{len(old['val_episodes'])} held out; the dataset now gives "
+                             f"{num_episodes} episodes, {len(rec['val_episodes'])} held out. Use a new workdir "
+                             "or the original dataset.")
+        return
+    os.makedirs(directory, exist_ok=True)
+    _atomic_write(path, json.dumps(rec))
 
 
 def _tuplify(d):

@@ -28,8 +28,7 @@ import optax
 from coil_jax.data.dataset import Dataset
 from coil_jax.policy import flow
 from coil_jax.policy.model import COILPolicy, example_batch, init_params
-from coil_jax.policy.types import Observation, SpecBatch
-from coil_jax.train import augment, checkpoints, normalize, sharding
+from coil_jax.train import augment, checkpoints, normalize, sharding, validate
 from coil_jax.train.optim import apply_lr, lr_at, make_optimizer
 from coil_jax.train.sampler import FIELDS, Sampler
 
@@ -66,16 +65,6 @@ def abstract_train_state(config, model_config, tx, mesh):
 
 # ------------------------------------------------------------------------------------------------ step
 
-def make_policy_batch(batch, key, norm, aug_config):
-    """Host batch (sampler.py) on device -> (Observation, SpecBatch, normalised actions [B,Ta,A], mask)."""
-    obs_d, spec_d = augment.augment_batch(key, batch, aug_config)
-    obs = Observation(points=obs_d["points"], points_mask=obs_d["points_mask"], keypoints=obs_d["keypoints"],
-                      proprio=normalize.normalize(obs_d["proprio"], norm["proprio_mean"], norm["proprio_std"]))
-    spec = SpecBatch(**spec_d)
-    actions = normalize.normalize(batch["actions"], norm["action_mean"], norm["action_std"])
-    return obs, spec, actions, batch["action_mask"]
-
-
 def make_train_step(config, model, tx, mesh):
     """jit(step)(state, batch, norm, lr) -> (state, metrics); state/norm/lr replicated, batch sharded on 'data'.
 
@@ -89,7 +78,7 @@ def make_train_step(config, model, tx, mesh):
     def step_fn(state, batch, norm, lr):
         key = jax.random.fold_in(state["rng"], state["step"])
         k_aug, k_loss = jax.random.split(key)
-        obs, spec, actions, mask = make_policy_batch(batch, k_aug, norm, aug_config)
+        obs, spec, actions, mask = augment.make_policy_batch(batch, k_aug, norm, aug_config)
 
         def loss_fn(params):
             return flow.loss(model, params, obs, spec, actions, k_loss, mask if use_mask else None)
@@ -172,12 +161,14 @@ def _check_finite(step, metrics):
 
 
 def train(config, workdir: str | None = None, stop_at: int | None = None) -> dict:
-    """Trains (or resumes) per `config`; returns {'state', 'history', 'norm_stats', 'config'}.
+    """Trains (or resumes) per `config`; returns {'state', 'history', 'val_history', 'norm_stats', 'config'}.
 
-    workdir: checkpoints go to <workdir>/checkpoints (+ config.json, norm_stats.json), TensorBoard events to
-      <workdir>/tb. Resumes from the latest checkpoint there when config.resume.
+    workdir: checkpoints go to <workdir>/checkpoints (+ config.json, norm_stats.json, split.json), TensorBoard
+      events to <workdir>/tb. Resumes from the latest checkpoint there when config.resume.
     stop_at: stop (after checkpointing) once this step is reached, as if killed there (for tests).
     history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
+    val_history: per validation step {'step', validate.METRICS...} (empty when no episode is held out:
+      config.val_fraction * episodes < 1).
     """
     workdir = workdir or config.workdir
     ckpt_dir = os.path.join(workdir, "checkpoints")
@@ -189,11 +180,17 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     dataset = Dataset(config.data_dir)
     arrays = dataset.load_all(FIELDS)
     config = resolve_config(config, arrays)
+    train_ids, val_ids = validate.split_episodes(len(arrays["length"]), config.get("val_fraction", 0.0),
+                                                 config.seed)
     sampler = Sampler(arrays, batch_size=local_bs, action_horizon=config.model.action_horizon,
-                      seed=config.seed, process_index=jax.process_index())
+                      seed=config.seed, process_index=jax.process_index(), episodes=train_ids)
+    model = COILPolicy(config.model)
+    validator = None
+    if val_ids.size:
+        validator = validate.Validator(arrays, val_ids, config, model, mesh, local_bs,
+                                       config.get("val_batches", 4))
     del arrays
 
-    model = COILPolicy(config.model)
     tx = make_optimizer(config)
     ckpt = checkpoints.Checkpointer(ckpt_dir, max_to_keep=config.max_to_keep,
                                     async_save=config.async_checkpoint)
@@ -208,11 +205,13 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         assert start == int(state["step"]) == latest, (start, int(state["step"]), latest)
         log.info("resumed from %s step %d", ckpt_dir, start)
     else:
+        ids = sampler.episodes  # statistics of the training split only
         norm_stats = normalize.compute_norm_stats(
-            [{"length": sampler.length, "actions": sampler.actions, "proprio": sampler.proprio}])
+            [{"length": sampler.length[ids], "actions": sampler.actions[ids], "proprio": sampler.proprio[ids]}])
         state = create_train_state(config, config.model, tx, mesh)
         start = 0
     if is_main:
+        checkpoints.check_or_write_split(ckpt_dir, sampler.length.shape[0], val_ids, resuming=latest is not None)
         # Rewritten on resume too (e.g. a longer num_steps), with the run's original norm stats.
         checkpoints.write_sidecars(ckpt_dir, config, norm_stats)
     norm = sharding.replicate({k: jnp.asarray(v) for k, v in norm_stats.items()}, mesh)
@@ -230,7 +229,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
 
         bar = tqdm(total=config.num_steps, initial=start, desc="train", dynamic_ncols=True)
 
-    history, pending = [], None
+    history, val_history, pending = [], [], None
     t_log, n_log = time.perf_counter(), 0
     try:
         for step in range(start, end):
@@ -264,6 +263,15 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                 t_log, n_log = time.perf_counter(), 0
             if bar is not None:
                 bar.update(1)
+            if validator is not None and (done % config.get("val_every", config.checkpoint_every) == 0
+                                          or done == end):
+                _check_finite(*pending)
+                rec = {"step": done, **validator(state["ema_params"], norm)}
+                val_history.append(rec)
+                if writer is not None:
+                    for k in validate.METRICS:
+                        writer.add_scalar(f"val/{k}", rec[k], done)
+                log.info("step %d validation %s", done, {k: round(v, 5) for k, v in rec.items()})
             if done % config.checkpoint_every == 0 or done == end:
                 _check_finite(*pending)
                 ckpt.save(done, state, sampler.state(done))
@@ -275,5 +283,6 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
             writer.close()
         if bar is not None:
             bar.close()
-    return {"state": state, "history": history, "norm_stats": norm_stats, "config": config}
+    return {"state": state, "history": history, "val_history": val_history, "norm_stats": norm_stats,
+            "config": config}
 

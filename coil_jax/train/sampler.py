@@ -1,4 +1,4 @@
-"""Host-side training batches from a schema-v1 dataset.
+"""Host-side training batches from a dataset (the fields in FIELDS).
 
 A batch is a dict of numpy arrays (leading axis B = this host's share of the global batch):
 
@@ -15,7 +15,7 @@ A batch is a dict of numpy arrays (leading axis B = this host's share of the glo
 | `actions` | [B, Ta, 10] | float32 | raw actions a[t : t+Ta], padded with the episode's last action |
 | `action_mask` | [B, Ta] | bool | False past the episode end |
 
-(episode, t) is drawn uniformly over all valid frames of the dataset. The batch of step `s` on host `p` is a
+(episode, t) is drawn uniformly over all valid frames of the chosen episodes (default: all). The batch of step `s` on host `p` is a
 pure function of (seed, s, p): resuming at step s gives exactly the batches an uninterrupted run would
 have seen, whatever happened before. The correspondence / noise augmentation is not done here but on the
 device (`coil_jax.train.augment`), from these raw arrays.
@@ -36,9 +36,11 @@ class Sampler:
 
     arrays: dict with the schema-v1 fields in FIELDS, concatenated over shards (see `from_dataset`).
     batch_size: examples per call on this host; action_horizon: Ta.
+    episodes: the episode indices to draw from (default: all); e.g. the training split (validate.py).
     """
 
-    def __init__(self, arrays: dict, batch_size: int, action_horizon: int, seed: int, process_index: int = 0):
+    def __init__(self, arrays: dict, batch_size: int, action_horizon: int, seed: int, process_index: int = 0,
+                 episodes=None):
         self.batch_size = int(batch_size)
         self.action_horizon = int(action_horizon)
         self.seed = int(seed)
@@ -53,8 +55,13 @@ class Sampler:
         self.actions = np.asarray(arrays["actions"], np.float32)
         self.proprio = proprio_features(arrays["joint_pos"], arrays["gripper"], arrays["tcp_pose"])
         self.num_frames = int(self.keypoints.shape[1])
-        # Frame f of the concatenation of all valid frames belongs to episode searchsorted(ends, f, 'right').
-        self.ends = np.cumsum(self.length.astype(np.int64))
+        E = self.length.shape[0]
+        self.episodes = np.arange(E, dtype=np.int64) if episodes is None else np.asarray(episodes, np.int64)
+        if self.episodes.ndim != 1 or self.episodes.size == 0 or self.episodes.min() < 0 or self.episodes.max() >= E:
+            raise ValueError(f"episodes: expected a non-empty 1-D list of indices in [0, {E}), got {episodes!r}")
+        # Frame f of the concatenation of the chosen episodes' valid frames belongs to the j-th chosen
+        # episode, j = searchsorted(ends, f, 'right').
+        self.ends = np.cumsum(self.length[self.episodes].astype(np.int64))
         self.total_frames = int(self.ends[-1])
 
     @classmethod
@@ -65,8 +72,9 @@ class Sampler:
         """(episode [B], t [B]) of step `step` on this host; deterministic in (seed, step, process)."""
         rng = np.random.default_rng([self.seed, int(step), self.process_index])
         f = rng.integers(0, self.total_frames, size=self.batch_size)
-        ep = np.searchsorted(self.ends, f, side="right")
-        t = f - (self.ends[ep] - self.length[ep])
+        j = np.searchsorted(self.ends, f, side="right")
+        ep = self.episodes[j]
+        t = f - (self.ends[j] - self.length[ep])
         return ep.astype(np.int64), t.astype(np.int64)
 
     def gather(self, ep, t) -> dict:

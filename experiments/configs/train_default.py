@@ -26,6 +26,13 @@ def get_config() -> ml_collections.ConfigDict:
     c.progress_bar = True
     c.donate_state = True
 
+    # Held-out validation (coil_jax/train/validate.py): floor(val_fraction * episodes) whole episodes never
+    # trained on; every val_every steps, the EMA policy's loss and sampled-chunk errors on val_batches
+    # fixed batches of their frames. No episode is held out when val_fraction * episodes < 1.
+    c.val_fraction = 0.05
+    c.val_every = 500
+    c.val_batches = 4
+
     c.ema_decay = 0.995
     c.mask_padded_actions = True  # no loss on the chunk past the episode end (padded with the last action)
 

@@ -17,6 +17,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.per_device_batch_size = 128
     c.log_every = 100
     c.checkpoint_every = 5000
+    c.val_every = 5000
     c.max_to_keep = 5
     c.ema_decay = 0.9995
 

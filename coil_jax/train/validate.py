@@ -1,0 +1,104 @@
+"""Held-out validation: which episodes the trainer never sees, and how well the policy imitates them.
+
+`split_episodes` holds out a fixed, seeded fraction of the dataset's episodes (whole episodes, so no frame
+of a held-out demonstration leaks into training). `Validator` draws a fixed set of held-out frames once and,
+every `config.val_every` steps, runs one jitted program on them with the EMA parameters:
+
+| metric | meaning |
+|---|---|
+| `val/loss` | the flow-matching loss (same augmentation and tau / noise law as training, fixed key) |
+| `val/pos_err` | metres: mean over valid chunk steps of the distance between the sampled TCP position target (Euler, `model.num_sampling_steps`) and the demonstration's |
+| `val/rot_err_deg` | degrees: the same for the TCP orientation (angle of R_pred^T R_demo) |
+| `val/grip_err` | mean absolute error of the gripper command g in [0, 1] |
+| `val/pos_err_hold` | reference: `pos_err` of a policy that holds the current TCP position for the whole chunk |
+
+`pos_err` well below `pos_err_hold` means the policy predicts where the demonstration goes, not just where
+the hand is. These are open-loop imitation errors: closed-loop success is `experiments.evaluate`'s job.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coil_jax.control.ik import rot6d_to_matrix
+from coil_jax.policy import flow
+from coil_jax.train import augment, normalize, sharding
+from coil_jax.train.sampler import Sampler
+
+METRICS = ("loss", "pos_err", "rot_err_deg", "grip_err", "pos_err_hold")
+TCP_POS = slice(8, 11)  # proprio = [joints 7, gripper 1, tcp position 3, tcp rot6d 6]
+# Offset of the validation sampler's seed: its frames must not be the training sampler's draws.
+VAL_SEED_OFFSET = 7_919
+
+
+def split_episodes(num_episodes: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train ids, held-out ids), both sorted int64: floor(fraction * E) episodes held out at random
+    (seeded), at least one left for training. fraction in [0, 1)."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"config.val_fraction must be in [0, 1), got {fraction}")
+    n_val = min(int(np.floor(fraction * num_episodes)), num_episodes - 1)
+    perm = np.random.default_rng([int(seed), 104_729]).permutation(num_episodes)
+    return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
+
+
+def chunk_errors(pred, target, mask):
+    """Per-batch mean errors of action chunks. pred / target: [B, Ta, 10] un-normalised, mask [B, Ta].
+
+    Returns {'pos_err' (m), 'rot_err_deg', 'grip_err'} over the valid (b, t) entries.
+    """
+    m = mask.astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(m), 1.0)
+    pos = jnp.linalg.norm(pred[..., :3] - target[..., :3], axis=-1)
+    r_p, r_t = rot6d_to_matrix(pred[..., 3:9]), rot6d_to_matrix(target[..., 3:9])
+    cos = (jnp.trace(jnp.swapaxes(r_p, -1, -2) @ r_t, axis1=-2, axis2=-1) - 1.0) / 2.0
+    rot = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
+    grip = jnp.abs(jnp.clip(pred[..., 9], 0.0, 1.0) - target[..., 9])
+    return {"pos_err": jnp.sum(pos * m) / n, "rot_err_deg": jnp.sum(rot * m) / n, "grip_err": jnp.sum(grip * m) / n}
+
+
+def make_val_step(config, model, mesh):
+    """jit(fn)(params, batch, norm, key) -> {METRICS: scalar}; batch sharded on 'data', the rest replicated."""
+    aug_config = config.augment
+    use_mask = config.mask_padded_actions
+
+    def fn(params, batch, norm, key):
+        k_aug, k_loss, k_noise = jax.random.split(key, 3)
+        obs, spec, actions, mask = augment.make_policy_batch(batch, k_aug, norm, aug_config)
+        loss, _ = flow.loss(model, params, obs, spec, actions, k_loss, mask if use_mask else None)
+        sampled = flow.sample(model, params, obs, spec, k_noise)
+        pred = normalize.unnormalize(sampled, norm["action_mean"], norm["action_std"])
+        target = batch["actions"]
+        out = chunk_errors(pred, target, mask)
+        hold = jnp.broadcast_to(batch["proprio"][:, None, TCP_POS], target[..., :3].shape)
+        m = mask.astype(jnp.float32)
+        out["pos_err_hold"] = jnp.sum(jnp.linalg.norm(hold - target[..., :3], axis=-1) * m) / jnp.maximum(
+            jnp.sum(m), 1.0)
+        out["loss"] = loss
+        return out
+
+    repl, data = sharding.replicated(mesh), sharding.data_sharded(mesh)
+    return jax.jit(fn, in_shardings=(repl, data, repl, repl), out_shardings=repl)
+
+
+class Validator:
+    """Fixed held-out frames (`num_batches` host batches of `batch_size`) and the compiled metric program."""
+
+    def __init__(self, arrays: dict, episodes, config, model, mesh, batch_size: int, num_batches: int):
+        sampler = Sampler(arrays, batch_size=batch_size, action_horizon=config.model.action_horizon,
+                          seed=config.seed + VAL_SEED_OFFSET, process_index=jax.process_index(),
+                          episodes=episodes)
+        self.batches = [sampler.batch(i) for i in range(int(num_batches))]
+        self.mesh = mesh
+        self.key = jax.random.PRNGKey(config.seed + VAL_SEED_OFFSET)
+        self.step_fn = make_val_step(config, model, mesh)
+
+    def __call__(self, params, norm) -> dict:
+        """Mean of each metric over the held-out batches (floats)."""
+        sums = {k: 0.0 for k in METRICS}
+        for i, b in enumerate(self.batches):
+            m = jax.device_get(self.step_fn(params, sharding.shard_batch(b, self.mesh), norm,
+                                            jax.random.fold_in(self.key, i)))
+            for k in METRICS:
+                sums[k] += float(m[k])
+        return {k: v / len(self.batches) for k, v in sums.items()}
