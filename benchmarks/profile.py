@@ -122,7 +122,16 @@ def device_time_breakdown(call, hlo_text: str, calls: int = 5, logdir: str | Non
     for scope, t in by_scope.items():
         by_kind[re.sub(r"_\d+(?=/|$)", "_*", scope)] += t
     ms = lambda ns: ns / 1e6 / calls  # noqa: E731
-    return {"calls": calls, "wall_ms": 1e3 * wall, "device_busy_ms": ms(total),
+    hidden = sum(t for (o, _), t in by_op.items() if o.startswith("command_buffer"))
+    warning = ""
+    if total and hidden > 0.5 * total:
+        # XLA's GPU command buffers (CUDA graphs) report every kernel they replay under the command buffer's
+        # thunk, so the trace cannot say which HLO instruction, hence which model scope, a kernel belongs to.
+        warning = (f"{100 * hidden / total:.0f}% of the device time ran inside XLA command buffers, which hide "
+                   "each kernel's HLO instruction: rerun with XLA_FLAGS=--xla_gpu_enable_command_buffer= for a "
+                   "per-scope breakdown (that run's timings are then without CUDA graphs)")
+        warnings.warn(warning)
+    return {"calls": calls, "wall_ms": 1e3 * wall, "device_busy_ms": ms(total), "warning": warning,
             "kernels_per_call": len(events) / calls,
             "scopes": [{"scope": s, "ms": ms(t), "share": t / total if total else 0.0}
                        for s, t in by_scope.most_common()],
@@ -137,6 +146,8 @@ def format_report(r: dict, top_scopes: int = 25, top_ops: int = 15) -> str:
              f"({100 * r['device_busy_ms'] / max(r['wall_ms'], 1e-9):.0f}%), "
              f"{r['kernels_per_call']:.0f} kernels/call",
              "| scope (layers folded) | ms/call | share |", "|---|---|---|"]
+    if r.get("warning"):
+        lines.insert(1, "WARNING: " + r["warning"])
     lines += [f"| {s['scope']} | {s['ms']:.3f} | {100 * s['share']:.1f}% |" for s in r["scope_kinds"][:top_scopes]]
     lines += ["| HLO instruction | ms/call | launches | op_name |", "|---|---|---|---|"]
     lines += [f"| {o['hlo_op']} | {o['ms']:.3f} | {o['launches_per_call']:.0f} | {o['op_name'][-90:]} |"

@@ -41,6 +41,19 @@ def test_breakdown_of_a_cpu_program_accounts_its_scopes():
     assert "fwd big" in scopes  # the matmul's instruction was mapped to its name scope
     assert abs(sum(s["share"] for s in rep["scopes"]) - 1.0) < 1e-6
     assert "ms/call" in profile.format_report(rep)
+    assert rep["warning"] == ""  # no command buffers on the CPU
+
+
+def test_command_buffer_traces_are_flagged(monkeypatch):
+    """On a GPU, kernels replayed by XLA command buffers carry the buffer's name, not their HLO op: the
+    breakdown must say so (and how to get a real one) instead of reporting one opaque scope."""
+    events = [("k0", "command_buffer_7", 9e6), ("k1", "fusion.1", 1e6)]
+    monkeypatch.setattr(profile, "_device_events", lambda path: events)
+    monkeypatch.setattr(profile.glob, "glob", lambda *a, **k: ["/dev/null"])
+    monkeypatch.setattr(profile.os.path, "getmtime", lambda p: 0.0)
+    rep = profile.device_time_breakdown(lambda: jnp.zeros(()), "", calls=1)
+    assert "--xla_gpu_enable_command_buffer=" in rep["warning"] and "90%" in rep["warning"]
+    assert profile.format_report(rep).splitlines()[1].startswith("WARNING")
 
 
 def test_variant_overrides_reach_nested_model_keys():

@@ -190,3 +190,38 @@ def test_unrolled_loops_give_the_same_actions(policy):
     a = np.asarray(infer(params, obs, spec, jax.random.PRNGKey(3)))
     b = np.asarray(infer(bundle, obs, spec, jax.random.PRNGKey(3)))
     np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+
+
+def test_relative_action_positions_are_decoded_to_absolute(policy):
+    """The same network output decoded with action_positions="relative" is the absolute chunk shifted by
+    the current TCP position (raw proprio[8:11]); rotations and gripper are untouched."""
+    config, params = policy
+    rel_config = config_from_json(config_to_json(config))
+    rel_config.action_positions = "relative"
+    rel = make_bundle(params.model, rel_config, _norm_stats(config))
+    obs, spec = _inputs(config)
+    obs["proprio"][8:11] = [0.45, -0.12, 0.31]
+    key = jax.random.PRNGKey(4)
+    a_abs = np.asarray(infer(params, obs, spec, key))
+    a_rel = np.asarray(infer(rel, obs, spec, key))
+    np.testing.assert_allclose(a_rel[:, :3] - a_abs[:, :3], np.broadcast_to(obs["proprio"][8:11], (len(a_abs), 3)),
+                               atol=1e-5)
+    np.testing.assert_allclose(a_rel[:, 3:], a_abs[:, 3:], atol=1e-6)
+    with pytest.raises(ValueError, match="action_positions"):
+        bad = config_from_json(config_to_json(config))
+        bad.action_positions = "delta"
+        make_bundle(params.model, bad, _norm_stats(config))
+
+
+def test_action_representation_round_trip():
+    from coil_jax.policy.actions import actions_from_model, actions_to_model
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4, 6, 10)).astype(np.float32)
+    p = rng.normal(size=(4, 17)).astype(np.float32)
+    r = actions_to_model(a, p, "relative")
+    np.testing.assert_array_equal(r[..., :3], a[..., :3] - p[:, None, 8:11])
+    np.testing.assert_array_equal(r[..., 3:], a[..., 3:])
+    np.testing.assert_allclose(actions_from_model(r, p, "relative"), a, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(actions_to_model(jnp.asarray(a), jnp.asarray(p), "relative")), r, atol=1e-6)
+    assert actions_to_model(a, p, "absolute") is a

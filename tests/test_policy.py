@@ -252,7 +252,7 @@ def test_cudnn_attention_pads_odd_lengths_and_masks_by_prefix_length(monkeypatch
 
 
 def test_attention_impl_and_remat_keep_the_function():
-    """attention_impl='xla' and remat=True change how, not what, the model computes (values and grads)."""
+    """attention_impl='xla', remat=True and unet_conv_impl='lax' change how, not what, the model computes."""
     base = model_config("tiny")
     obs, spec, _ = example_batch(base, B=2, N=64, H=5, K=3)
     spec = spec.replace(step_mask=spec.step_mask.at[1, 3:].set(False),
@@ -268,16 +268,17 @@ def test_attention_impl_and_remat_keep_the_function():
         return jax.jit(jax.value_and_grad(loss))(params)
 
     l0, g0 = run()
-    for kw in ({"attention_impl": "xla"}, {"remat": True}):
+    for kw in ({"attention_impl": "xla"}, {"remat": True}, {"unet_conv_impl": "lax"}):
         l1, g1 = run(**kw)
         np.testing.assert_allclose(l1, l0, rtol=1e-5, err_msg=str(kw))
         for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):
             np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4, err_msg=str(kw))
 
 
+@pytest.mark.parametrize("impl", ["matmul", "lax"])
 @pytest.mark.parametrize("k,stride,padding,T", [(5, 1, "SAME", 16), (1, 1, "SAME", 8), (3, 2, (1, 1), 16),
                                                  (3, 2, (1, 1), 4)])
-def test_conv1d_matches_float64_direct_convolution(k, stride, padding, T):
+def test_conv1d_matches_float64_direct_convolution(k, stride, padding, T, impl):
     from coil_jax.policy.unet import Conv1d
 
     rng = np.random.default_rng(k + T)
@@ -288,11 +289,12 @@ def test_conv1d_matches_float64_direct_convolution(k, stride, padding, T):
     t_out = (T + lo + hi - k) // stride + 1
     ref = np.stack([np.einsum("bkc,kcf->bf", xp[:, t * stride:t * stride + k], w) for t in range(t_out)], 1) + b
     params = {"params": {"kernel": jnp.asarray(w, jnp.float32), "bias": jnp.asarray(b, jnp.float32)}}
-    out = Conv1d(7, k, strides=stride, padding=padding).apply(params, jnp.asarray(x, jnp.float32))
+    out = Conv1d(7, k, strides=stride, padding=padding, impl=impl).apply(params, jnp.asarray(x, jnp.float32))
     np.testing.assert_allclose(np.asarray(out), ref, atol=1e-4)
 
 
-def test_conv1d_upsampling_equals_flax_conv_transpose():
+@pytest.mark.parametrize("impl", ["matmul", "lax"])
+def test_conv1d_upsampling_equals_flax_conv_transpose(impl):
     import flax.linen as nn
     from coil_jax.policy.unet import Conv1d
 
@@ -300,6 +302,6 @@ def test_conv1d_upsampling_equals_flax_conv_transpose():
     ref = nn.ConvTranspose(7, (4,), strides=(2,), padding="SAME")
     params = ref.init(jax.random.PRNGKey(1), x)
     params = jax.tree.map(lambda a: a + 0.1, params)  # non-zero bias too
-    out = Conv1d(7, 4, padding=(2, 2), input_dilation=2).apply(params, x)
+    out = Conv1d(7, 4, padding=(2, 2), input_dilation=2, impl=impl).apply(params, x)
     assert out.shape == (2, 8, 7)
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref.apply(params, x)), atol=1e-5)

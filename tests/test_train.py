@@ -147,6 +147,27 @@ def test_norm_stats_match_float64_reference(data_dir):
         np.testing.assert_array_equal(back[k], stats[k])
 
 
+def test_relative_action_stats_match_a_loop_over_chunks(data_dir):
+    arrays = Dataset(data_dir).load_all()
+    proprio = normalize.proprio_features(arrays["joint_pos"], arrays["gripper"], arrays["tcp_pose"])
+    Ta = 5
+    got = normalize.compute_norm_stats([{"length": arrays["length"], "actions": arrays["actions"],
+                                         "proprio": proprio}], action_positions="relative", action_horizon=Ta)
+    rows = []
+    for e, L in enumerate(arrays["length"]):
+        for t in range(L):
+            for i in range(Ta):
+                a = arrays["actions"][e, min(t + i, L - 1)].astype(np.float64)
+                rows.append(np.concatenate([a[:3] - proprio[e, t, 8:11], a[3:]]))
+    rows = np.array(rows)
+    np.testing.assert_allclose(got["action_mean"], rows.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got["action_std"], np.maximum(rows.std(0), normalize.MIN_STD), rtol=1e-4, atol=1e-6)
+    absolute = normalize.compute_norm_stats([{"length": arrays["length"], "actions": arrays["actions"],
+                                              "proprio": proprio}])
+    assert np.all(got["action_std"][:3] < absolute["action_std"][:3])  # chunks move less than the hand roams
+    np.testing.assert_allclose(got["proprio_mean"], absolute["proprio_mean"])
+
+
 def test_sampler_deterministic_and_padded(data_dir):
     arrays = Dataset(data_dir).load_all()
     s = Sampler(arrays, batch_size=64, action_horizon=8, seed=5)
@@ -427,7 +448,9 @@ def test_two_devices_match_one(data_dir, tmp_path):
 
 def test_validation_on_held_out_episodes(data_dir, tmp_path):
     workdir = str(tmp_path / "val")
-    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6)
+    # Relative action positions here (the other tests train absolute ones): one run covers both paths.
+    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6,
+                      **{"model.action_positions": "relative"})
     out = loop.train(cfg, workdir)
     with open(os.path.join(workdir, "checkpoints", "split.json")) as f:
         split = json.load(f)
@@ -444,11 +467,14 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
     tr = np.setdiff1d(np.arange(8), held_out)
     ref = normalize.compute_norm_stats([{k: arrays[k][tr] for k in ("length", "actions")}
                                         | {"proprio": normalize.proprio_features(
-                                            arrays["joint_pos"][tr], arrays["gripper"][tr], arrays["tcp_pose"][tr])}])
+                                            arrays["joint_pos"][tr], arrays["gripper"][tr], arrays["tcp_pose"][tr])}],
+                                       action_positions="relative", action_horizon=cfg.model.action_horizon)
     np.testing.assert_allclose(out["norm_stats"]["action_mean"], ref["action_mean"], rtol=1e-6)
+    np.testing.assert_allclose(out["norm_stats"]["action_std"], ref["action_std"], rtol=1e-6)
     # Resuming on a dataset whose split differs is refused, naming the file.
     with pytest.raises(ValueError, match="split.json"):
-        loop.train(tiny_config(data_dir, val_fraction=0.4, val_every=3, val_batches=2, num_steps=9), workdir)
+        loop.train(tiny_config(data_dir, val_fraction=0.4, val_every=3, val_batches=2, num_steps=9,
+                               **{"model.action_positions": "relative"}), workdir)
 
 
 def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):

@@ -7,6 +7,12 @@ import json
 
 import ml_collections
 
+from coil_jax.policy.actions import ACTION_POSITIONS
+
+# How the head's convolutions run (`unet_conv_impl`; same parameters, same values): "matmul" = one GEMM over
+# the k shifted views (fast at batch 1; what `infer` always uses), "lax" = XLA's convolution (cuDNN on a GPU).
+CONV_IMPLS = ("matmul", "lax")
+
 PRESETS = ("default", "tiny")
 POSITIONAL_ENCODINGS = ("normalized", "absolute")
 ATTENTION_IMPLS = ("flax", "xla", "cudnn")
@@ -23,6 +29,9 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.proprio_dim = 17  # 7 joints, gripper, tcp pos (3), tcp rot6d (6)
     c.action_dim = 10  # [x, y, z, r6, g] (docs/ARCHITECTURE.md "Action space")
     c.action_horizon = 16  # T_a
+    # TCP position targets "absolute" (base frame) or "relative" to the TCP position at the chunk's first
+    # frame (coil_jax/policy/actions.py); `infer` returns absolute actions either way.
+    c.action_positions = "absolute"
 
     # Encoders and the spatio-temporal transformer.
     c.embed_dim = 256  # D
@@ -43,6 +52,9 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.unet_kernel_size = 5
     c.unet_n_groups = 8
     c.time_embed_dim = 128
+    # The head's convolutions in training: "matmul" (GEMM over shifted views) or "lax" (XLA/cuDNN
+    # convolution); same parameters and values. `infer` always uses "matmul", the fast form at batch 1.
+    c.unet_conv_impl = "matmul"
 
     # Flow matching.
     c.num_sampling_steps = 16  # Euler steps, d tau = 1/16
@@ -98,6 +110,10 @@ def validate(c: ml_collections.ConfigDict) -> None:
     """Raises ValueError for inconsistent model configs."""
     if c.positional_encoding not in POSITIONAL_ENCODINGS:
         raise ValueError(f"positional_encoding must be one of {POSITIONAL_ENCODINGS}, got {c.positional_encoding!r}")
+    if c.get("action_positions", "absolute") not in ACTION_POSITIONS:
+        raise ValueError(f"action_positions must be one of {ACTION_POSITIONS}, got {c.action_positions!r}")
+    if c.get("unet_conv_impl", "matmul") not in CONV_IMPLS:
+        raise ValueError(f"unet_conv_impl must be one of {CONV_IMPLS}, got {c.unet_conv_impl!r}")
     if c.dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {DTYPES}, got {c.dtype!r}")
     if c.get("unroll_loops", False) not in (True, False, None):

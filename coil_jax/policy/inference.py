@@ -21,6 +21,7 @@ import ml_collections
 import numpy as np
 
 from coil_jax.policy import flow
+from coil_jax.policy.actions import actions_from_model
 from coil_jax.policy.config import config_from_json, config_to_json, validate
 from coil_jax.policy.model import COILPolicy
 from coil_jax.policy.types import Observation, PolicyParams, SpecBatch, check_batch
@@ -212,18 +213,24 @@ class InferFn:
         validate(config)
         self.config = config
         self.num_steps = config.num_sampling_steps if num_steps is None else int(num_steps)
-        self.model = COILPolicy(config)
+        # The head's convolutions as matmuls whatever the training used (same parameters; faster at batch 1).
+        fast = config_from_json(config_to_json(config))
+        fast.unet_conv_impl = "matmul"
+        self.model = COILPolicy(fast)
         self.num_traces = 0  # incremented at trace time: a new value means a (re)compilation
         self._core = jax.jit(self._core_impl)
 
     def _core_impl(self, params: PolicyParams, obs: Observation, spec: SpecBatch, keys):
         self.num_traces += 1
         check_batch(obs, spec)
+        raw_proprio = obs.proprio
         obs = obs.replace(proprio=(obs.proprio - params.proprio_mean) / params.proprio_std)
         c = self.config
         x0 = jax.vmap(lambda k: jax.random.normal(k, (c.action_horizon, c.action_dim), jnp.float32))(keys)
         a = flow.sample_from_noise(self.model, params.model, obs, spec, x0, self.num_steps)
-        return postprocess_actions(a * params.action_std + params.action_mean)
+        a = actions_from_model(a * params.action_std + params.action_mean, raw_proprio,
+                               c.get("action_positions", "absolute"))
+        return postprocess_actions(a)
 
     def __call__(self, params: PolicyParams, obs, spec, rng):
         o, s, batched = prepare_inputs(self.config, obs, spec)

@@ -99,7 +99,8 @@ class COILPolicy(nn.Module):
         self.out_norm = nn.LayerNorm(dtype=dt)
         self.head = ConditionalUnet1D(
             out_dim=c.action_dim, down_dims=tuple(c.unet_down_dims), kernel_size=c.unet_kernel_size,
-            n_groups=c.unet_n_groups, time_embed_dim=c.time_embed_dim, dtype=dt)
+            n_groups=c.unet_n_groups, time_embed_dim=c.time_embed_dim, dtype=dt,
+            conv_impl=c.get("unet_conv_impl", "matmul"))
 
     def _step_encoding(self, step_mask):
         """[B, H] -> [B, H, D] positional encoding of the spec steps."""

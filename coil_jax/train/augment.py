@@ -21,6 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from coil_jax.policy.actions import actions_to_model
 from coil_jax.policy.types import Observation, SpecBatch
 from coil_jax.train import normalize
 
@@ -147,11 +148,15 @@ def augment_batch(key, batch, cfg):
     return jax.vmap(lambda k, e: augment_example(k, e, cfg))(keys, ex)
 
 
-def make_policy_batch(batch, key, norm, aug_config):
-    """Host batch (sampler.py) on device -> (Observation, SpecBatch, normalised actions [B,Ta,A], mask)."""
+def make_policy_batch(batch, key, norm, aug_config, action_positions: str = "absolute"):
+    """Host batch (sampler.py) on device -> (Observation, SpecBatch, normalised actions [B,Ta,A], mask).
+
+    action_positions: the model config's; the actions become the model's representation before normalising.
+    """
     obs_d, spec_d = augment_batch(key, batch, aug_config)
     obs = Observation(points=obs_d["points"], points_mask=obs_d["points_mask"], keypoints=obs_d["keypoints"],
                       proprio=normalize.normalize(obs_d["proprio"], norm["proprio_mean"], norm["proprio_std"]))
     spec = SpecBatch(**spec_d)
-    actions = normalize.normalize(batch["actions"], norm["action_mean"], norm["action_std"])
+    actions = actions_to_model(batch["actions"], batch["proprio"], action_positions)
+    actions = normalize.normalize(actions, norm["action_mean"], norm["action_std"])
     return obs, spec, actions, batch["action_mask"]

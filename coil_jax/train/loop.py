@@ -74,11 +74,12 @@ def make_train_step(config, model, tx, mesh):
     """
     aug_config = config.augment
     use_mask = config.mask_padded_actions
+    positions = config.model.get("action_positions", "absolute")
 
     def step_fn(state, batch, norm, lr):
         key = jax.random.fold_in(state["rng"], state["step"])
         k_aug, k_loss = jax.random.split(key)
-        obs, spec, actions, mask = augment.make_policy_batch(batch, k_aug, norm, aug_config)
+        obs, spec, actions, mask = augment.make_policy_batch(batch, k_aug, norm, aug_config, positions)
 
         def loss_fn(params):
             return flow.loss(model, params, obs, spec, actions, k_loss, mask if use_mask else None)
@@ -207,7 +208,9 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     else:
         ids = sampler.episodes  # statistics of the training split only
         norm_stats = normalize.compute_norm_stats(
-            [{"length": sampler.length[ids], "actions": sampler.actions[ids], "proprio": sampler.proprio[ids]}])
+            [{"length": sampler.length[ids], "actions": sampler.actions[ids], "proprio": sampler.proprio[ids]}],
+            action_positions=config.model.get("action_positions", "absolute"),
+            action_horizon=config.model.action_horizon)
         state = create_train_state(config, config.model, tx, mesh)
         start = 0
     if is_main:

@@ -13,9 +13,12 @@ import os
 
 import numpy as np
 
+from coil_jax.policy.actions import actions_to_model, check_action_positions
+
 PROPRIO_DIM = 17
 ACTION_DIM = 10
 NORM_KEYS = ("action_mean", "action_std", "proprio_mean", "proprio_std")
+
 # A dimension that never varies in the data (e.g. a fixed gripper) would divide by ~0; its normalised
 # value is then ~0 anyway, so a floor on the std only keeps the numbers finite.
 MIN_STD = 1e-4
@@ -78,25 +81,37 @@ class _Moments:
         return self.shift + m, np.sqrt(var)
 
 
-def compute_norm_stats(episodes, min_std: float = MIN_STD) -> dict:
-    """Mean / std of actions and proprioception over all valid frames.
+def compute_norm_stats(episodes, min_std: float = MIN_STD, action_positions: str = "absolute",
+                       action_horizon: int = 1) -> dict:
+    """Mean / std of actions (in the model's representation) and proprioception over all valid frames.
 
     episodes: an iterable of dicts (one per shard or chunk) with 'length' [E], 'actions' [E,T,10], and
       either 'proprio' [E,T,17] or 'joint_pos' [E,T,7], 'gripper' [E,T,1], 'tcp_pose' [E,T,7];
       frames t >= length[e] are padding.
+    action_positions "relative": the action statistics are those of every chunk entry a[t + i] (i <
+      action_horizon, clamped at the episode's last frame as the sampler pads) taken relative to the TCP
+      position at t, the targets the model is trained on.
     Returns {'action_mean','action_std' [10], 'proprio_mean','proprio_std' [17]} as float32 numpy arrays.
     """
+    check_action_positions(action_positions)
     act, pro = _Moments(ACTION_DIM), _Moments(PROPRIO_DIM)
     for chunk in episodes:
         length = np.asarray(chunk["length"])
-        T = chunk["actions"].shape[1]
+        actions = np.asarray(chunk["actions"])
+        T = actions.shape[1]
         valid = np.arange(T)[None, :] < length[:, None]  # [E, T]
-        act.add(np.asarray(chunk["actions"])[valid])
         if "proprio" in chunk:
-            pro.add(np.asarray(chunk["proprio"])[valid])
+            proprio = np.asarray(chunk["proprio"])
         else:
-            pro.add(proprio_features(np.asarray(chunk["joint_pos"])[valid], np.asarray(chunk["gripper"])[valid],
-                                     np.asarray(chunk["tcp_pose"])[valid]))
+            proprio = proprio_features(chunk["joint_pos"], chunk["gripper"], chunk["tcp_pose"])
+        pro.add(proprio[valid])
+        if action_positions == "absolute":
+            act.add(actions[valid])
+            continue
+        e_idx = np.arange(actions.shape[0])[:, None]
+        for i in range(int(action_horizon)):
+            ti = np.minimum(np.arange(T)[None, :] + i, np.maximum(length[:, None] - 1, 0))  # [E, T]
+            act.add(actions_to_model(actions[e_idx, ti][:, :, None], proprio, action_positions)[:, :, 0][valid])
     a_mean, a_std = act.finish()
     p_mean, p_std = pro.finish()
     out = {"action_mean": a_mean, "action_std": np.maximum(a_std, min_std),

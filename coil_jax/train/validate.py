@@ -23,11 +23,11 @@ import numpy as np
 
 from coil_jax.control.ik import rot6d_to_matrix
 from coil_jax.policy import flow
+from coil_jax.policy.actions import TCP_POS, actions_from_model
 from coil_jax.train import augment, normalize, sharding
 from coil_jax.train.sampler import Sampler
 
 METRICS = ("loss", "pos_err", "rot_err_deg", "grip_err", "pos_err_hold")
-TCP_POS = slice(8, 11)  # proprio = [joints 7, gripper 1, tcp position 3, tcp rot6d 6]
 # Offset of the validation sampler's seed: its frames must not be the training sampler's draws.
 VAL_SEED_OFFSET = 7_919
 
@@ -61,13 +61,15 @@ def make_val_step(config, model, mesh):
     """jit(fn)(params, batch, norm, key) -> {METRICS: scalar}; batch sharded on 'data', the rest replicated."""
     aug_config = config.augment
     use_mask = config.mask_padded_actions
+    positions = config.model.get("action_positions", "absolute")
 
     def fn(params, batch, norm, key):
         k_aug, k_loss, k_noise = jax.random.split(key, 3)
-        obs, spec, actions, mask = augment.make_policy_batch(batch, k_aug, norm, aug_config)
+        obs, spec, actions, mask = augment.make_policy_batch(batch, k_aug, norm, aug_config, positions)
         loss, _ = flow.loss(model, params, obs, spec, actions, k_loss, mask if use_mask else None)
         sampled = flow.sample(model, params, obs, spec, k_noise)
-        pred = normalize.unnormalize(sampled, norm["action_mean"], norm["action_std"])
+        pred = actions_from_model(normalize.unnormalize(sampled, norm["action_mean"], norm["action_std"]),
+                                  batch["proprio"], positions)
         target = batch["actions"]
         out = chunk_errors(pred, target, mask)
         hold = jnp.broadcast_to(batch["proprio"][:, None, TCP_POS], target[..., :3].shape)
