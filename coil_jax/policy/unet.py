@@ -132,9 +132,10 @@ class ConditionalUnet1D(nn.Module):
         h = block(mid, "mid_res1")(h, g)
         for i in reversed(range(n - 1)):
             f = self.down_dims[i]
-            # Upsample back to the resolution of level i, then merge its skip.
+            # Upsample back to the resolution of level i, then merge its skip
+            # (= nn.ConvTranspose(.., (4,), strides=(2,), padding="SAME")).
             h = Conv1d(self.down_dims[i + 1], 4, padding=(2, 2), input_dilation=2, dtype=self.dtype,
-                       impl=self.conv_impl, name=f"up{i}_upsample")(h)  # = nn.ConvTranspose(.., (4,), strides=(2,), padding="SAME")
+                       impl=self.conv_impl, name=f"up{i}_upsample")(h)
             h = jnp.concatenate([h, skips[i]], axis=-1)
             h = block(f, f"up{i}_res0")(h, g)
             h = block(f, f"up{i}_res1")(h, g)

@@ -15,9 +15,9 @@ A batch is a dict of numpy arrays (leading axis B = this host's share of the glo
 | `actions` | [B, Ta, 10] | float32 | raw actions a[t : t+Ta], padded with the episode's last action |
 | `action_mask` | [B, Ta] | bool | False past the episode end |
 
-(episode, t) is drawn uniformly over all valid frames of the chosen episodes (default: all). The batch of step `s` on host `p` is a
-pure function of (seed, s, p): resuming at step s gives exactly the batches an uninterrupted run would
-have seen, whatever happened before. The correspondence / noise augmentation is not done here but on the
+(episode, t) is drawn uniformly over all valid frames of the chosen episodes (default: all). The batch of
+step `s` on host `p` is a pure function of (seed, s, p): resuming at step s gives exactly the batches an
+uninterrupted run would have seen, whatever happened before. The correspondence / noise augmentation is not done here but on the
 device (`coil_jax.train.augment`), from these raw arrays.
 """
 from __future__ import annotations

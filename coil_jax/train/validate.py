@@ -7,7 +7,8 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 | metric | meaning |
 |---|---|
 | `val/loss` | the flow-matching loss (same augmentation and tau / noise law as training, fixed key) |
-| `val/pos_err` | metres: mean over valid chunk steps of the distance between the sampled TCP position target (Euler, `model.num_sampling_steps`) and the demonstration's |
+| `val/pos_err` | metres: mean over valid chunk steps of the distance between the sampled chunk's TCP |
+|  | position target (Euler, `model.num_sampling_steps`) and the demonstration's |
 | `val/rot_err_deg` | degrees: the same for the TCP orientation (angle of R_pred^T R_demo) |
 | `val/grip_err` | mean absolute error of the gripper command g in [0, 1] |
 | `val/pos_err_hold` | reference: `pos_err` of a policy that holds the current TCP position for the whole chunk |
