@@ -373,6 +373,27 @@ def test_augment_batch_builds_consistent_spec(data_dir):
     assert np.all(np.asarray(s1["step_mask"]).sum(1) == np.minimum(cfg.h_max, batch["length"]))
 
 
+def test_policy_batch_with_relative_action_positions(data_dir):
+    """The train / validation steps' targets in "relative" mode: the same normalised chunk shifted by the
+    current TCP position (over the action std), everything else identical."""
+    arrays = Dataset(data_dir).load_all()
+    batch = Sampler(arrays, batch_size=4, action_horizon=8, seed=0).batch(1)
+    cfg = tiny_config(data_dir).augment
+    cfg.workspace_lo, cfg.workspace_hi = (0.0, -1.0, 0.0), (1.0, 1.0, 0.5)
+    rng = np.random.default_rng(0)
+    norm = {"action_mean": rng.normal(size=10).astype(np.float32),
+            "action_std": rng.uniform(0.5, 2, 10).astype(np.float32), "proprio_mean": np.zeros(17, np.float32), "proprio_std": np.ones(17, np.float32)}
+    key = jax.random.PRNGKey(2)
+    oa, sa, aa, ma = augment.make_policy_batch(batch, key, norm, cfg, "absolute")
+    orel, srel, ar, mr = augment.make_policy_batch(batch, key, norm, cfg, "relative")
+    shift = np.zeros((4, 1, 10), np.float32)
+    shift[:, 0, :3] = batch["proprio"][:, 8:11] / norm["action_std"][:3]
+    np.testing.assert_allclose(np.asarray(aa) - np.asarray(ar), np.broadcast_to(shift, aa.shape), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(orel.keypoints), np.asarray(oa.keypoints))
+    np.testing.assert_array_equal(np.asarray(srel.targets), np.asarray(sa.targets))
+    np.testing.assert_array_equal(np.asarray(mr), np.asarray(ma))
+
+
 def test_lr_schedule_matches_optax():
     c = ml_collections.ConfigDict({"num_steps": 100, "optim": {"lr": 2e-3, "warmup_steps": 10,
                                                                 "final_lr_ratio": 0.1}})
@@ -448,9 +469,7 @@ def test_two_devices_match_one(data_dir, tmp_path):
 
 def test_validation_on_held_out_episodes(data_dir, tmp_path):
     workdir = str(tmp_path / "val")
-    # Relative action positions here (the other tests train absolute ones): one run covers both paths.
-    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6,
-                      **{"model.action_positions": "relative"})
+    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6)
     out = loop.train(cfg, workdir)
     with open(os.path.join(workdir, "checkpoints", "split.json")) as f:
         split = json.load(f)
@@ -468,13 +487,12 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
     ref = normalize.compute_norm_stats([{k: arrays[k][tr] for k in ("length", "actions")}
                                         | {"proprio": normalize.proprio_features(
                                             arrays["joint_pos"][tr], arrays["gripper"][tr], arrays["tcp_pose"][tr])}],
-                                       action_positions="relative", action_horizon=cfg.model.action_horizon)
+                                       action_horizon=cfg.model.action_horizon)
     np.testing.assert_allclose(out["norm_stats"]["action_mean"], ref["action_mean"], rtol=1e-6)
     np.testing.assert_allclose(out["norm_stats"]["action_std"], ref["action_std"], rtol=1e-6)
     # Resuming on a dataset whose split differs is refused, naming the file.
     with pytest.raises(ValueError, match="split.json"):
-        loop.train(tiny_config(data_dir, val_fraction=0.4, val_every=3, val_batches=2, num_steps=9,
-                               **{"model.action_positions": "relative"}), workdir)
+        loop.train(tiny_config(data_dir, val_fraction=0.4, val_every=3, val_batches=2, num_steps=9), workdir)
 
 
 def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):
