@@ -7,7 +7,7 @@ import json
 
 import ml_collections
 
-from coil_jax.policy.actions import ACTION_POSITIONS
+from coil_jax.policy.actions import check_action_positions
 
 # How the head's convolutions run (`unet_conv_impl`; same parameters, same values): "matmul" = one GEMM over
 # the k shifted views (fast at batch 1; what `infer` always uses), "lax" = XLA's convolution (cuDNN on a GPU).
@@ -110,8 +110,7 @@ def validate(c: ml_collections.ConfigDict) -> None:
     """Raises ValueError for inconsistent model configs."""
     if c.positional_encoding not in POSITIONAL_ENCODINGS:
         raise ValueError(f"positional_encoding must be one of {POSITIONAL_ENCODINGS}, got {c.positional_encoding!r}")
-    if c.get("action_positions", "absolute") not in ACTION_POSITIONS:
-        raise ValueError(f"action_positions must be one of {ACTION_POSITIONS}, got {c.action_positions!r}")
+    check_action_positions(c.get("action_positions", "absolute"))
     if c.get("unet_conv_impl", "matmul") not in CONV_IMPLS:
         raise ValueError(f"unet_conv_impl must be one of {CONV_IMPLS}, got {c.unet_conv_impl!r}")
     if c.dtype not in DTYPES:

@@ -185,12 +185,11 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                                                  config.seed)
     sampler = Sampler(arrays, batch_size=local_bs, action_horizon=config.model.action_horizon,
                       seed=config.seed, process_index=jax.process_index(), episodes=train_ids)
+    del arrays
     model = COILPolicy(config.model)
     validator = None
     if val_ids.size:
-        validator = validate.Validator(arrays, val_ids, config, model, mesh, local_bs,
-                                       config.get("val_batches", 4))
-    del arrays
+        validator = validate.Validator(sampler, val_ids, config, model, mesh, config.get("val_batches", 4))
 
     tx = make_optimizer(config)
     ckpt = checkpoints.Checkpointer(ckpt_dir, max_to_keep=config.max_to_keep,
@@ -206,9 +205,11 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         assert start == int(state["step"]) == latest, (start, int(state["step"]), latest)
         log.info("resumed from %s step %d", ckpt_dir, start)
     else:
-        ids = sampler.episodes  # statistics of the training split only
+        # Statistics of the training split only: held-out episodes count as empty (no copy of the arrays).
+        train_length = np.zeros_like(sampler.length)
+        train_length[train_ids] = sampler.length[train_ids]
         norm_stats = normalize.compute_norm_stats(
-            [{"length": sampler.length[ids], "actions": sampler.actions[ids], "proprio": sampler.proprio[ids]}],
+            [{"length": train_length, "actions": sampler.actions, "proprio": sampler.proprio}],
             action_positions=config.model.get("action_positions", "absolute"),
             action_horizon=config.model.action_horizon)
         state = create_train_state(config, config.model, tx, mesh)

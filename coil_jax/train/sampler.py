@@ -22,6 +22,8 @@ device (`coil_jax.train.augment`), from these raw arrays.
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from coil_jax.data.dataset import Dataset
@@ -34,7 +36,7 @@ FIELDS = ("length", "points", "points_mask", "keypoints", "visibility", "joint_p
 class Sampler:
     """Uniform (episode, frame) sampler over a dataset held in host memory.
 
-    arrays: dict with the schema-v1 fields in FIELDS, concatenated over shards (see `from_dataset`).
+    arrays: dict with the fields in FIELDS, concatenated over shards (see `from_dataset`).
     batch_size: examples per call on this host; action_horizon: Ta.
     episodes: the episode indices to draw from (default: all); e.g. the training split (validate.py).
     """
@@ -55,6 +57,9 @@ class Sampler:
         self.actions = np.asarray(arrays["actions"], np.float32)
         self.proprio = proprio_features(arrays["joint_pos"], arrays["gripper"], arrays["tcp_pose"])
         self.num_frames = int(self.keypoints.shape[1])
+        self._choose(episodes)
+
+    def _choose(self, episodes) -> None:
         E = self.length.shape[0]
         self.episodes = np.arange(E, dtype=np.int64) if episodes is None else np.asarray(episodes, np.int64)
         if self.episodes.ndim != 1 or self.episodes.size == 0 or self.episodes.min() < 0 or self.episodes.max() >= E:
@@ -63,6 +68,13 @@ class Sampler:
         # episode, j = searchsorted(ends, f, 'right').
         self.ends = np.cumsum(self.length[self.episodes].astype(np.int64))
         self.total_frames = int(self.ends[-1])
+
+    def view(self, episodes, seed: int) -> "Sampler":
+        """A sampler over other episodes of the same in-memory arrays (shared, not copied), with its own seed."""
+        other = copy.copy(self)
+        other.seed = int(seed)
+        other._choose(episodes)
+        return other
 
     @classmethod
     def from_dataset(cls, root: str, **kw) -> "Sampler":

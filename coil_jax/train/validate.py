@@ -48,14 +48,18 @@ def chunk_errors(pred, target, mask):
 
     Returns {'pos_err' (m), 'rot_err_deg', 'grip_err'} over the valid (b, t) entries.
     """
-    m = mask.astype(jnp.float32)
-    n = jnp.maximum(jnp.sum(m), 1.0)
     pos = jnp.linalg.norm(pred[..., :3] - target[..., :3], axis=-1)
     r_p, r_t = rot6d_to_matrix(pred[..., 3:9]), rot6d_to_matrix(target[..., 3:9])
     cos = (jnp.trace(jnp.swapaxes(r_p, -1, -2) @ r_t, axis1=-2, axis2=-1) - 1.0) / 2.0
     rot = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
     grip = jnp.abs(jnp.clip(pred[..., 9], 0.0, 1.0) - target[..., 9])
-    return {"pos_err": jnp.sum(pos * m) / n, "rot_err_deg": jnp.sum(rot * m) / n, "grip_err": jnp.sum(grip * m) / n}
+    return {"pos_err": _masked_mean(pos, mask), "rot_err_deg": _masked_mean(rot, mask),
+            "grip_err": _masked_mean(grip, mask)}
+
+
+def _masked_mean(x, mask):
+    m = mask.astype(jnp.float32)
+    return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
 
 
 def make_val_step(config, model, mesh):
@@ -73,10 +77,8 @@ def make_val_step(config, model, mesh):
                                   batch["proprio"], positions)
         target = batch["actions"]
         out = chunk_errors(pred, target, mask)
-        hold = jnp.broadcast_to(batch["proprio"][:, None, TCP_POS], target[..., :3].shape)
-        m = mask.astype(jnp.float32)
-        out["pos_err_hold"] = jnp.sum(jnp.linalg.norm(hold - target[..., :3], axis=-1) * m) / jnp.maximum(
-            jnp.sum(m), 1.0)
+        hold = batch["proprio"][:, None, TCP_POS]  # [B, 1, 3], broadcast over the chunk
+        out["pos_err_hold"] = _masked_mean(jnp.linalg.norm(hold - target[..., :3], axis=-1), mask)
         out["loss"] = loss
         return out
 
@@ -85,14 +87,14 @@ def make_val_step(config, model, mesh):
 
 
 class Validator:
-    """Fixed held-out frames (`num_batches` host batches of `batch_size`) and the compiled metric program."""
+    """Fixed held-out frames (`num_batches` batches, placed on the devices once) and the compiled metric program.
 
-    def __init__(self, arrays: dict, episodes, config, model, mesh, batch_size: int, num_batches: int):
-        sampler = Sampler(arrays, batch_size=batch_size, action_horizon=config.model.action_horizon,
-                          seed=config.seed + VAL_SEED_OFFSET, process_index=jax.process_index(),
-                          episodes=episodes)
-        self.batches = [sampler.batch(i) for i in range(int(num_batches))]
-        self.mesh = mesh
+    sampler: the training sampler; its arrays are shared, not copied (a view over `episodes`).
+    """
+
+    def __init__(self, sampler: Sampler, episodes, config, model, mesh, num_batches: int):
+        held_out = sampler.view(episodes, seed=config.seed + VAL_SEED_OFFSET)
+        self.batches = [sharding.shard_batch(held_out.batch(i), mesh) for i in range(int(num_batches))]
         self.key = jax.random.PRNGKey(config.seed + VAL_SEED_OFFSET)
         self.step_fn = make_val_step(config, model, mesh)
 
@@ -100,8 +102,7 @@ class Validator:
         """Mean of each metric over the held-out batches (floats)."""
         sums = {k: 0.0 for k in METRICS}
         for i, b in enumerate(self.batches):
-            m = jax.device_get(self.step_fn(params, sharding.shard_batch(b, self.mesh), norm,
-                                            jax.random.fold_in(self.key, i)))
+            m = jax.device_get(self.step_fn(params, b, norm, jax.random.fold_in(self.key, i)))
             for k in METRICS:
                 sums[k] += float(m[k])
         return {k: v / len(self.batches) for k, v in sums.items()}
