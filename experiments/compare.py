@@ -144,6 +144,11 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
         else:
             loaded = learned_policy(m, checkpoint, train_config, data_dir, workdir, seed, log)
             policies[m] = baselines.wrap_interface(loaded, m)
+    # The learned methods train on data_dir: evaluate with its cameras and point clouds.
+    from coil_jax.data.dataset import load_metadata, observation_settings
+
+    has_meta = bool(data_dir) and os.path.exists(os.path.join(data_dir, "metadata.json"))
+    eval_cfg = rollout.eval_config(observation_settings(load_metadata(data_dir)) if has_meta else None)
     cells = {}
     results_dir = os.path.join(workdir, "results")
     os.makedirs(results_dir, exist_ok=True)
@@ -161,7 +166,7 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
                 if ev is None:
                     evaluators = {} if evaluators is None else evaluators
                     if t not in evaluators:
-                        evaluators[t] = rollout.Evaluator(t)
+                        evaluators[t] = rollout.Evaluator(t, eval_cfg)
                     ev = evaluators[t]
                 kw = {}
                 if m == "ee_path_2d":

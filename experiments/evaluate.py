@@ -74,7 +74,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
 
     coil_jax.enable_compilation_cache()
     policy = load(checkpoint, seed)
-    ev = rollout.Evaluator(task)
+    ev = rollout.Evaluator(task, rollout.policy_eval_config(policy))  # the cameras it was trained with
     os.makedirs(out, exist_ok=True)
     rows = []
     for g in granularities:

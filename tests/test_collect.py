@@ -147,6 +147,18 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
         assert a["qpos"].shape == (len(a["length"]), col.T, col.env.mj_model.nq) and a["qpos"].dtype == np.float32
         assert all(ds.SCENE_PREFIX + k in a for k in ds.SCENE_ROW_FIELDS)
     del writer
+    # The observation settings an evaluation of a policy trained on this data must use.
+    obs = ds.observation_settings(d.metadata)
+    assert obs == {"camera_width": col.cfg.camera_width, "camera_height": col.cfg.camera_height,
+                   "num_points": col.cfg.num_points, "crop_low": list(col.cfg.crop_low),
+                   "crop_high": list(col.cfg.crop_high), "point_roi": col.cfg.point_roi,
+                   "visibility_tol": col.cfg.visibility_tol, "ctrl_dt": col.cfg.sim.ctrl_dt}
+    from coil_jax.eval import rollout
+
+    ec = rollout.eval_config(obs, n_exec=4)
+    assert (ec.camera_width, ec.camera_height, ec.num_points, ec.ctrl_dt, ec.n_exec) == \
+        (col.cfg.camera_width, col.cfg.camera_height, col.cfg.num_points, col.cfg.sim.ctrl_dt, 4)
+    assert ec.crop_low == tuple(col.cfg.crop_low) and ec.point_roi == col.cfg.point_roi
     # the written episode replays in MuJoCo (skipped without an OpenGL context)
     from coil_jax.data import render
 

@@ -514,7 +514,7 @@ def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(st["params"]))
 
 
-def test_load_inference_bundle(run_a):
+def test_load_inference_bundle(run_a, data_dir):
     workdir, out = run_a
     ema, cfg, stats = checkpoints.load_inference_bundle(os.path.join(workdir, "checkpoints"))
     assert jax.tree.structure(ema) == jax.tree.structure(out["state"]["ema_params"])
@@ -522,6 +522,17 @@ def test_load_inference_bundle(run_a):
     assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(ema))
     assert cfg.model.embed_dim == 16 and tuple(cfg.model.unet_down_dims) == (16, 32)
     assert len(cfg.augment.workspace_lo) == 3  # resolved from the data
+    # The data's observation settings travel with the checkpoint (evaluation uses them).
+    from coil_jax.data.dataset import load_metadata, observation_settings
+
+    obs = observation_settings(load_metadata(data_dir))
+    assert obs["num_points"] == 48
+    assert cfg.observation.to_dict() == {k: tuple(v) if isinstance(v, list) else v for k, v in obs.items()}
+    from coil_jax.eval import rollout
+    from coil_jax.policy.inference import load_policy, random_policy
+
+    assert rollout.policy_eval_config(load_policy(os.path.join(workdir, "checkpoints"))).num_points == 48
+    assert rollout.policy_eval_config(random_policy()) == rollout.EvalConfig()  # no data: the defaults
     assert set(stats) == set(normalize.NORM_KEYS) and stats["action_mean"].shape == (10,)
     for k in normalize.NORM_KEYS:
         np.testing.assert_array_equal(stats[k], out["norm_stats"][k])

@@ -374,6 +374,22 @@ def make_metadata(dims: Mapping[str, int], *, cameras: Mapping, config: Mapping,
 _RESUME_KEYS = ("schema_version", "dims", "config", "seed")
 
 
+# The collection settings that define what the policy observes; a policy is evaluated and deployed with the
+# settings of the data it was trained on (coil_jax.eval.rollout.eval_config).
+OBSERVATION_KEYS = ("camera_width", "camera_height", "num_points", "crop_low", "crop_high", "point_roi",
+                    "visibility_tol")
+
+
+def observation_settings(metadata: Mapping) -> dict:
+    """The observation settings of a dataset's metadata: OBSERVATION_KEYS found in metadata['config'] and
+    'ctrl_dt' (s); keys the metadata lacks (e.g. synthetic datasets) are left out."""
+    cfg = metadata.get("config") or {}
+    out = {k: (list(cfg[k]) if isinstance(cfg[k], (list, tuple)) else cfg[k]) for k in OBSERVATION_KEYS if k in cfg}
+    if "ctrl_dt" in metadata:
+        out["ctrl_dt"] = float(metadata["ctrl_dt"])
+    return out
+
+
 class ShardWriter:
     """Writes shards atomically into `root` and keeps metadata.json's list of complete shards.
 

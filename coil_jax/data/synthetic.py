@@ -88,7 +88,7 @@ def make_synthetic_dataset(root: str, num_episodes: int = 8, episodes_per_shard:
     dims = {"T": T, "N": N, "M": M, "C": C, "S": S}
     min_length = max(2, T // 2) if min_length is None else min_length
     config = dict(kind="synthetic", num_episodes=num_episodes, episodes_per_shard=episodes_per_shard,
-                  min_length=min_length)
+                  min_length=min_length, num_points=N)
     meta = ds.make_metadata(dims, cameras={"synthetic": {"num_cameras": C}}, config=config, seed=seed)
     num_shards = -(-num_episodes // episodes_per_shard)
 

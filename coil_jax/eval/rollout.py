@@ -50,6 +50,28 @@ class EvalConfig:
     episode_length: int | None = None  # None: the task's default (TaskDef.length)
 
 
+def eval_config(observation=None, **overrides) -> EvalConfig:
+    """EvalConfig with the observation settings a policy was trained with.
+
+    observation: a mapping with any of coil_jax.data.dataset.OBSERVATION_KEYS and 'ctrl_dt' (the trainer
+    stores the dataset's as `config.observation` in the checkpoint's config.json; `dataset.observation_settings`
+    reads them from a dataset), or None for the defaults. overrides: further EvalConfig fields.
+    """
+    fields = {f.name for f in dataclasses.fields(EvalConfig)}
+    kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in dict(observation or {}).items()
+          if k in fields}
+    kw.update(overrides)
+    return EvalConfig(**kw)
+
+
+def policy_eval_config(policy, **overrides) -> EvalConfig:
+    """eval_config from a loaded policy's training config (`config.observation`; defaults when absent, e.g.
+    an untrained policy or a checkpoint written before the trainer recorded it)."""
+    cfg = getattr(policy, "config", None)
+    obs = cfg.get("observation") if cfg is not None and hasattr(cfg, "get") else None
+    return eval_config(obs.to_dict() if hasattr(obs, "to_dict") else obs, **overrides)
+
+
 @dataclasses.dataclass
 class Batch:
     """A batch of task episodes: scene params (numpy), task info, device scene, settled state, labels."""
@@ -366,7 +388,10 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
     for i in range(n_batches):
         bseed = int(seed) * 1000 + i
         batch = ev.make_batch(bseed, num_envs)
-        path = None if cache_dir is None else os.path.join(cache_dir, f"oracle_{ev.task.name}_{bseed}_{num_envs}.npz")
+        # The oracle's tracks depend on the control rate, settling and episode length (not on the cameras).
+        tag = f"{ev.config.ctrl_dt:g}_{ev.config.settle_time:g}_{ev.length}"
+        path = None if cache_dir is None else os.path.join(
+            cache_dir, f"oracle_{ev.task.name}_{bseed}_{num_envs}_{tag}.npz")
         oracle = None
         if path is not None and os.path.exists(path):
             with np.load(path) as z:

@@ -25,7 +25,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from coil_jax.data.dataset import Dataset
+from coil_jax.data.dataset import Dataset, observation_settings
 from coil_jax.policy import flow
 from coil_jax.policy.model import COILPolicy, example_batch, init_params
 from coil_jax.train import augment, checkpoints, normalize, sharding, validate
@@ -145,9 +145,15 @@ def workspace_box(points, points_mask, margin: float = 0.0):
     return tuple(float(x) for x in lo - margin), tuple(float(x) for x in hi + margin)
 
 
-def resolve_config(config, arrays) -> ml_collections.ConfigDict:
-    """A copy of `config` with the data-dependent defaults filled in (saved with the checkpoint)."""
+def resolve_config(config, arrays, observation=None) -> ml_collections.ConfigDict:
+    """A copy of `config` with the data-dependent defaults filled in (saved with the checkpoint).
+
+    observation: the dataset's observation settings (coil_jax.data.dataset.observation_settings), stored as
+    `config.observation` so that evaluation and deployment see what the policy was trained on.
+    """
     config = ml_collections.ConfigDict(config.to_dict())
+    if observation is not None:
+        config.observation = dict(observation)
     if not config.augment.workspace_lo or not config.augment.workspace_hi:
         lo, hi = workspace_box(arrays["points"], arrays["points_mask"])
         config.augment.workspace_lo, config.augment.workspace_hi = lo, hi
@@ -180,7 +186,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
 
     dataset = Dataset(config.data_dir)
     arrays = dataset.load_all(FIELDS)
-    config = resolve_config(config, arrays)
+    config = resolve_config(config, arrays, observation_settings(dataset.metadata))
     train_ids, val_ids = validate.split_episodes(len(arrays["length"]), config.get("val_fraction", 0.0),
                                                  config.seed)
     sampler = Sampler(arrays, batch_size=local_bs, action_horizon=config.model.action_horizon,
