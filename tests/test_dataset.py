@@ -53,6 +53,36 @@ def test_round_trip(tmp_path):
     assert eps[0]["asset_kind"].shape == (DIMS["S"],)
 
 
+def test_memory_mapped_fields_equal_loaded_ones(tmp_path):
+    root = str(tmp_path / "d")
+    shards = [fake_shard(i, num=2 + i) for i in range(3)]
+    ds.write_shards(root, meta(), 3, lambda i: shards[i])
+    d = ds.Dataset(root)
+    ram = d.load_all()
+    mm = d.load_all(mmap=("points", "points_mask"))
+    pts = mm["points"]
+    assert isinstance(pts, ds.ShardedArray) and all(isinstance(p, np.memmap) for p in pts.parts)
+    assert pts.shape == ram["points"].shape and pts.dtype == np.float16 and len(pts) == 9
+    assert isinstance(mm["keypoints"], np.ndarray) and not isinstance(mm["keypoints"], np.memmap)
+    rng = np.random.default_rng(0)
+    ep, t = rng.integers(0, 9, 40), rng.integers(0, DIMS["T"], 40)
+    np.testing.assert_array_equal(pts[ep, t], ram["points"][ep, t])        # the sampler's gathers
+    np.testing.assert_array_equal(mm["points_mask"][ep, t], ram["points_mask"][ep, t])
+    np.testing.assert_array_equal(pts[ep], ram["points"][ep])
+    np.testing.assert_array_equal(pts[np.array([-1])], ram["points"][[-1]])
+    np.testing.assert_array_equal(np.asarray(pts), ram["points"])
+    with pytest.raises(IndexError, match="out of range"):
+        pts[np.array([9])]
+    # A compressed shard (np.savez_compressed) cannot be mapped: its members are loaded instead.
+    path = d.shard_path(1)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez_compressed(path.replace(".npz", ""), **arrays)
+    got = d.load_shard(1, mmap=("points",))
+    assert not isinstance(got["points"], np.memmap)
+    np.testing.assert_array_equal(got["points"], shards[1][0]["points"])
+
+
 @pytest.mark.parametrize("field,bad,msg", [
     ("points", lambda a: a["points"].astype(np.float32), "expected dtype float16"),
     ("visibility", lambda a: a["visibility"][..., :1], "expected shape"),

@@ -17,7 +17,7 @@ import numpy as np
 import optax
 import pytest
 
-from coil_jax.data.dataset import Dataset
+from coil_jax.data.dataset import Dataset, ShardedArray
 from coil_jax.data.synthetic import GRASP_HEIGHT, make_synthetic_dataset
 from coil_jax.train import augment, checkpoints, loop, normalize, optim, validate
 from coil_jax.train.sampler import Sampler
@@ -192,6 +192,17 @@ def test_sampler_deterministic_and_padded(data_dir):
     # Uniform over valid frames: every episode is drawn in proportion to its length.
     counts = np.bincount(np.concatenate([s.indices(k)[0] for k in range(200)]), minlength=8)
     np.testing.assert_allclose(counts / counts.sum(), arrays["length"] / arrays["length"].sum(), atol=0.02)
+
+
+def test_sampler_on_memory_mapped_clouds_equals_in_memory(data_dir):
+    mapped = Sampler.from_dataset(data_dir, batch_size=32, action_horizon=8, seed=2)
+    assert isinstance(mapped.points, ShardedArray)
+    ram = Sampler(Dataset(data_dir).load_all(), batch_size=32, action_horizon=8, seed=2)
+    for step in (0, 5):
+        a, b = mapped.batch(step), ram.batch(step)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+            assert a[k].dtype == b[k].dtype
 
 
 def test_sampler_draws_only_the_chosen_episodes(data_dir):

@@ -31,6 +31,7 @@ Reader API (used by the trainer)::
     ds.num_episodes, ds.dims, ds.metadata
     shard = ds.load_shard(0)          # dict name -> np.ndarray, validated
     arrays = ds.load_all(["keypoints", "length"])   # concatenated over shards
+    arrays = ds.load_all(FIELDS, mmap=("points",))  # points: a ShardedArray of memory maps (not in RAM)
     for ep in ds.episodes(): ...      # dicts of one episode, trimmed to its length
 """
 from __future__ import annotations
@@ -194,7 +195,8 @@ def validate_arrays(path: str, arrays: Mapping[str, np.ndarray], dims: Mapping[s
         raise DatasetError(f"{path}: field 'length': values must lie in [1, T={dims['T']}], "
                            f"got [{length.min()}, {length.max()}]")
     for name in ("points", "keypoints", "joint_pos", "gripper", "tcp_pose", "actions", "qpos"):
-        if num and name in arrays and not np.all(np.isfinite(arrays[name])):
+        if num and name in arrays and not isinstance(arrays[name], np.memmap) \
+                and not np.all(np.isfinite(arrays[name])):
             raise DatasetError(f"{path}: field '{name}': contains NaN or inf")
     if num and not np.all(np.isin(arrays["primitive"], (0, 1))):
         raise DatasetError(f"{path}: field 'primitive': values must be 0 or 1")
@@ -239,15 +241,101 @@ def load_metadata(root: str) -> dict:
     return meta
 
 
-def read_shard(path: str, dims: Mapping[str, int]) -> dict[str, np.ndarray]:
-    """Loads and validates one shard file."""
+def _npz_memmap(path: str, zf, name: str) -> np.ndarray | None:
+    """A read-only np.memmap of member `name` (.npy) of the open zip `zf` at `path`, or None if the member is
+    compressed. np.savez stores members uncompressed and contiguous: the array's bytes start after the zip
+    local header (30 bytes + file name + extra field) and the .npy header."""
+    import struct
+    import zipfile
+
+    info = zf.getinfo(name + ".npy")
+    if info.compress_type != zipfile.ZIP_STORED:
+        return None
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        local = f.read(30)
+        if local[:4] != b"PK\x03\x04":
+            raise ValueError(f"member {name!r}: bad local header")
+        name_len, extra_len = struct.unpack("<HH", local[26:30])
+        f.seek(info.header_offset + 30 + name_len + extra_len)
+        version = np.lib.format.read_magic(f)
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read_header(f)
+        offset = f.tell()
+    if dtype.hasobject:
+        raise ValueError(f"member {name!r}: object arrays are not allowed")
+    if int(np.prod(shape)) == 0:
+        return np.zeros(shape, dtype)
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C")
+
+
+def read_shard(path: str, dims: Mapping[str, int], mmap: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Loads and validates one shard file. Fields in `mmap` are read-only memory maps of the file (read
+    from disk when indexed; uncompressed shards only, compressed members are loaded) and skip the NaN
+    scan (done when the shard was written: a scan would read the whole file)."""
+    import zipfile
+
     try:
         with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
+            names = list(z.files)
+            arrays = {k: z[k] for k in names if k not in mmap}
+        if any(k in names for k in mmap):
+            with zipfile.ZipFile(path) as zf:
+                for k in mmap:
+                    if k in names:
+                        m = _npz_memmap(path, zf, k)
+                        if m is None:
+                            with np.load(path, allow_pickle=False) as z:
+                                m = z[k]
+                        arrays[k] = m
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
         raise DatasetError(f"{path}: cannot read shard ({e})") from e
     validate_arrays(path, arrays, dims)
     return arrays
+
+
+class ShardedArray:
+    """Per-shard arrays (e.g. memory maps) seen as one array concatenated along axis 0 (episodes), for the
+    gathers a sampler does: `a[ep]` and `a[ep, t, ...]` with integer index arrays of one shape. Nothing is
+    concatenated: each gather reads only the rows it returns."""
+
+    def __init__(self, parts: Sequence[np.ndarray]):
+        if not parts:
+            raise ValueError("ShardedArray needs at least one part")
+        self.parts = list(parts)
+        self.dtype = np.dtype(self.parts[0].dtype)
+        tail = tuple(self.parts[0].shape[1:])
+        for p in self.parts:
+            if tuple(p.shape[1:]) != tail or np.dtype(p.dtype) != self.dtype:
+                raise ValueError(f"ShardedArray: parts differ: {p.shape} {p.dtype} vs [*, {tail}] {self.dtype}")
+        self.starts = np.concatenate([[0], np.cumsum([p.shape[0] for p in self.parts])]).astype(np.int64)
+        self.shape = (int(self.starts[-1]),) + tail
+        self.ndim = len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.concatenate([np.asarray(p) for p in self.parts], 0)
+        return out if dtype is None else out.astype(dtype)
+
+    def __getitem__(self, index):
+        index = index if isinstance(index, tuple) else (index,)
+        ep = np.asarray(index[0])
+        if ep.dtype.kind not in "iu":
+            raise TypeError(f"ShardedArray: the episode index must be integers, got {ep.dtype}")
+        ep = np.where(ep < 0, ep + self.shape[0], ep)
+        if ep.size and (ep.min() < 0 or ep.max() >= self.shape[0]):
+            raise IndexError(f"ShardedArray: episode index out of range [0, {self.shape[0]})")
+        rest = [np.broadcast_to(np.asarray(r), ep.shape) for r in index[1:]]
+        shard = np.searchsorted(self.starts, ep, side="right") - 1
+        local = ep - self.starts[shard]
+        out = np.empty(ep.shape + self.shape[1 + len(rest):], self.dtype)
+        for i in np.unique(shard):
+            sel = shard == i
+            out[sel] = self.parts[int(i)][(local[sel],) + tuple(r[sel] for r in rest)]
+        return out
 
 
 class Dataset:
@@ -274,20 +362,21 @@ class Dataset:
     def shard_path(self, i: int) -> str:
         return os.path.join(self.root, self.shards[i]["file"])
 
-    def load_shard(self, i: int) -> dict[str, np.ndarray]:
+    def load_shard(self, i: int, mmap: Sequence[str] = ()) -> dict[str, np.ndarray]:
         path = self.shard_path(i)
-        arrays = read_shard(path, self.dims)
+        arrays = read_shard(path, self.dims, mmap)
         n = self.shards[i]["num_episodes"]
         if arrays["length"].shape[0] != n:
             raise DatasetError(f"{path}: field 'length': {arrays['length'].shape[0]} episodes, metadata "
                                f"says {n}")
         return arrays
 
-    def load_all(self, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
-        """All shards concatenated along E (fields=None: every field present)."""
+    def load_all(self, fields: Sequence[str] | None = None, mmap: Sequence[str] = ()) -> dict[str, np.ndarray]:
+        """All shards concatenated along E (fields=None: every field present). Fields in `mmap` stay on disk:
+        a ShardedArray of per-shard memory maps (GPU-scale datasets whose point clouds exceed host memory)."""
         parts: dict[str, list] = {}
         for i in range(len(self.shards)):
-            arrays = self.load_shard(i)
+            arrays = self.load_shard(i, mmap)
             for k in fields or arrays.keys():
                 if k not in arrays:
                     raise DatasetError(f"{self.shard_path(i)}: field '{k}': missing")
@@ -295,7 +384,7 @@ class Dataset:
         if not parts:
             return {k: np.zeros(_expected_shape(self.root, k, ALL_FIELDS[k], self.dims, 0), ALL_FIELDS[k].dtype)
                     for k in (fields or FIELDS)}
-        return {k: np.concatenate(v, 0) for k, v in parts.items()}
+        return {k: ShardedArray(v) if k in mmap else np.concatenate(v, 0) for k, v in parts.items()}
 
     @staticmethod
     def _episode(arrays: Mapping[str, np.ndarray], e: int) -> dict[str, np.ndarray]:

@@ -30,7 +30,7 @@ from coil_jax.policy import flow
 from coil_jax.policy.model import COILPolicy, example_batch, init_params
 from coil_jax.train import augment, checkpoints, normalize, sharding, validate
 from coil_jax.train.optim import apply_lr, lr_at, make_optimizer
-from coil_jax.train.sampler import FIELDS, Sampler
+from coil_jax.train.sampler import FIELDS, MMAP_FIELDS, Sampler
 
 log = logging.getLogger(__name__)
 
@@ -134,12 +134,15 @@ def _cached_step(config, model, tx, mesh):
 
 # ------------------------------------------------------------------------------------------------ loop
 
-def workspace_box(points, points_mask, margin: float = 0.0):
-    """Bounding box of all valid points (the collector's crop box, unless the scene never fills it)."""
+def workspace_box(points, points_mask, margin: float = 0.0, max_episodes: int = 1024):
+    """Bounding box of the valid points (the collector's crop box, unless the scene never fills it) of every
+    episode, or of `max_episodes` evenly spaced ones in larger datasets (the clouds may be on disk)."""
+    E = points.shape[0]
+    episodes = np.arange(E) if E <= max_episodes else np.linspace(0, E - 1, max_episodes).round().astype(np.int64)
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    for e in range(points.shape[0]):
-        p = np.asarray(points[e], np.float32)[np.asarray(points_mask[e], bool)]
+    for e in episodes:
+        p = np.asarray(points[e[None]][0], np.float32)[np.asarray(points_mask[e[None]][0], bool)]
         if p.size:
             lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
     return tuple(float(x) for x in lo - margin), tuple(float(x) for x in hi + margin)
@@ -185,7 +188,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     global_bs = sharding.global_batch_size(config.per_device_batch_size)
 
     dataset = Dataset(config.data_dir)
-    arrays = dataset.load_all(FIELDS)
+    arrays = dataset.load_all(FIELDS, mmap=MMAP_FIELDS)
     config = resolve_config(config, arrays, observation_settings(dataset.metadata))
     train_ids, val_ids = validate.split_episodes(len(arrays["length"]), config.get("val_fraction", 0.0),
                                                  config.seed)

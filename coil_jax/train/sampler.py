@@ -31,6 +31,9 @@ from coil_jax.train.normalize import proprio_features
 
 FIELDS = ("length", "points", "points_mask", "keypoints", "visibility", "joint_pos", "gripper", "tcp_pose",
           "actions")
+# ~90% of a dataset's bytes: left on disk as memory maps (dataset.ShardedArray), gathered per batch, so a
+# GPU-scale dataset (4096 envs x 64 shards: ~170k episodes, ~150 GB of clouds) trains on a host with less RAM.
+MMAP_FIELDS = ("points", "points_mask")
 
 
 class Sampler:
@@ -50,7 +53,7 @@ class Sampler:
         self.length = np.asarray(arrays["length"], np.int32)
         if self.length.shape[0] == 0:
             raise ValueError("dataset has no episodes")
-        self.points = arrays["points"]  # float16 in memory; cast per batch
+        self.points = arrays["points"]  # float16 (in memory or a ShardedArray of memory maps); cast per batch
         self.points_mask = arrays["points_mask"]
         self.keypoints = np.asarray(arrays["keypoints"], np.float32)
         self.visible = np.asarray(arrays["visibility"]).any(axis=-1)  # [E, T, M]
@@ -78,7 +81,7 @@ class Sampler:
 
     @classmethod
     def from_dataset(cls, root: str, **kw) -> "Sampler":
-        return cls(Dataset(root).load_all(FIELDS), **kw)
+        return cls(Dataset(root).load_all(FIELDS, mmap=MMAP_FIELDS), **kw)
 
     def indices(self, step: int):
         """(episode [B], t [B]) of step `step` on this host; deterministic in (seed, step, process)."""
