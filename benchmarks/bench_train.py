@@ -36,7 +36,7 @@ from benchmarks.flops import model_flops
 from coil_jax.policy import inference
 from coil_jax.policy.config import model_config
 from coil_jax.policy.model import COILPolicy
-from coil_jax.train import loop, optim, sharding
+from coil_jax.train import augment, loop, optim, sharding
 from experiments.configs import train_default, train_gpu
 
 SPECS = {"Sparse": (5, 5), "Medium": (8, 12), "Dense": (32, 32)}  # name -> (K, H)
@@ -93,6 +93,33 @@ def identity_norm(A=10, P=17):
 
 
 def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_frames: int, peak: float,
+                   profile: bool = False):
+    """One row: the training step's time, FLOPs and MFU. With spec size buckets (augment.size_buckets),
+    each bucket's program is timed and the row is their expectation (time, FLOPs, samples/s at the
+    buckets' probabilities), as a long run would see it; per-bucket rows go under 'buckets'."""
+    buckets = augment.size_buckets(config.augment)
+    if len(buckets) == 1:
+        return _bench_program(config, steps, num_points, num_keypoints, num_frames, peak, profile)
+    rows = []
+    for overrides, prob in buckets:
+        bc = config.copy_and_resolve_references()
+        bc.augment = augment.bucket_config(config.augment, overrides)
+        r = _bench_program(bc, steps, num_points, num_keypoints, num_frames, peak, profile=False)
+        rows.append({**r, "bucket": overrides, "probability": prob})
+        print(f"  bucket H<={overrides['h_max']} K<={overrides['k_max']} (p={prob:.3f}): "
+              f"{1e3 * r['step_s']:.1f} ms, {r['flops_per_step_per_device'] / 1e9:.0f} GFLOP", flush=True)
+    step_s = sum(r["probability"] * r["step_s"] for r in rows)
+    flops = sum(r["probability"] * r["flops_per_step_per_device"] for r in rows)
+    xla = sum(r["probability"] * r["xla_compiled_flops_per_step_per_device"] for r in rows)
+    B = rows[0]["global_batch"]
+    return {"global_batch": B, "devices": rows[0]["devices"], "compile_s": sum(r["compile_s"] for r in rows),
+            "step_s": step_s, "samples_per_s": B / step_s, "flops_per_step_per_device": flops,
+            "xla_compiled_flops_per_step_per_device": xla, "xla_lowered_flops": float("nan"),
+            "mfu": flops / step_s / peak if peak > 0 else float("nan"), "loss": rows[-1]["loss"],
+            "params": rows[0]["params"], "buckets": rows}
+
+
+def _bench_program(config, steps: int, num_points: int, num_keypoints: int, num_frames: int, peak: float,
                    profile: bool = False):
     mesh = sharding.make_mesh()
     model = COILPolicy(config.model)

@@ -290,6 +290,58 @@ def test_select_frames_invariants(frame_samples):
     assert len(np.unique(L20[:, 1])) > 10
 
 
+def test_size_buckets_keep_h_and_k_uniform():
+    import ml_collections
+
+    cfg = ml_collections.ConfigDict({"h_max": 16, "k_min": 1, "k_max": 8, "h_buckets": (4, 8, 16),
+                                     "k_buckets": (4, 8), "flow_randomization": True})
+    buckets = augment.size_buckets(cfg)
+    assert len(buckets) == 6 and abs(sum(p for _, p in buckets) - 1) < 1e-12
+    # Exact marginals: P(H = h) = sum over buckets holding h of p / (values the bucket holds).
+    pH, pK = np.zeros(17), np.zeros(9)
+    for o, p in buckets:
+        nh, nk = o["h_max"] - o["h_min"] + 1, o["k_max"] - o["k_min"] + 1
+        for h in range(o["h_min"], o["h_max"] + 1):
+            pH[h] += p / nh
+        for k in range(o["k_min"], o["k_max"] + 1):
+            pK[k] += p / nk
+    np.testing.assert_allclose(pH[2:], 1 / 15)
+    np.testing.assert_allclose(pK[1:], 1 / 8)
+    # The per-step draw follows the probabilities, is a function of (seed, step), and differs per seed.
+    draws = np.array([augment.draw_bucket(3, s, [p for _, p in buckets]) for s in range(6000)])
+    np.testing.assert_allclose(np.bincount(draws, minlength=6) / 6000, [p for _, p in buckets], atol=0.015)
+    assert augment.draw_bucket(3, 17, [p for _, p in buckets]) == draws[17]
+    assert any(augment.draw_bucket(4, s, [p for _, p in buckets]) != draws[s] for s in range(20))
+    # On the device, a bucket's specs have its shape and its H, K range (episodes long enough: no clipping).
+    o = buckets[4][0]  # H in [9, 16], K in [1, 4]
+    bc = augment.bucket_config(ml_collections.ConfigDict({**cfg.to_dict(), "sigma_visible": 0.0,
+                                                           "sigma_occluded": 0.0, "keypoint_noise": False,
+                                                           "point_noise": 0.0, "spurious_fraction": 0.0}), o)
+    T, M = 40, 8
+    ex = {"points": jnp.zeros((5, 3)), "points_mask": jnp.ones(5, bool), "keypoints": jnp.zeros((M, 3)),
+          "visible": jnp.ones(M, bool), "keypoint_valid": jnp.ones(M, bool), "tracks": jnp.zeros((T, M, 3)),
+          "length": jnp.int32(T), "proprio": jnp.zeros(17)}
+    _, spec = jax.vmap(lambda k: augment.augment_example(k, ex, bc))(jax.random.split(jax.random.key(0), 300))
+    H, K = np.asarray(spec["step_mask"]).sum(1), np.asarray(spec["keypoint_mask"]).sum(1)
+    assert spec["targets"].shape == (300, 16, 4, 3)
+    assert set(H) == set(range(9, 17)) and set(K) == set(range(1, 5))
+    for bad, msg in (({"h_buckets": (8, 4, 16)}, "strictly increasing"), ({"h_buckets": (4, 8)}, "ending at 16"),
+                     ({"k_buckets": (0, 8)}, r"in \[1, 8\]"), ({"flow_randomization": False}, "flow_randomization")):
+        with pytest.raises(ValueError, match=msg):
+            augment.size_buckets(ml_collections.ConfigDict({**cfg.to_dict(), **bad}))
+
+
+def test_training_with_size_buckets_resumes_exactly(data_dir, tmp_path):
+    extra = {"augment.h_buckets": (3, 6), "augment.k_buckets": (), "num_steps": 6}
+    probs = [p for _, p in augment.size_buckets(tiny_config(data_dir, **extra).augment)]
+    assert len({augment.draw_bucket(0, s, probs) for s in range(6)}) == 2  # both programs run
+    ref = loop.train(tiny_config(data_dir, **extra), str(tmp_path / "a"))
+    assert all(np.isfinite(h["loss"]) for h in ref["history"])
+    loop.train(tiny_config(data_dir, **extra), str(tmp_path / "b"), stop_at=3)
+    out = loop.train(tiny_config(data_dir, **extra), str(tmp_path / "b"))
+    assert _max_diff(jax.device_get(ref["state"]["params"]), jax.device_get(out["state"]["params"])) == 0.0
+
+
 def test_select_frames_fixed_for_ablation():
     frames, mask = jax.vmap(lambda L: augment.select_frames(jax.random.PRNGKey(0), L, 20, 5, False))(
         jnp.asarray([1, 2, 3, 9, 20]))

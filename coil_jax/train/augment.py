@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from coil_jax.policy.actions import actions_to_model
 from coil_jax.policy.types import Observation, SpecBatch
@@ -33,12 +34,13 @@ def _pad_to(x, n, fill):
     return jnp.concatenate([x, jnp.full((n - x.shape[0],), fill, x.dtype)])
 
 
-def select_frames(key, length, num_frames: int, h_max: int, randomize: bool = True):
+def select_frames(key, length, num_frames: int, h_max: int, randomize: bool = True, h_min: int = 2):
     """Choose the spec's time steps from the frames [0, length) of one episode.
 
     key: PRNG key; length: int32 scalar (valid frames, >= 1); num_frames: T, the padded episode length.
     Returns (frames [h_max] int32, step_mask [h_max] bool). frames[:H] are strictly increasing (for
     length >= 2), frames[0] = 0, frames[H-1] = length-1; padded entries repeat the last frame.
+    H ~ U[h_min, h_max], clipped to the episode's length (h_min > 2: a size bucket, see `size_buckets`).
     randomize=False (the "w/o flow randomisation" ablation): H = min(h_max, length), evenly spaced.
     """
     length = jnp.maximum(jnp.asarray(length, jnp.int32), 1)
@@ -47,7 +49,7 @@ def select_frames(key, length, num_frames: int, h_max: int, randomize: bool = Tr
     slot = jnp.arange(h_max)
     if randomize:
         k_h, k_f = jax.random.split(key)
-        h = jax.random.randint(k_h, (), 2, h + 1)
+        h = jax.random.randint(k_h, (), jnp.minimum(h_min, h), h + 1)
         t = jnp.arange(num_frames)
         interior = (t >= 1) & (t < last)
         score = jnp.where(interior, jax.random.uniform(k_f, (num_frames,)), 2.0)
@@ -122,7 +124,8 @@ def augment_example(key, ex, cfg):
     """
     k_f, k_k, k_u, k_p = jax.random.split(key, 4)
     T = ex["tracks"].shape[0]
-    frames, step_mask = select_frames(k_f, ex["length"], T, cfg.h_max, cfg.flow_randomization)
+    frames, step_mask = select_frames(k_f, ex["length"], T, cfg.h_max, cfg.flow_randomization,
+                                      cfg.get("h_min", 2))
     kp, kp_mask = select_keypoints(k_k, ex["keypoint_valid"], cfg.k_min, cfg.k_max, cfg.flow_randomization)
     targets = ex["tracks"][frames][:, kp]  # [H_max, K_max, 3]
     u = ex["keypoints"][kp]
@@ -135,6 +138,54 @@ def augment_example(key, ex, cfg):
     obs = {"points": points, "points_mask": ex["points_mask"], "keypoints": u, "proprio": ex["proprio"]}
     spec = {"targets": targets, "step_mask": step_mask, "keypoint_mask": kp_mask}
     return obs, spec
+
+
+def size_buckets(cfg) -> list[tuple[dict, float]]:
+    """The static spec shapes a run trains with, and how often: [(overrides, probability)].
+
+    Without `cfg.h_buckets` / `cfg.k_buckets` (empty): one shape, every spec padded to (h_max, k_max).
+    With them (ascending, ending at h_max / k_max), a step's whole batch uses one bucket (i, j): every H in
+    (h_buckets[i-1], h_buckets[i]] and K in (k_buckets[j-1], k_buckets[j]], padded to (h_buckets[i],
+    k_buckets[j]). A bucket is drawn with probability proportional to the (H, K) values it holds, so over
+    steps each example's (H, K) is still uniform on [2, h_max] x [k_min, k_max]; the transformer stops
+    spending most of its work on padding (uniform H and K fill ~28% of a 33 x 32 grid). One compiled step
+    per bucket. overrides: the augment entries of the bucket (h_min, h_max, k_min, k_max).
+    """
+    h_max, k_max, k_min = int(cfg.h_max), int(cfg.k_max), int(cfg.k_min)
+    hb = tuple(int(x) for x in (cfg.get("h_buckets", ()) or (h_max,)))
+    kb = tuple(int(x) for x in (cfg.get("k_buckets", ()) or (k_max,)))
+    for name, b, top, low in (("h_buckets", hb, h_max, 2), ("k_buckets", kb, k_max, k_min)):
+        if list(b) != sorted(set(b)) or b[-1] != top or b[0] < low:
+            raise ValueError(f"augment.{name}: expected strictly increasing sizes in [{low}, {top}] ending "
+                             f"at {top}, got {b}")
+    if not cfg.flow_randomization and (len(hb) > 1 or len(kb) > 1):
+        raise ValueError("augment.h_buckets / k_buckets: size buckets need flow_randomization=True "
+                         "(without it every spec has H = h_max and K = k_max)")
+    h_ranges = [(2 if i == 0 else hb[i - 1] + 1, hb[i]) for i in range(len(hb))]
+    k_ranges = [(k_min if j == 0 else kb[j - 1] + 1, kb[j]) for j in range(len(kb))]
+    n_h, n_k = h_max - 1, k_max - k_min + 1
+    out = []
+    for h_lo, h_hi in h_ranges:
+        for k_lo, k_hi in k_ranges:
+            p = (h_hi - h_lo + 1) / n_h * (k_hi - k_lo + 1) / n_k
+            out.append(({"h_min": h_lo, "h_max": h_hi, "k_min": k_lo, "k_max": k_hi}, p))
+    return out
+
+
+def bucket_config(cfg, overrides: dict):
+    """A copy of the augment config with a size bucket's entries (size_buckets)."""
+    import ml_collections
+
+    c = ml_collections.ConfigDict(cfg.to_dict())
+    for k, v in overrides.items():
+        c[k] = v
+    return c
+
+
+def draw_bucket(seed: int, step: int, probs) -> int:
+    """The size bucket of step `step`: a function of (seed, step) only, the same on every host and on resume."""
+    rng = np.random.default_rng([int(seed), int(step), 0x5B])
+    return int(rng.choice(len(probs), p=np.asarray(probs) / np.sum(probs)))
 
 
 AUG_KEYS = ("points", "points_mask", "keypoints", "visible", "keypoint_valid", "tracks", "length", "proprio")

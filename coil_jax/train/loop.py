@@ -132,6 +132,13 @@ def _cached_step(config, model, tx, mesh):
     return _STEP_CACHE[key]
 
 
+def _with_augment(config, overrides: dict):
+    """A copy of the training config whose augment config has a size bucket's entries."""
+    c = ml_collections.ConfigDict(config.to_dict())
+    c.augment = augment.bucket_config(config.augment, overrides)
+    return c
+
+
 # ------------------------------------------------------------------------------------------------ loop
 
 def workspace_box(points, points_mask, margin: float = 0.0, max_episodes: int = 1024):
@@ -228,7 +235,15 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         # Rewritten on resume too (e.g. a longer num_steps), with the run's original norm stats.
         checkpoints.write_sidecars(ckpt_dir, config, norm_stats)
     norm = sharding.replicate({k: jnp.asarray(v) for k, v in norm_stats.items()}, mesh)
-    step_fn = _cached_step(config, model, tx, mesh)
+    # One compiled step per spec size bucket (augment.size_buckets; a single one by default), chosen per
+    # step from (seed, step): the same on every host and after a resume. Compiled when first drawn.
+    buckets = augment.size_buckets(config.augment)
+    bucket_configs = [config] if len(buckets) == 1 else [_with_augment(config, o) for o, _ in buckets]
+    bucket_probs = [p for _, p in buckets]
+
+    def step_fn_for(step):
+        b = augment.draw_bucket(config.seed, step, bucket_probs) if len(buckets) > 1 else 0
+        return _cached_step(bucket_configs[b], model, tx, mesh)
 
     writer = None
     if is_main and config.tensorboard:
@@ -248,7 +263,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         for step in range(start, end):
             batch = sharding.shard_batch(sampler.batch(step), mesh)
             lr = sharding.replicate(np.float32(lr_at(config, step)), mesh)
-            state, metrics = step_fn(state, batch, norm, lr)
+            state, metrics = step_fn_for(step)(state, batch, norm, lr)
             # Check the previous step while this one runs (no pipeline stall).
             if pending is not None:
                 _check_finite(*pending)

@@ -57,6 +57,10 @@ def get_config() -> ml_collections.ConfigDict:
     c.augment.h_max = 16  # static spec buckets; H ~ U[2, h_max], K ~ U[k_min, k_max]
     c.augment.k_min = 1
     c.augment.k_max = 8
+    # Spec size buckets (augment.size_buckets): () = every spec padded to (h_max, k_max), one compiled step.
+    # E.g. (8, 16) / (4, 8): each step's batch shares one bucket, drawn so that H and K stay uniform.
+    c.augment.h_buckets = ()
+    c.augment.k_buckets = ()
     c.augment.keypoint_noise = True  # ablation "w/o tracked keypoint noise": False
     c.augment.sigma_visible = 0.005  # m, noise on u_t of keypoints some camera sees
     c.augment.sigma_occluded = 0.03  # m, of keypoints no camera sees

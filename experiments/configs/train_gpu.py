@@ -29,6 +29,10 @@ def get_config() -> ml_collections.ConfigDict:
     c.augment.h_max = 32
     c.augment.k_min = 1
     c.augment.k_max = 32
+    # Two H and two K buckets: 4 compiled steps, ~43% fewer transformer token-steps per batch than padding
+    # every spec to 32 x 32 (augment.size_buckets); benchmarks/bench_train.py times them.
+    c.augment.h_buckets = (16, 32)
+    c.augment.k_buckets = (16, 32)
 
     c.model = model_config()
     c.model.dtype = "bfloat16"
