@@ -225,6 +225,7 @@ def main():
     p.add_argument("--profile", action="store_true", help="device-time breakdown per model scope")
     p.add_argument("--specs", default=",".join(SPECS), help=f"infer specs, a subset of {','.join(SPECS)}")
     p.add_argument("--skip-train", action="store_true")
+    p.add_argument("--no-default", action="store_true", help="training rows: only the --variant ones")
     p.add_argument("--skip-infer", action="store_true")
     p.add_argument("--out", default=None, help="write the results as JSON here")
     a = p.parse_args()
@@ -239,7 +240,8 @@ def main():
     print(f"device {device}: measured bf16 matmul {peak / 1e12:.1f} TFLOP/s", flush=True)
 
     train_rows = {}
-    for label, overrides in ([] if a.skip_train else [("default", {})] + [parse_variant(v) for v in a.variant]):
+    rows = ([] if a.no_default else [("default", {})]) + [parse_variant(v) for v in a.variant]
+    for label, overrides in ([] if a.skip_train else rows):
         config = base()
         if a.batch:
             config.per_device_batch_size = a.batch
