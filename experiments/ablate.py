@@ -53,6 +53,8 @@ def variant_config(train_config, variant: str):
         c.model.positional_encoding = "absolute"
     elif variant == "no_flow_randomization":
         c.augment.flow_randomization = False
+        # Every spec then has the full H_max x K_max: no size buckets (augment.size_buckets).
+        c.augment.h_buckets, c.augment.k_buckets = (), ()
     elif variant == "no_keypoint_noise":
         c.augment.keypoint_noise = False
     else:

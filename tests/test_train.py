@@ -331,6 +331,15 @@ def test_size_buckets_keep_h_and_k_uniform():
             augment.size_buckets(ml_collections.ConfigDict({**cfg.to_dict(), **bad}))
 
 
+def test_every_ablation_variant_of_the_gpu_preset_has_valid_size_buckets():
+    from experiments import ablate
+    from experiments.configs import train_gpu
+
+    for v in ablate.PAPER:
+        aug = ablate.variant_config(train_gpu.get_config(), v).augment
+        assert len(augment.size_buckets(aug)) == (1 if v == "no_flow_randomization" else 4), v
+
+
 def test_training_with_size_buckets_resumes_exactly(data_dir, tmp_path):
     extra = {"augment.h_buckets": (3, 6), "augment.k_buckets": (), "num_steps": 6}
     probs = [p for _, p in augment.size_buckets(tiny_config(data_dir, **extra).augment)]
