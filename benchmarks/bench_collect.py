@@ -18,6 +18,8 @@ import time
 import coil_jax
 import numpy as np
 
+from benchmarks.common import apply_overrides, parse_variant
+
 
 def _load_config(path):
     import importlib.util
@@ -28,7 +30,9 @@ def _load_config(path):
     return mod.get_config()
 
 
-def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
+def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: dict | None = None) -> dict:
+    """One row. overrides: --set key=value strings (top-level keys); variant: dotted keys -> values
+    (benchmarks.common.parse_variant), e.g. {"points_every": 1000} to leave ray casting out."""
     import jax
 
     from coil_jax.data import collect
@@ -37,6 +41,7 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict) -> dict:
     cfg.num_envs = E
     for k, v in overrides.items():
         setattr(cfg, k, type(getattr(cfg, k))(v))
+    apply_overrides(cfg, variant or {})
     n_dev = len(jax.local_devices())
     if E % n_dev:
         raise ValueError(f"batch {E} is not divisible by the {n_dev} local devices")
@@ -101,21 +106,30 @@ def main():
     ap.add_argument("--out", default="")
     ap.add_argument("--config", default="experiments/configs/collect_default.py")
     ap.add_argument("--set", action="append", default=[], help="config override key=value (e.g. points_every=1)")
+    ap.add_argument("--variant", action="append", default=[],
+                    help="extra rows 'label:key=value;...' (collection config, dotted keys), repeatable; e.g. "
+                         "'no_rays:points_every=1000' (one cloud per episode: the ray casting's share) or "
+                         "'ik1:ik_iters=1' (the controller's)")
     args = ap.parse_args()
     coil_jax.enable_compilation_cache()
     overrides = dict(kv.split("=", 1) for kv in args.set)
     rows = []
-    for E in [int(b) for b in args.batch_sizes.split(",")]:
-        rows.append(bench_one(E, args.config, args.repeats, overrides))
-        r = rows[-1]
-        print(f"batch {E}: compile collect {r['compile_collect_s']:.1f} s, physics {r['compile_physics_s']:.1f} s",
-              flush=True)
-        print(json.dumps(r), flush=True)
+    for label, variant in [("default", {})] + [parse_variant(v) for v in args.variant]:
+        for E in [int(b) for b in args.batch_sizes.split(",")]:
+            rows.append({"variant": label, "overrides": variant,
+                         **bench_one(E, args.config, args.repeats, overrides, variant)})
+            r = rows[-1]
+            print(f"{label} batch {E}: compile collect {r['compile_collect_s']:.1f} s, physics "
+                  f"{r['compile_physics_s']:.1f} s", flush=True)
+            print(json.dumps(r), flush=True)
+            if args.out:  # partial results survive a timeout
+                with open(args.out, "w") as f:
+                    json.dump(rows, f, indent=1)
     print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
-    print(f"{'batch':>6} {'kept ep/s':>10} {'+reset':>8} {'att ep/s':>9} {'ctrl st/s':>10} {'phys st/s':>10} {'outside':>8} "
-          f"{'success':>8} {'compile s':>10}")
+    print(f"{'variant':>12} {'batch':>6} {'kept ep/s':>10} {'+reset':>8} {'att ep/s':>9} {'ctrl st/s':>10} "
+          f"{'phys st/s':>10} {'outside':>8} {'success':>8} {'compile s':>10}")
     for r in rows:
-        print(f"{r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['end_to_end_episodes_per_s']:>8.2f} "
+        print(f"{r['variant']:>12} {r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['end_to_end_episodes_per_s']:>8.2f} "
               f"{r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
               f"{r['physics_ctrl_steps_per_s']:>10.0f} {100 * r['outside_physics']:>7.1f}% "
               f"{100 * r['success_rate']:>7.0f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f}")
