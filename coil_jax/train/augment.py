@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from coil_jax.policy.actions import actions_to_model
@@ -174,8 +175,6 @@ def size_buckets(cfg) -> list[tuple[dict, float]]:
 
 def bucket_config(cfg, overrides: dict):
     """A copy of the augment config with a size bucket's entries (size_buckets)."""
-    import ml_collections
-
     c = ml_collections.ConfigDict(cfg.to_dict())
     for k, v in overrides.items():
         c[k] = v

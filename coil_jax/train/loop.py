@@ -241,9 +241,15 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     bucket_configs = [config] if len(buckets) == 1 else [_with_augment(config, o) for o, _ in buckets]
     bucket_probs = [p for _, p in buckets]
 
+    step_fns: dict = {}
+
     def step_fn_for(step):
+        """(compiled step of this step's bucket, whether this run calls it for the first time)."""
         b = augment.draw_bucket(config.seed, step, bucket_probs) if len(buckets) > 1 else 0
-        return _cached_step(bucket_configs[b], model, tx, mesh)
+        new = b not in step_fns
+        if new:
+            step_fns[b] = _cached_step(bucket_configs[b], model, tx, mesh)
+        return step_fns[b], new
 
     writer = None
     if is_main and config.tensorboard:
@@ -263,7 +269,11 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         for step in range(start, end):
             batch = sharding.shard_batch(sampler.batch(step), mesh)
             lr = sharding.replicate(np.float32(lr_at(config, step)), mesh)
-            state, metrics = step_fn_for(step)(state, batch, norm, lr)
+            fn, new_program = step_fn_for(step)
+            t_call = time.perf_counter()
+            state, metrics = fn(state, batch, norm, lr)
+            if new_program and step != start:
+                t_log += time.perf_counter() - t_call  # leave a later bucket's compilation out of the throughput
             # Check the previous step while this one runs (no pipeline stall).
             if pending is not None:
                 _check_finite(*pending)
