@@ -74,7 +74,10 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
 
     coil_jax.enable_compilation_cache()
     policy = load(checkpoint, seed)
-    ev = rollout.Evaluator(task, rollout.policy_eval_config(policy))  # the cameras it was trained with
+    cfg = rollout.policy_eval_config(policy)  # the cameras it was trained with
+    print(f"observation: {cfg.camera_width} x {cfg.camera_height} cameras, {cfg.num_points} points, "
+          f"ctrl_dt {cfg.ctrl_dt} s ({'from the checkpoint' if policy.config.get('observation') else 'defaults'})")
+    ev = rollout.Evaluator(task, cfg)
     os.makedirs(out, exist_ok=True)
     rows = []
     for g in granularities:
