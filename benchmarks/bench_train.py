@@ -36,7 +36,7 @@ from benchmarks.flops import model_flops
 from coil_jax.policy import inference
 from coil_jax.policy.config import model_config
 from coil_jax.policy.model import COILPolicy
-from coil_jax.train import augment, loop, optim, sharding
+from coil_jax.train import loop, optim, sharding
 from experiments.configs import train_default, train_gpu
 
 SPECS = {"Sparse": (5, 5), "Medium": (8, 12), "Dense": (32, 32)}  # name -> (K, H)
@@ -97,13 +97,12 @@ def bench_training(config, steps: int, num_points: int, num_keypoints: int, num_
     """One row: the training step's time, FLOPs and MFU. With spec size buckets (augment.size_buckets),
     each bucket's program is timed and the row is their expectation (time, FLOPs, samples/s at the
     buckets' probabilities), as a long run would see it; per-bucket rows go under 'buckets'."""
-    buckets = augment.size_buckets(config.augment)
-    if len(buckets) == 1:
+    configs, probs = loop.bucket_configs(config)
+    if len(configs) == 1:
         return _bench_program(config, steps, num_points, num_keypoints, num_frames, peak, profile)
     rows = []
-    for overrides, prob in buckets:
-        bc = config.copy_and_resolve_references()
-        bc.augment = augment.bucket_config(config.augment, overrides)
+    for bc, prob in zip(configs, probs):
+        overrides = {k: bc.augment[k] for k in ("h_min", "h_max", "k_min", "k_max")}
         r = _bench_program(bc, steps, num_points, num_keypoints, num_frames, peak, profile=False)
         rows.append({**r, "bucket": overrides, "probability": prob})
         print(f"  bucket H<={overrides['h_max']} K<={overrides['k_max']} (p={prob:.3f}): "

@@ -176,11 +176,8 @@ def run(config, log=print) -> list[dict]:
     coil_jax.enable_compilation_cache()
     os.makedirs(config.workdir, exist_ok=True)
     data_dir = ensure_data(config)
-    from coil_jax.data.dataset import load_metadata, observation_settings
-
     # Every variant trains on data_dir, so they all see its cameras and point clouds.
-    eval_cfg = rollout.eval_config(observation_settings(load_metadata(data_dir)),
-                                   episode_length=int(config.episode_length) or None)
+    eval_cfg = rollout.dataset_eval_config(data_dir, episode_length=int(config.episode_length) or None)
     ev = rollout.Evaluator(config.task, eval_cfg)
     rows = []
     for variant in config.variants:

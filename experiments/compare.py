@@ -144,11 +144,7 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
         else:
             loaded = learned_policy(m, checkpoint, train_config, data_dir, workdir, seed, log)
             policies[m] = baselines.wrap_interface(loaded, m)
-    # The learned methods train on data_dir: evaluate with its cameras and point clouds.
-    from coil_jax.data.dataset import load_metadata, observation_settings
-
-    has_meta = bool(data_dir) and os.path.exists(os.path.join(data_dir, "metadata.json"))
-    eval_cfg = rollout.eval_config(observation_settings(load_metadata(data_dir)) if has_meta else None)
+    eval_cfg = rollout.dataset_eval_config(data_dir)  # the learned methods train on data_dir: its cameras
     cells = {}
     results_dir = os.path.join(workdir, "results")
     os.makedirs(results_dir, exist_ok=True)

@@ -278,17 +278,10 @@ def read_shard(path: str, dims: Mapping[str, int], mmap: Sequence[str] = ()) -> 
 
     try:
         with np.load(path, allow_pickle=False) as z:
-            names = list(z.files)
-            arrays = {k: z[k] for k in names if k not in mmap}
-        if any(k in names for k in mmap):
-            with zipfile.ZipFile(path) as zf:
-                for k in mmap:
-                    if k in names:
-                        m = _npz_memmap(path, zf, k)
-                        if m is None:
-                            with np.load(path, allow_pickle=False) as z:
-                                m = z[k]
-                        arrays[k] = m
+            arrays = {}
+            for k in z.files:
+                m = _npz_memmap(path, z.zip, k) if k in mmap else None
+                arrays[k] = z[k] if m is None else m
     except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
         raise DatasetError(f"{path}: cannot read shard ({e})") from e
     validate_arrays(path, arrays, dims)

@@ -64,6 +64,18 @@ def eval_config(observation=None, **overrides) -> EvalConfig:
     return EvalConfig(**kw)
 
 
+def dataset_eval_config(data_dir: str | None, **overrides) -> EvalConfig:
+    """eval_config from a dataset's metadata (the data the evaluated policies train on); the defaults when
+    data_dir is empty or holds no dataset."""
+    import os
+
+    from coil_jax.data.dataset import METADATA_FILE, load_metadata, observation_settings
+
+    if not data_dir or not os.path.exists(os.path.join(data_dir, METADATA_FILE)):
+        return eval_config(None, **overrides)
+    return eval_config(observation_settings(load_metadata(data_dir)), **overrides)
+
+
 def policy_eval_config(policy, **overrides) -> EvalConfig:
     """eval_config from a loaded policy's training config (`config.observation`; defaults when absent, e.g.
     an untrained policy or a checkpoint written before the trainer recorded it)."""

@@ -132,11 +132,18 @@ def _cached_step(config, model, tx, mesh):
     return _STEP_CACHE[key]
 
 
-def _with_augment(config, overrides: dict):
-    """A copy of the training config whose augment config has a size bucket's entries."""
-    c = ml_collections.ConfigDict(config.to_dict())
-    c.augment = augment.bucket_config(config.augment, overrides)
-    return c
+def bucket_configs(config) -> tuple[list, list[float]]:
+    """(training config per spec size bucket, their probabilities) (augment.size_buckets); without buckets
+    ([config], [1.0])."""
+    buckets = augment.size_buckets(config.augment)
+    if len(buckets) == 1:
+        return [config], [1.0]
+    configs = []
+    for overrides, _ in buckets:
+        c = ml_collections.ConfigDict(config.to_dict())
+        c.augment = augment.bucket_config(config.augment, overrides)
+        configs.append(c)
+    return configs, [p for _, p in buckets]
 
 
 # ------------------------------------------------------------------------------------------------ loop
@@ -149,7 +156,8 @@ def workspace_box(points, points_mask, margin: float = 0.0, max_episodes: int = 
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     for e in episodes:
-        p = np.asarray(points[e[None]][0], np.float32)[np.asarray(points_mask[e[None]][0], bool)]
+        one = np.array([e])  # an index array: the form a ShardedArray (memory-mapped clouds) gathers
+        p = np.asarray(points[one][0], np.float32)[np.asarray(points_mask[one][0], bool)]
         if p.size:
             lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
     return tuple(float(x) for x in lo - margin), tuple(float(x) for x in hi + margin)
@@ -237,18 +245,15 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     norm = sharding.replicate({k: jnp.asarray(v) for k, v in norm_stats.items()}, mesh)
     # One compiled step per spec size bucket (augment.size_buckets; a single one by default), chosen per
     # step from (seed, step): the same on every host and after a resume. Compiled when first drawn.
-    buckets = augment.size_buckets(config.augment)
-    bucket_configs = [config] if len(buckets) == 1 else [_with_augment(config, o) for o, _ in buckets]
-    bucket_probs = [p for _, p in buckets]
-
+    configs, probs = bucket_configs(config)
     step_fns: dict = {}
 
     def step_fn_for(step):
         """(compiled step of this step's bucket, whether this run calls it for the first time)."""
-        b = augment.draw_bucket(config.seed, step, bucket_probs) if len(buckets) > 1 else 0
+        b = augment.draw_bucket(config.seed, step, probs) if len(configs) > 1 else 0
         new = b not in step_fns
         if new:
-            step_fns[b] = _cached_step(bucket_configs[b], model, tx, mesh)
+            step_fns[b] = _cached_step(configs[b], model, tx, mesh)
         return step_fns[b], new
 
     writer = None

@@ -32,7 +32,7 @@ from coil_jax.train.normalize import proprio_features
 FIELDS = ("length", "points", "points_mask", "keypoints", "visibility", "joint_pos", "gripper", "tcp_pose",
           "actions")
 # ~90% of a dataset's bytes: left on disk as memory maps (dataset.ShardedArray), gathered per batch, so a
-# GPU-scale dataset (4096 envs x 64 shards: ~170k episodes, ~150 GB of clouds) trains on a host with less RAM.
+# GPU-scale dataset (4096 envs x 64 shards: ~170k episodes, ~150 GB of clouds, estimated) trains on less RAM.
 MMAP_FIELDS = ("points", "points_mask")
 
 
