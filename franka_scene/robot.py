@@ -9,7 +9,8 @@ Gripper (body `fr3_hand`, mounted on the flange rotated by -pi/4 about z, Franka
 two mirror-coupled slide fingers (joint equality right = left); the fixed tendon `gripper_opening` =
 q_left + q_right is the distance between the inner pad faces, so the single position actuator
 `act_gripper` takes the opening in metres (0 .. 0.085). Pads are 22 mm wide x 38 mm long boxes with
-high friction and torsional friction (condim 4).
+high friction and torsional friction (condim 4); their contact parameters take precedence over the
+object's (geom priority). The controller closes the opening target at most `GRIPPER_SPEED`.
 
 TCP site `tcp`: between the pad centres, `TCP_OFFSET` = (0, 0, 0.135) m from the flange along the flange
 z axis, with orientation Rz(-pi/4) relative to the flange (`TCP_QUAT`): its z axis points out of the
@@ -51,15 +52,23 @@ TCP_QUAT = np.array([np.cos(HAND_YAW / 2), 0.0, 0.0, np.sin(HAND_YAW / 2)])  # w
 
 SIM_DT = 0.005
 
-# Position-actuator gains (Nm/rad, Nms/rad): over-damped with the armature below at dt = 0.005.
+# Position-actuator gains (Nm/rad, Nms/rad), about critically damped at home (damping ratio 0.9-1.9 with
+# the armature below). More damping loses grasps: implicitfast integrates kv implicitly after the contact
+# solve, which assumes the unmodified mass matrix, so the hand answers the pads' forces less than the
+# solver expects and a held object slides along the pads by ~h * kv / (M + h * kv) of every change of hand
+# velocity (with 2.5x this kv ~10 mm as the hand sped up to 0.7 m/s, enough to squeeze a round fruit out).
 KP = np.array([4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0])
-KV = np.array([450.0, 450.0, 350.0, 350.0, 100.0, 100.0, 100.0])
-# Reflected rotor inertia. The wrist's is raised to 0.2 so that kv * sim_dt / armature stays ~2.5: with
-# more damping per inertia a torque-saturated joint chatters (+-tau_max every step) under implicitfast,
-# which linearises the actuator without its force clamp.
+KV = np.array([180.0, 180.0, 140.0, 140.0, 40.0, 40.0, 40.0])
+# Reflected rotor inertia. The wrist's is 0.2 so that kv * sim_dt / armature stays <= ~2.5: with more
+# damping per inertia a torque-saturated joint chatters (+-tau_max every step) under implicitfast, which
+# linearises the actuator without its force clamp.
 ARMATURE = np.array([0.1, 0.1, 0.1, 0.1, 0.2, 0.2, 0.2])
 GRIPPER_KP = 5000.0  # N/m on the opening
 GRIPPER_KV = 150.0
+# m/s: how fast the controller closes the opening target (a 2F-85 closes at 20-150 mm/s). A step from
+# open to closed drove the fingers at ~1 m/s into the object: the pads overshot 50-80% of its width before
+# the contact stopped them and pushed light boxes (sponges) down through the grasp into the table.
+GRIPPER_SPEED = 0.15
 
 # Link masses (kg) close to Franka's FR3 URDF; base 1.4 kg and the gripper (0.725 + 2 x 0.1) bring the
 # total to ~17.8 kg.
@@ -86,9 +95,12 @@ PAD_HALF = (0.011, 0.0045, 0.019)  # 22 mm wide (x), 9 mm thick (y), 38 mm long 
 FINGER_LINK_HALF = (0.011, 0.005, 0.03)
 PAD_FRICTION = (1.5, 0.02, 0.002)
 # Stiffer, harder pad contacts than MuJoCo's default (0.02 s, 0.9..0.95): with the default a 130 N squeeze
-# sinks the pads ~7 mm into the object and it creeps out of the grasp at ~4 mm/s.
+# sinks the pads ~7 mm into the object and it creeps out of the grasp at ~4 mm/s. PAD_PRIORITY makes them
+# the contact's: without it MuJoCo averages them with the object's defaults and the 150 N squeeze sank
+# the pads 9-11 mm into fruit (5 mm into a 15 mm marker at 23 N).
 PAD_SOLREF = (0.01, 1.0)  # time constant >= 2 * SIM_DT
 PAD_SOLIMP = (0.95, 0.99, 0.001)
+PAD_PRIORITY = 1  # > the objects' 0: the pad's solref, solimp, friction and condim decide
 
 # Simulation options the gripper is tuned for; the scene should use them too (an attached spec keeps
 # the parent's options). The elliptic cone with impratio 10 cuts grasp creep ~50x versus pyramidal.
@@ -146,8 +158,8 @@ def _finger(side: str, sign: float) -> str:
                   pos="0 {link_y:.6g} {link_z:.6g}" contype="{GRIPPER_CONTYPE}"
                   conaffinity="{GRIPPER_CONAFFINITY}" rgba="0.15 0.15 0.15 1"/>
             <geom name="{side}_pad" type="box" size="{_fmt(PAD_HALF)}" pos="0 {pad_y:.6g} {TCP_OFFSET[2]:.6g}"
-                  friction="{_fmt(PAD_FRICTION)}" condim="4" solref="{_fmt(PAD_SOLREF)}"
-                  solimp="{_fmt(PAD_SOLIMP)}" contype="{GRIPPER_CONTYPE}"
+                  friction="{_fmt(PAD_FRICTION)}" condim="4" priority="{PAD_PRIORITY}"
+                  solref="{_fmt(PAD_SOLREF)}" solimp="{_fmt(PAD_SOLIMP)}" contype="{GRIPPER_CONTYPE}"
                   conaffinity="{GRIPPER_CONAFFINITY}" rgba="0.3 0.3 0.3 1"/>
           </body>"""
 

@@ -99,14 +99,23 @@ def _make_controller(env, cfg):
     """(data, action [10] base frame) -> ctrl [8] with coil_jax.control.ik (DLS, velocity-limited).
 
     The IK starts from the previous joint targets (d.ctrl[:7]), so the commanded joint trajectory is
-    smooth and the position actuators track it (docs of ik.controller_ctrl).
+    smooth and the position actuators track it (docs of ik.controller_ctrl). The opening target closes
+    from the previous one at most GRIPPER_SPEED (franka_scene.robot: the fingers meet the object slowly);
+    it opens at once: the servo squeezes until its target passes the object's width, so a rate-limited
+    opening would hold the object up to 0.5 s into the retreat.
     """
     from coil_jax.control import ik as ik_lib
+    from franka_scene import robot as robot_lib
 
     kin = ik_lib.prepare(env.mj_model)
     dt = float(cfg.sim.ctrl_dt)
     iters = int(cfg.ik_iters)
-    return lambda d, a: ik_lib.controller_ctrl(kin, d.ctrl[:7], a, dt, iters=iters)
+    step = robot_lib.GRIPPER_SPEED * dt
+
+    def controller(d, a):
+        ctrl = ik_lib.controller_ctrl(kin, d.ctrl[:7], a, dt, iters=iters)
+        return ctrl.at[7].set(jnp.maximum(ctrl[7], d.ctrl[7] - step))
+    return controller
 
 
 # --------------------------------------------------------------------------------------------------- collector

@@ -39,7 +39,7 @@ from franka_scene import robot as _robot
 
 PAD_HALF_LENGTH = float(_robot.PAD_HALF[2])   # m: the pads reach this far past the TCP
 PAD_HALF_WIDTH = float(_robot.PAD_HALF[0])    # m: ... and this far sideways (tilted approach)
-TABLE_CLEARANCE = 0.002   # m between the pad tips and the table at the grasp (target; tracking adds ~5 mm)
+TABLE_CLEARANCE = 0.002   # m between the pad tips and the table at the grasp (the TCP reaches it within 1 mm)
 HAND_CLEARANCE = 0.003    # m between the hand's underside and the grasped object's top at the grasp
 # the hand box's underside, m behind the TCP along the approach (franka_scene.robot: hand box z in [0, 2 hz]
 # of the hand frame, TCP at TCP_OFFSET)
@@ -47,11 +47,10 @@ HAND_BELOW_TCP = float(_robot.TCP_OFFSET[2] - 2 * _robot.HAND_HALF[2])
 # Candidate grasps (plan_grasp with obstacles), each option with a preference cost; candidates are tried in
 # order of their summed cost. Pre-shape margins (fractions of preshape_margin) and approach tilts (rad, about
 # the closing axis: the pads stay on the same faces, the hand swings away from a wall).
-MARGINS = ((1.0, 0.0), (0.6, 1.0))   # not narrower: the TCP lags ~5-7 mm sideways while descending
+MARGINS = ((1.0, 0.0), (0.6, 1.0))   # not narrower: the TCP lags 2-3.5 mm sideways while descending
 TILTS = ((0.0, 0.0), (0.35, 1.5), (-0.35, 1.5), (0.6, 3.0), (-0.6, 3.0))
 # TCP raised (m, back along the approach) so the hand clears a wall top; only while the grasp centre stays
-# >= RAISE_REACH above the pad tips (round objects must be held at their widest, and the TCP lags ~6 mm
-# above its target at the grasp).
+# >= RAISE_REACH above the pad tips (round objects must be held at their widest).
 RAISES = ((0.0, 0.0), (0.012, 2.0))
 RAISE_REACH = 0.015
 # Closing along the object's other body axes (bounding-box width; e.g. through a mug's handle, or a lying
