@@ -37,9 +37,11 @@ def main(argv):
                      last["samples_per_s"])
         print(f"final step {last['step']} loss {last['loss']:.5f} samples/s {last['samples_per_s']:.1f}")
     for v in out["val_history"]:
-        print(f"validation step {v['step']}: loss {v['loss']:.4f}, TCP position error {1e3 * v['pos_err']:.1f} mm "
-              f"(holding still: {1e3 * v['pos_err_hold']:.1f} mm), rotation {v['rot_err_deg']:.1f} deg, "
-              f"gripper {v['grip_err']:.3f}")
+        for name, p in (("validation", ""), ("training frames", "fit_")):
+            if p + "loss" in v:
+                print(f"{name} step {v['step']}: loss {v[p + 'loss']:.4f}, TCP position error "
+                      f"{1e3 * v[p + 'pos_err']:.1f} mm (holding still: {1e3 * v[p + 'pos_err_hold']:.1f} mm), "
+                      f"rotation {v[p + 'rot_err_deg']:.1f} deg, gripper {v[p + 'grip_err']:.3f}")
 
 
 if __name__ == "__main__":

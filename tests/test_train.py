@@ -33,7 +33,7 @@ OVERRIDES = {
     "model.unet_down_dims": (16, 32), "model.time_embed_dim": 16,
     "augment.h_max": 6, "augment.k_max": 4,
     "optim.lr": 3e-3, "optim.warmup_steps": 3,
-    "log_every": 1, "checkpoint_every": 6, "max_to_keep": 20, "progress_bar": False,
+    "log_every": 1, "checkpoint_every": 6, "max_to_keep": 20, "progress_bar": False, "fit_batches": 0,
 }
 
 
@@ -541,7 +541,7 @@ def test_two_devices_match_one(data_dir, tmp_path):
 
 def test_validation_on_held_out_episodes(data_dir, tmp_path):
     workdir = str(tmp_path / "val")
-    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6)
+    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6, fit_batches=2)
     out = loop.train(cfg, workdir)
     with open(os.path.join(workdir, "checkpoints", "split.json")) as f:
         split = json.load(f)
@@ -553,6 +553,21 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
         assert 0 < r["pos_err_hold"] < 1.0 and r["pos_err"] > 0 and 0 <= r["grip_err"] <= 1
     # The held-out validation frames are fixed: the hold-still reference does not depend on the parameters.
     assert out["val_history"][0]["pos_err_hold"] == pytest.approx(out["val_history"][1]["pos_err_hold"], rel=1e-6)
+    # The in-sample metrics are over fixed frames of training episodes only: their hold-still reference is
+    # that of the frames a training-split sampler with the fit seed draws (numpy).
+    train_ids = np.setdiff1d(np.arange(8), held_out)
+    fit = Sampler.from_dataset(data_dir, batch_size=cfg.per_device_batch_size,
+                               action_horizon=cfg.model.action_horizon, episodes=train_ids,
+                               seed=cfg.seed + validate.FIT_SEED_OFFSET)
+    errs = []
+    for i in range(2):
+        assert np.isin(fit.indices(i)[0], train_ids).all()
+        b = fit.batch(i)
+        d = np.linalg.norm(b["proprio"][:, None, 8:11] - b["actions"][..., :3], axis=-1)
+        errs.append((d * b["action_mask"]).sum() / b["action_mask"].sum())
+    for r in out["val_history"]:
+        assert all(np.isfinite(r["fit_" + k]) for k in validate.METRICS)
+        assert r["fit_pos_err_hold"] == pytest.approx(np.mean(errs), rel=1e-5)
     # Normalisation statistics come from the training split only.
     arrays = Dataset(data_dir).load_all()
     tr = np.setdiff1d(np.arange(8), held_out)

@@ -192,8 +192,9 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
       events to <workdir>/tb. Resumes from the latest checkpoint there when config.resume.
     stop_at: stop (after checkpointing) once this step is reached, as if killed there (for tests).
     history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
-    val_history: per validation step {'step', validate.METRICS...} (empty when no episode is held out:
-      config.val_fraction * episodes < 1).
+    val_history: per validation step {'step', validate.METRICS...} of the held-out episodes (absent when no
+      episode is held out: config.val_fraction * episodes < 1), plus 'fit_<metric>' of fixed frames of
+      training episodes when config.fit_batches > 0; empty when neither.
     """
     workdir = workdir or config.workdir
     ckpt_dir = os.path.join(workdir, "checkpoints")
@@ -211,9 +212,15 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                       seed=config.seed, process_index=jax.process_index(), episodes=train_ids)
     del arrays
     model = COILPolicy(config.model)
-    validator = None
+    # {prefix: Validator}: held-out episodes ('val') and, as the in-sample reference, training ones ('fit').
+    validators = {}
     if val_ids.size:
-        validator = validate.Validator(sampler, val_ids, config, model, mesh, config.get("val_batches", 4))
+        validators["val"] = validate.Validator(sampler, val_ids, config, model, mesh,
+                                               config.get("val_batches", 4))
+    if config.get("fit_batches", 0) > 0:
+        shared = validators["val"].step_fn if validators else None
+        validators["fit"] = validate.Validator(sampler, train_ids, config, model, mesh, config.fit_batches,
+                                               validate.FIT_SEED_OFFSET, shared)
 
     tx = make_optimizer(config)
     ckpt = checkpoints.Checkpointer(ckpt_dir, max_to_keep=config.max_to_keep,
@@ -306,14 +313,17 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                 t_log, n_log = time.perf_counter(), 0
             if bar is not None:
                 bar.update(1)
-            if validator is not None and (done % config.get("val_every", config.checkpoint_every) == 0
-                                          or done == end):
+            if validators and (done % config.get("val_every", config.checkpoint_every) == 0 or done == end):
                 _check_finite(*pending)
-                rec = {"step": done, **validator(state["ema_params"], norm)}
+                rec = {"step": done}
+                for prefix, validator in validators.items():
+                    m = validator(state["ema_params"], norm)
+                    # Held-out metrics keep their plain names; in-sample ones are 'fit_<metric>'.
+                    rec.update(m if prefix == "val" else {f"{prefix}_{k}": v for k, v in m.items()})
+                    if writer is not None:
+                        for k in validate.METRICS:
+                            writer.add_scalar(f"{prefix}/{k}", m[k], done)
                 val_history.append(rec)
-                if writer is not None:
-                    for k in validate.METRICS:
-                        writer.add_scalar(f"val/{k}", rec[k], done)
                 log.info("step %d validation %s", done, {k: round(v, 5) for k, v in rec.items()})
             if done % config.checkpoint_every == 0 or done == end:
                 _check_finite(*pending)

@@ -14,7 +14,9 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 | `val/pos_err_hold` | reference: `pos_err` of a policy that holds the current TCP position for the whole chunk |
 
 `pos_err` well below `pos_err_hold` means the policy predicts where the demonstration goes, not just where
-the hand is. These are open-loop imitation errors: closed-loop success is `experiments.evaluate`'s job.
+the hand is. The same metrics on fixed frames of *training* episodes (`fit/*`, config `fit_batches`) tell
+under- from over-fitting: `fit/pos_err` near `pos_err_hold` is a model (or data) that cannot fit what it
+sees; `fit/pos_err` far below `val/pos_err` is one that memorises. These are open-loop imitation errors: closed-loop success is `experiments.evaluate`'s job.
 """
 from __future__ import annotations
 
@@ -29,8 +31,9 @@ from coil_jax.train import augment, normalize, sharding
 from coil_jax.train.sampler import Sampler
 
 METRICS = ("loss", "pos_err", "rot_err_deg", "grip_err", "pos_err_hold")
-# Offset of the validation sampler's seed: its frames must not be the training sampler's draws.
+# Offsets of the validation samplers' seeds: their frames must not be the training sampler's draws.
 VAL_SEED_OFFSET = 7_919
+FIT_SEED_OFFSET = 15_401
 
 
 def split_episodes(num_episodes: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -90,13 +93,16 @@ class Validator:
     """Fixed held-out frames (`num_batches` batches, placed on the devices once) and the compiled metric program.
 
     sampler: the training sampler; its arrays are shared, not copied (a view over `episodes`).
+    seed_offset: VAL_SEED_OFFSET for held-out episodes, FIT_SEED_OFFSET for training ones (fixed frames
+      that the training sampler may also draw); step_fn: a `make_val_step` program to share.
     """
 
-    def __init__(self, sampler: Sampler, episodes, config, model, mesh, num_batches: int):
-        held_out = sampler.view(episodes, seed=config.seed + VAL_SEED_OFFSET)
-        self.batches = [sharding.shard_batch(held_out.batch(i), mesh) for i in range(int(num_batches))]
-        self.key = jax.random.PRNGKey(config.seed + VAL_SEED_OFFSET)
-        self.step_fn = make_val_step(config, model, mesh)
+    def __init__(self, sampler: Sampler, episodes, config, model, mesh, num_batches: int,
+                 seed_offset: int = VAL_SEED_OFFSET, step_fn=None):
+        view = sampler.view(episodes, seed=config.seed + seed_offset)
+        self.batches = [sharding.shard_batch(view.batch(i), mesh) for i in range(int(num_batches))]
+        self.key = jax.random.PRNGKey(config.seed + seed_offset)
+        self.step_fn = step_fn or make_val_step(config, model, mesh)
 
     def __call__(self, params, norm) -> dict:
         """Mean of each metric over the held-out batches (floats)."""

@@ -28,5 +28,6 @@ def get_config() -> ml_collections.ConfigDict:
     t.async_checkpoint = False
     t.tensorboard = False
     t.progress_bar = False
+    t.fit_batches = 0  # 4-step runs: no in-sample metric program to compile
     c.train = t
     return c

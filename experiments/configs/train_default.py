@@ -32,6 +32,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.val_fraction = 0.05
     c.val_every = 500
     c.val_batches = 4
+    # The same metrics on fixed frames of training episodes ('fit/*'): fit near hold-still = underfitting,
+    # fit far below val = memorising. 0 = off.
+    c.fit_batches = 2
 
     c.ema_decay = 0.995
     c.mask_padded_actions = True  # no loss on the chunk past the episode end (padded with the last action)
