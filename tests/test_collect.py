@@ -217,3 +217,43 @@ def test_resume_fake_generator_skips_done_shards(col, tmp_path):
     assert [s["index"] for s in w.meta["shards"]] == [0, 1, 2, 3]
     d = ds.Dataset(root)
     assert d.num_episodes == 1 + 2 + 1 + 2
+
+
+def test_controller_closes_the_gripper_at_most_gripper_speed_and_opens_at_once(col):
+    """The opening target moves towards 0.085 (1 - g) m, closing by at most GRIPPER_SPEED * ctrl_dt per
+    control step (the fingers meet the object slowly) and opening in one step; the arm's targets are the
+    IK's whatever the gripper does."""
+    import types
+
+    import jax.numpy as jnp
+
+    from coil_jax.control import ik
+    from franka_scene import robot
+
+    home = jnp.asarray(col.env.mj_model.key_ctrl[0], jnp.float32)   # [8]: home joints, gripper open
+    pos, quat = np.array([0.45, 0.0, 0.35]), np.array([0.0, 1.0, 0.0, 0.0])
+    step = robot.GRIPPER_SPEED * float(col.cfg.sim.ctrl_dt)
+    full = float(robot.GRIPPER_MAX_OPENING)
+
+    def ctrl_after(opening, g):
+        d = types.SimpleNamespace(ctrl=home.at[7].set(opening))
+        return np.asarray(col.controller(d, prim.action_from_target(jnp.asarray(pos), jnp.asarray(quat),
+                                                                    jnp.float32(g))))
+
+    # closing from open: one step of the limit; a target that is nearer than one step is reached exactly
+    np.testing.assert_allclose(ctrl_after(full, 1.0)[7], full - step, atol=1e-6)
+    np.testing.assert_allclose(ctrl_after(0.4 * step, 1.0)[7], 0.0, atol=1e-6)
+    np.testing.assert_allclose(ctrl_after(full, 0.5)[7], full - step, atol=1e-6)
+    # opening (and a half-open command from closed) is not rate-limited
+    np.testing.assert_allclose(ctrl_after(0.0, 0.0)[7], full, atol=1e-6)
+    np.testing.assert_allclose(ctrl_after(0.0, 0.5)[7], 0.5 * full, atol=1e-6)
+    # the arm's joint targets equal the plain IK controller's
+    ref = ik.controller_ctrl(ik.prepare(col.env.mj_model), home[:7],
+                             prim.action_from_target(jnp.asarray(pos), jnp.asarray(quat), jnp.float32(1.0)),
+                             float(col.cfg.sim.ctrl_dt), iters=int(col.cfg.ik_iters))
+    np.testing.assert_allclose(ctrl_after(full, 1.0)[:7], np.asarray(ref)[:7], atol=1e-6)
+    # a full close from open takes ceil(GRIPPER_MAX_OPENING / step) control steps
+    o, n = full, 0
+    while o > 0:
+        o, n = float(ctrl_after(o, 1.0)[7]), n + 1
+    assert n == int(np.ceil(full / step - 1e-9))
