@@ -22,6 +22,7 @@ from coil_jax.data import grasp as grasp_lib
 from coil_jax.data import primitives as prim
 from coil_jax.data import trajectory as tr
 from coil_jax.eval.tasks import TaskDef
+from franka_scene import robot as _robot
 
 NUM_KEYS = prim.NUM_KEYS
 # control steps per segment (ctrl_dt = 0.05 s; slower than the collector's phases: from home the
@@ -29,6 +30,7 @@ NUM_KEYS = prim.NUM_KEYS
 PICK_TIMES = (30, 12, 6, 12, 28, 12, 5, 8)
 # sweeping: pregrasp, descend, close, lift, above, down, sweep, release, retreat
 SWEEP_TIMES = (30, 12, 6, 12, 20, 12, 30, 5, 8)
+STROKE = _robot.GRIPPER_MAX_OPENING  # m, the gripper's full opening
 LIFT_HEIGHT = 0.12
 MIN_LIFT_Z = 0.15
 SWEEP_CLEARANCE = 0.011  # m between the brush head's bottom and the table (dustpan lip is 8 mm)
@@ -75,7 +77,16 @@ def _grasp(key, slot, tcp_quat, slot_pos, slot_rot, lab):
     return grasp_lib.plan_grasp(key, slot_pos[slot], slot_rot[slot], lab["grasp_center"][slot],
                                 lab["grasp_axis"][slot], lab["grasp_half_length"][slot],
                                 lab["grasp_close_dir"][slot], lab["grasp_width"][slot], tr.quat_to_mat(tcp_quat),
-                                table_z=0.0, stroke=0.085, slide_frac=0.3, pregrasp_dist=0.1)
+                                table_z=0.0, stroke=STROKE, slide_frac=0.3, pregrasp_dist=0.1)
+
+
+def _preshaped(grip, g):
+    """Key gripper commands with the approach (pregrasp, descend) at the plan's pre-shape opening, as the
+    collector's primitives: the planner checked clearance for that opening, and the close phase is sized
+    for it (the controller closes at most franka_scene.robot.GRIPPER_SPEED; from the full stroke the
+    fingers would still be closing on a thin handle during the lift)."""
+    g_pre = 1.0 - g["opening"] / STROKE
+    return grip.at[prim.K_PRE].set(g_pre).at[prim.K_GRASP].set(g_pre)
 
 
 def initial_plan(task: TaskDef, key, tcp_pos, tcp_quat, slot_pos, slot_rot, lab, goal) -> dict:
@@ -91,7 +102,7 @@ def initial_plan(task: TaskDef, key, tcp_pos, tcp_quat, slot_pos, slot_rot, lab,
         # Placeholder keys after the lift (hold the lift); replan_sweep fills them at the end of the lift.
         pos = jnp.stack([tcp_pos, g["pre_pos"], g["pos"], g["pos"], lift] + [lift] * 5)
         quat = jnp.stack([tcp_quat] + [g["quat"]] * 9)
-        grip = jnp.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0], jnp.float32)
+        grip = _preshaped(jnp.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0], jnp.float32), g)
         times = _key_times(SWEEP_TIMES)
     else:
         obj_c = slot_pos[task.obj] + slot_rot[task.obj] @ lab["bounds"][task.obj].mean(0)
@@ -114,7 +125,7 @@ def initial_plan(task: TaskDef, key, tcp_pos, tcp_quat, slot_pos, slot_rot, lab,
         q_new = tr.mat_to_quat(R_new)
         pos = jnp.stack([tcp_pos, g["pre_pos"], g["pos"], g["pos"], lift, above, place, place, retreat, retreat])
         quat = jnp.stack([tcp_quat, g["quat"], g["quat"], g["quat"], g["quat"]] + [q_new] * 5)
-        grip = jnp.array([0, 0, 0, 1, 1, 1, 1, 0, 0, 0], jnp.float32)
+        grip = _preshaped(jnp.array([0, 0, 0, 1, 1, 1, 1, 0, 0, 0], jnp.float32), g)
         times = _key_times(PICK_TIMES)
     return {"key_pos": pos, "key_quat": quat, "key_g": grip, "key_bezier": jnp.zeros(NUM_KEYS, bool),
             "key_t": times, "bz_knots": knots, "bz_ctrl": ctrl, "bz_quats": bq, "grasp_ok": g["ok"]}
