@@ -76,6 +76,13 @@ def plan_grasp_for(key, slot, tcp_quat, slot_pos, slot_rot, scene, cfg) -> dict:
                                      preshape_margin=cfg.preshape_margin)
 
 
+def preshaped(key_g, opening, stroke):
+    """Key gripper commands [NUM_KEYS] with the approach (pregrasp, descend) at the grasp plan's pre-shape
+    `opening` (m) of the full `stroke` instead of fully open."""
+    g_pre = 1.0 - opening / stroke
+    return key_g.at[K_PRE].set(g_pre).at[K_GRASP].set(g_pre)
+
+
 def initial_plan(key, primitive, tcp_pos, tcp_quat, slot_pos, slot_rot, scene, grasp_slot, cfg, phases,
                  grasp: dict | None = None) -> dict:
     """The plan at t = 0. primitive [] int; tcp_pos [3], tcp_quat [4] (home TCP, base frame = world here);
@@ -109,8 +116,7 @@ def initial_plan(key, primitive, tcp_pos, tcp_quat, slot_pos, slot_rot, scene, g
     quat = jnp.stack([tcp_quat, g["quat"], g["quat"], g["quat"], g["quat"]] + [end_quat] * (NUM_KEYS - 5))
     # Pre-shape: approach with the fingers open only to the grasp width + margin (not the full stroke; the
     # planner narrows the margin where walls or neighbours are close), so they pass clear on the way down.
-    g_pre = 1.0 - g["opening"] / cfg.gripper_stroke
-    grip = jnp.array([0, 0, 0, 1, 1, 1, 0, 0, 0, 0], jnp.float32).at[K_PRE].set(g_pre).at[K_GRASP].set(g_pre)
+    grip = preshaped(jnp.array([0, 0, 0, 1, 1, 1, 0, 0, 0, 0], jnp.float32), g["opening"], cfg.gripper_stroke)
     bez = jnp.zeros(NUM_KEYS, bool).at[K6_MOVE].set(True)
     times6 = jnp.asarray(key_times(phases, RANDOM_6DOF), jnp.int32)
     timest = jnp.asarray(key_times(phases, TOOL_USE), jnp.int32)

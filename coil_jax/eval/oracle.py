@@ -81,12 +81,11 @@ def _grasp(key, slot, tcp_quat, slot_pos, slot_rot, lab):
 
 
 def _preshaped(grip, g):
-    """Key gripper commands with the approach (pregrasp, descend) at the plan's pre-shape opening, as the
-    collector's primitives: the planner checked clearance for that opening, and the close phase is sized
-    for it (the controller closes at most franka_scene.robot.GRIPPER_SPEED; from the full stroke the
-    fingers would still be closing on a thin handle during the lift)."""
-    g_pre = 1.0 - g["opening"] / STROKE
-    return grip.at[prim.K_PRE].set(g_pre).at[prim.K_GRASP].set(g_pre)
+    """The approach at the plan's pre-shape opening, as the collector's primitives: the planner checked
+    clearance for that opening, and the close phase is sized for it (the controller closes at most
+    franka_scene.robot.GRIPPER_SPEED; from the full stroke the fingers would still be closing on a thin
+    handle during the lift)."""
+    return prim.preshaped(grip, g["opening"], STROKE)
 
 
 def initial_plan(task: TaskDef, key, tcp_pos, tcp_quat, slot_pos, slot_rot, lab, goal) -> dict:

@@ -16,7 +16,8 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 `pos_err` well below `pos_err_hold` means the policy predicts where the demonstration goes, not just where
 the hand is. The same metrics on fixed frames of *training* episodes (`fit/*`, config `fit_batches`) tell
 under- from over-fitting: `fit/pos_err` near `pos_err_hold` is a model (or data) that cannot fit what it
-sees; `fit/pos_err` far below `val/pos_err` is one that memorises. These are open-loop imitation errors: closed-loop success is `experiments.evaluate`'s job.
+sees; `fit/pos_err` far below `val/pos_err` is one that memorises. These are open-loop imitation errors:
+closed-loop success is `experiments.evaluate`'s job.
 """
 from __future__ import annotations
 
