@@ -113,9 +113,7 @@ def ensure_evaluated(name: str, checkpoint: str, ev, granularity: str, config, r
                                   int(config.seed), cache_dir=os.path.join(config.workdir, "oracle_cache"))
     os.makedirs(results_dir, exist_ok=True)
     with open(path + ".tmp", "w") as f:
-        json.dump({"summary": res["summary"], "checkpoint": checkpoint, "success": res["success"].tolist(),
-                   "tracking_error": [float(x) for x in res["tracking_error"]],
-                   "oracle_success": res["oracle_success"].tolist()}, f, indent=1)
+        json.dump({"summary": res["summary"], "checkpoint": checkpoint, **rollout.per_episode(res)}, f, indent=1)
     os.replace(path + ".tmp", path)
     return res["summary"]
 

@@ -60,8 +60,18 @@ def setting_name(g: str) -> str:
     return g[:-len("_real")].capitalize() if g.endswith("_real") else g
 
 
-def format_table(cells: dict, methods, tasks, grans) -> str:
-    """cells[(method, task, granularity)] = summary dict ({'successes', 'n', ...}) or None (not applicable).
+def _successes(c: dict) -> str:
+    return f"{c['successes']}/{c['n']}"
+
+
+def _progress(c: dict) -> str:
+    p, h = c.get("progress"), c.get("progress_hold")
+    return "?" if p is None else f"{100 * p:.0f}" + ("" if h is None else f"({100 * h:.0f})")
+
+
+def format_table(cells: dict, methods, tasks, grans, cell=_successes) -> str:
+    """cells[(method, task, granularity)] = summary dict ({'successes', 'n', ...}) or None (not applicable);
+    cell(summary) -> the text shown (default 'successes/n').
 
     Paper Table 1's layout: a 'Method' column, one column group per task, one column per setting."""
     w = 8
@@ -75,7 +85,7 @@ def format_table(cells: dict, methods, tasks, grans) -> str:
             s = ""
             for g in grans:
                 c = cells.get((m, t, g))
-                s += f"{'--' if c is None else str(c['successes']) + '/' + str(c['n']):^{w}}"
+                s += f"{'--' if c is None else cell(c):^{w}}"
             parts.append(s)
         lines.append(f"{NAMES.get(m, m):<16}|" + "|".join(parts))
     return "\n".join(line.rstrip() for line in lines)
@@ -85,7 +95,9 @@ def report(cells: dict, methods, tasks, grans) -> str:
     """This run's table, a legend and the paper's Table 1 (same layout) below it."""
     lines = [format_table(cells, methods, tasks, grans),
              "cells: successes / episodes whose oracle succeeded; --: not applicable (General-Flow needs a dense "
-             "flow)", "", "paper Table 1 (real robot):",
+             "flow)", "", "progress, % (holding still): share of the moving keypoints' targets reached in order "
+             "within 3 cm, all episodes (coil_jax.eval.metrics.progress)",
+             format_table(cells, methods, tasks, grans, _progress), "", "paper Table 1 (real robot):",
              format_table(PAPER, [m for m in methods if m in _P], PAPER_TASKS, PAPER_GRANS)]
     return "\n".join(lines)
 
@@ -122,8 +134,6 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
     """Trains / loads every method, evaluates each on every (task, granularity) and returns the cells dict
     (see format_table). evaluators: task -> rollout.Evaluator to use (and fill), e.g. to reuse compiled
     programs across calls."""
-    import numpy as np
-
     import coil_jax
     from coil_jax.eval import baselines, rollout
     from coil_jax.eval import specs as specs_lib
@@ -176,12 +186,10 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
                 dt = time.perf_counter() - t0
                 s = res["summary"]
                 cells[(m, t, g)] = s
-                log(f"  {m} {t} {g}: {s['successes']}/{s['n']} ({dt:.0f} s)")
+                log(f"  {m} {t} {g}: {s['successes']}/{s['n']}, progress {_progress(s)}% ({dt:.0f} s)")
                 with open(path + ".tmp", "w") as f:
                     json.dump({"summary": s, "method": m, "checkpoint": checkpoint if m == "coil" else None,
-                               "time_s": dt, "success": np.asarray(res["success"]).tolist(),
-                               "tracking_error": [float(x) for x in res["tracking_error"]],
-                               "oracle_success": np.asarray(res["oracle_success"]).tolist()}, f, indent=1)
+                               "time_s": dt, **rollout.per_episode(res)}, f, indent=1)
                 os.replace(path + ".tmp", path)
     text = report(cells, methods, tasks, grans)
     with open(os.path.join(workdir, "compare.json"), "w") as f:

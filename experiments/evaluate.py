@@ -43,13 +43,18 @@ def load(checkpoint: str, seed: int = 0):
 
 
 def format_table(rows: list[dict], title: str = "") -> str:
-    head = f"{'task':<13} {'granularity':<12} {'success':>9} {'95% CI':>15} {'track err (m)':>14} {'n':>4}"
+    head = (f"{'task':<13} {'granularity':<12} {'success':>9} {'95% CI':>15} {'track err (m)':>14} "
+            f"{'progress':>9} {'(hold)':>7} {'n':>4}")
     lines = ([title] if title else []) + [head, "-" * len(head)]
+    pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"
     for r in rows:
         te = "-" if r["tracking_error"] is None else f"{r['tracking_error']:.3f}"
         lo, hi = r["ci95"]
         lines.append(f"{r['task']:<13} {r['granularity']:<12} {100 * r['success_rate']:>8.1f}% "
-                     f"[{100 * lo:>5.1f}, {100 * hi:>5.1f}]% {te:>14} {r['n']:>4}")
+                     f"[{100 * lo:>5.1f}, {100 * hi:>5.1f}]% {te:>14} {pct(r.get('progress')):>9} "
+                     f"{pct(r.get('progress_hold')):>7} {r['n']:>4}")
+    lines.append("track err: over successful episodes; progress: share of the moving keypoints' targets reached "
+                 "in order within 3 cm, over all episodes (hold: the same for holding still)")
     return "\n".join(lines)
 
 
@@ -67,8 +72,6 @@ def save_video(path: str, record: dict, env_index: int, fps: float | None = None
 
 
 def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview"):
-    import numpy as np
-
     import coil_jax
     from coil_jax.eval import rollout
 
@@ -87,9 +90,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
         s = res["summary"]
         rows.append(s)
         with open(os.path.join(out, f"{task}_{g}.json"), "w") as f:
-            json.dump({"summary": s, "checkpoint": checkpoint, "success": res["success"].tolist(),
-                       "tracking_error": np.asarray(res["tracking_error"]).tolist(),
-                       "oracle_success": res["oracle_success"].tolist()}, f, indent=1)
+            json.dump({"summary": s, "checkpoint": checkpoint, **rollout.per_episode(res)}, f, indent=1)
         for v in videos:
             b, e = divmod(int(v), num_envs)
             if b < len(res.get("records", [])):

@@ -155,12 +155,16 @@ def test_heuristic_flow_applies_the_rigid_fit_to_the_tcp_and_releases_at_the_end
 
 
 def test_compare_table_format():
+    from experiments import compare
     from experiments.compare import format_table
 
     cells = {("coil", "sweeping", "sparse_real"): {"successes": 6, "n": 10},
              ("heuristic_flow", "sweeping", "sparse_real"): None}
     t = format_table(cells, ["heuristic_flow", "coil"], ["sweeping"], ["sparse_real"])
     assert "General-Flow" in t and "--" in t and "6/10" in t
+    cells[("coil", "sweeping", "sparse_real")].update(progress=0.42, progress_hold=0.1)
+    assert "42(10)" in format_table(cells, ["heuristic_flow", "coil"], ["sweeping"], ["sparse_real"],
+                                    cell=compare._progress)
 
 
 def test_kabsch_matches_an_independent_numpy_fit():
@@ -381,6 +385,8 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
     # the executed keypoints are the oracle's (same actions, same deterministic physics) and the spec came
     # from them: the ordered-matching error is only the arc-length resampling's interpolation error
     assert res["tracking_error"][ok].max() < 0.01
+    # ...and it reaches the moving keypoints' targets in order, where holding still reaches few
+    assert res["progress"][ok].min() > 0.9 and (res["progress_hold"][ok] < 0.5).all()
     assert res["tracked"].shape == res["keypoints"].shape == (3, ev.length, 32, 3)
     # the tracker is noisy but close to the truth while visible
     vis = res["visible"] & np.asarray(res["spec_keypoint_mask"])[:, None, :]

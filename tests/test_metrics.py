@@ -106,6 +106,55 @@ def test_keypoint_mask_and_batch():
         assert te[e] == pytest.approx(err.mean(0)[km[e]].mean(), abs=1e-5)
 
 
+def _ref_progress(c, x, step_mask, keypoint_mask, tol=metrics.PROGRESS_TOL, move_tol=metrics.MOVE_TOL):
+    """Loop reference of `metrics.progress`'s P (module docstring), float64; None when no keypoint moves."""
+    err, _ = _ref_ordered(c, x, step_mask)
+    last = max(j for j in range(len(step_mask)) if step_mask[j]) if step_mask.any() else 0
+    hit = tot = 0
+    for kk in range(c.shape[1]):
+        if not keypoint_mask[kk] or np.linalg.norm(c[last, kk] - c[0, kk]) <= move_tol:
+            continue
+        for j in range(1, c.shape[0]):
+            if step_mask[j]:
+                tot += 1
+                hit += err[j, kk] < tol
+    return hit / tot if tot else None
+
+
+def test_progress_matches_loop_reference_and_its_hold_still_reference():
+    rng = np.random.default_rng(4)
+    for trial in range(30):
+        h, k, t = rng.integers(2, 7), rng.integers(1, 5), rng.integers(3, 15)
+        # targets on a random walk (~3 cm steps) so that some are reached, some not, some keypoints still
+        c = np.cumsum(rng.normal(scale=0.03, size=(h, k, 3)), axis=0)
+        still = rng.random(k) < 0.3
+        c[:, still] = c[:1, still]
+        x = c[np.clip(np.sort(rng.integers(0, h, t)), 0, h - 1)] + rng.normal(scale=0.02, size=(t, k, 3))
+        sm = rng.random(h) < 0.85
+        sm[0] = True
+        km = rng.random(k) < 0.8
+        p, p_hold = (float(v) for v in metrics.progress(c.astype(np.float32), x.astype(np.float32), sm, km))
+        ref = _ref_progress(c, x, sm, km)
+        ref_hold = _ref_progress(c, np.repeat(c[:1], 3, 0), sm, km)
+        if ref is None:
+            assert math.isnan(p) and math.isnan(p_hold)
+        else:
+            assert p == pytest.approx(ref, abs=1e-6) and p_hold == pytest.approx(ref_hold, abs=1e-6)
+    # an execution through every target scores 1, holding still 0 (targets 10 cm apart), a stalled one 1/3
+    c = np.zeros((4, 1, 3))
+    c[:, 0, 0] = [0.0, 0.1, 0.2, 0.3]
+    assert [float(v) for v in metrics.progress(c, c)] == pytest.approx([1.0, 0.0])
+    assert float(metrics.progress(c, c[:2])[0]) == pytest.approx(1 / 3)
+    # batched, and the summary averages over all episodes with a moving keypoint (NaN ones skipped)
+    pb, hb = metrics.progress_batch(np.stack([c, c]), np.stack([c, c]), np.ones((2, 4), bool), np.ones((2, 1), bool))
+    assert np.asarray(pb).tolist() == [1.0, 1.0] and np.asarray(hb).tolist() == [0.0, 0.0]
+    s = metrics.summarize([True, False, False], [0.01, 0.2, 0.3], [1.0, 0.5, np.nan], [0.0, 0.5, np.nan])
+    assert s["progress"] == pytest.approx(0.75) and s["progress_hold"] == pytest.approx(0.25)
+    assert metrics.summarize([False], [0.1], [np.nan], [np.nan])["progress"] is None
+    with pytest.raises(ValueError, match="progress"):
+        metrics.summarize([True, False], [0.0, 0.1], [1.0])
+
+
 def _wilson_brute(k, n, z=metrics.Z95):
     """The Wilson interval is the set of p0 with |p - p0| <= z sqrt(p0 (1 - p0) / n): find it by scanning."""
     p = k / n

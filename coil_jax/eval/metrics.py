@@ -19,6 +19,14 @@ and the executed object motions", made precise:
 
 The table reports the mean of TE over *successful* episodes (as in the paper's ablation table).
 
+Progress (one episode; graded, for every episode, successful or not): the share of the spec's targets of
+*moving* keypoints that the execution reached, in order, within PROGRESS_TOL:
+      moving(k)  = || c_{H-1,k} - c_{0,k} || > MOVE_TOL          (keypoints the spec asks to move)
+      P = #{(j, k) : j >= 1, moving(k), e_{j,k} < PROGRESS_TOL} / #{(j, k) : j >= 1, moving(k)}
+with e from the in-order matching above (NaN when no keypoint moves). Its reference is the progress of
+holding still (x_t = c_0 for every t: e_{j,k} = || c_{j,k} - c_{0,k} ||), the credit a policy gets for
+targets that lie near the start: a policy has made progress where P is well above it.
+
 Success rate: k successes of n episodes, 95% Wilson score interval
       centre = (p + z^2 / 2n) / (1 + z^2 / n),  half = z / (1 + z^2 / n) * sqrt(p (1 - p) / n + z^2 / 4n^2),
 with p = k / n and z = 1.959964 (two-sided 95%).
@@ -32,6 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 
 Z95 = 1.959963984540054
+PROGRESS_TOL = 0.03  # m: a target counts as reached within this distance (progress)
+MOVE_TOL = 0.02  # m: a keypoint whose last target is farther than this from its first one "moves"
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -89,16 +99,39 @@ def tracking_error(targets: jax.Array, executed: jax.Array, step_mask: jax.Array
     return jnp.sum(jnp.where(keypoint_mask, per_kp, 0.0)) / jnp.maximum(keypoint_mask.sum(), 1)
 
 
+def progress(targets: jax.Array, executed: jax.Array, step_mask: jax.Array | None = None,
+             keypoint_mask: jax.Array | None = None, time_mask: jax.Array | None = None,
+             tol: float = PROGRESS_TOL, move_tol: float = MOVE_TOL) -> tuple[jax.Array, jax.Array]:
+    """(P, P_hold) of one episode (module docstring), [] each, NaN when no valid keypoint moves.
+
+    Shapes as `tracking_error`. P_hold is the progress of an execution that holds every keypoint at c_0."""
+    h, k, _ = targets.shape
+    step_mask = jnp.ones(h, bool) if step_mask is None else jnp.asarray(step_mask, bool)
+    keypoint_mask = jnp.ones(k, bool) if keypoint_mask is None else jnp.asarray(keypoint_mask, bool)
+    last = jnp.max(jnp.where(step_mask, jnp.arange(h), 0))
+    moving = keypoint_mask & (jnp.linalg.norm(targets[last] - targets[0], axis=-1) > move_tol)  # [K]
+    counted = (step_mask & (jnp.arange(h) >= 1))[:, None] & moving[None]  # [H, K]
+    n = counted.sum()
+
+    def share(err):
+        return jnp.where(n > 0, jnp.sum(counted & (err < tol)) / jnp.maximum(n, 1), jnp.nan)
+
+    err, _ = ordered_match(targets, executed, step_mask, time_mask)
+    return share(err), share(jnp.linalg.norm(targets - targets[:1], axis=-1))
+
+
 # Batched over episodes: targets [E, H, K, 3], executed [E, T, K, 3], masks [E, ...].
 tracking_error_batch = jax.jit(jax.vmap(tracking_error))
+progress_batch = jax.jit(jax.vmap(progress))
 
 
-def summarize(success, tracking_errors=None) -> dict:
+def summarize(success, tracking_errors=None, progress=None, progress_hold=None) -> dict:
     """Table entry from per-episode results.
 
-    success [E] bool; tracking_errors [E] float (m) or None. Returns dict with n, successes, success_rate,
-    ci95 (low, high), tracking_error (mean over successful episodes; None if none succeeded) and
-    tracking_error_std.
+    success [E] bool; tracking_errors [E] float (m) or None; progress, progress_hold [E] float (`progress`,
+    NaN where no keypoint moves) or None. Returns dict with n, successes, success_rate, ci95 (low, high),
+    tracking_error (mean over successful episodes; None if none succeeded), tracking_error_std and, with
+    progress, progress / progress_hold (means over *all* episodes with a moving keypoint; None if none).
     """
     s = np.asarray(success, bool).reshape(-1)
     n, k = int(s.size), int(s.sum())
@@ -112,4 +145,10 @@ def summarize(success, tracking_errors=None) -> dict:
         if k:
             out["tracking_error"] = float(te[s].mean())
             out["tracking_error_std"] = float(te[s].std())
+    for name, v in (("progress", progress), ("progress_hold", progress_hold)):
+        if v is not None:
+            v = np.asarray(v, np.float64).reshape(-1)
+            if v.shape != s.shape:
+                raise ValueError(f"{name}: expected shape {s.shape} (one per episode), got {v.shape}")
+            out[name] = float(np.nanmean(v)) if np.isfinite(v).any() else None
     return out

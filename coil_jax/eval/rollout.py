@@ -331,7 +331,8 @@ class Evaluator:
         cond_specs: specs the policy is conditioned on instead of `specs` (a baseline's own task interface,
         e.g. an end-effector path); `specs` still define the tracked keypoints and the tracking error.
         policy_id: hashable key of the compiled program cache (default id(policy_fn)).
-        Returns numpy: success [E], tracking_error [E] (m), parts, and records keypoints / tracked [E, T, K, 3],
+        Returns numpy: success [E], tracking_error [E] (m), progress / progress_hold [E] (metrics.progress),
+        parts, and records keypoints / tracked [E, T, K, 3],
         visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before
         its action, like keypoints; qpos_end [E, nq] after the last), spec_targets [E, H, K, 3] with
         spec_step_mask / spec_keypoint_mask, and scene_fields (the batch's per-env model rows, numpy
@@ -366,6 +367,9 @@ class Evaluator:
         out["scene_fields"] = {k: np.asarray(v) for k, v in batch.scene.fields.items()}
         out["success"] = np.asarray(ok)
         out["tracking_error"] = np.asarray(te)
+        prog, hold = metrics.progress_batch(spec_batch.targets, jnp.asarray(out["keypoints"]), spec_batch.step_mask,
+                                            spec_batch.keypoint_mask)
+        out["progress"], out["progress_hold"] = np.asarray(prog), np.asarray(hold)
         out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
         out["spec_targets"] = np.asarray(spec_batch.targets)
         out["spec_step_mask"] = np.asarray(spec_batch.step_mask)
@@ -418,6 +422,14 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
         yield batch, oracle
 
 
+PER_EPISODE_KEYS = ("success", "tracking_error", "progress", "progress_hold", "oracle_success")
+
+
+def per_episode(res: dict) -> dict:
+    """The per-episode results of `evaluate_policy` as JSON-ready lists (PER_EPISODE_KEYS)."""
+    return {k: np.asarray(res[k]).tolist() for k in PER_EPISODE_KEYS}
+
+
 def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episodes: int = 100, num_envs: int = 10,
                     seed: int = 0, cache_dir: str | None = None, policy_id=None, keep_records: bool = False,
                     cond_spec_fn: Callable | None = None, extra_fn: Callable | None = None) -> dict:
@@ -425,11 +437,11 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
 
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict plus
-    per-episode arrays (success, tracking_error, oracle_success) and, with keep_records, the rollout
+    per-episode arrays (success, tracking_error, progress, progress_hold, oracle_success) and, with keep_records, the rollout
     records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
-    succ, te, oracle_ok, records = [], [], [], []
+    succ, te, prog, hold, oracle_ok, records = [], [], [], [], [], []
     for i, (batch, oracle) in enumerate(oracle_batches(ev, episodes, num_envs, seed, cache_dir)):
         specs = specs_lib.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], granularity,
                                      seed=seed * 1000 + i)
@@ -439,14 +451,17 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
                             cond_specs=cond, extra=extra)
         succ.append(res["success"])
         te.append(res["tracking_error"])
+        prog.append(res["progress"])
+        hold.append(res["progress_hold"])
         oracle_ok.append(oracle["success"].astype(bool))
         if keep_records:
             records.append(res)
-    succ, te, oracle_ok = (np.concatenate(x)[:episodes] for x in (succ, te, oracle_ok))
-    summary = metrics.summarize(succ[oracle_ok], te[oracle_ok])
+    succ, te, prog, hold, oracle_ok = (np.concatenate(x)[:episodes] for x in (succ, te, prog, hold, oracle_ok))
+    summary = metrics.summarize(succ[oracle_ok], te[oracle_ok], prog[oracle_ok], hold[oracle_ok])
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()))
-    out = {"summary": summary, "success": succ, "tracking_error": te, "oracle_success": oracle_ok}
+    out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,
+           "oracle_success": oracle_ok}
     if keep_records:
         out["records"] = records
     return out
