@@ -95,7 +95,7 @@ def report(cells: dict, methods, tasks, grans) -> str:
     """This run's table, a legend and the paper's Table 1 (same layout) below it."""
     lines = [format_table(cells, methods, tasks, grans),
              "cells: successes / episodes whose oracle succeeded; --: not applicable (General-Flow needs a dense "
-             "flow)", "", "progress, % (holding still): share of the moving keypoints' targets reached in order "
+             "flow; a learned policy is not run on specs larger than it was trained on)", "", "progress, % (holding still): share of the moving keypoints' targets reached in order "
              "within 3 cm, all episodes (coil_jax.eval.metrics.progress)",
              format_table(cells, methods, tasks, grans, _progress), "", "paper Table 1 (real robot):",
              format_table(PAPER, [m for m in methods if m in _P], PAPER_TASKS, PAPER_GRANS)]
@@ -106,6 +106,18 @@ def _load_summary(path: str) -> dict:
     with open(path) as f:
         d = json.load(f)
     return d.get("summary", d)
+
+
+def _beyond_trained_range(policy, granularity: str) -> tuple[int, int] | None:
+    """The policy's (H, K) limits if some spec of `granularity` exceeds them, else None (scripted: None)."""
+    from coil_jax.eval import specs as specs_lib
+    from coil_jax.policy.config import spec_limits
+
+    cfg = getattr(policy, "model_config", None)
+    if cfg is None:
+        return None
+    (h, k), (h_lim, k_lim) = specs_lib.max_sizes(granularity), spec_limits(cfg)
+    return None if (h <= h_lim and k <= k_lim) else (h_lim, k_lim)
 
 
 def learned_policy(method, checkpoint, train_config, data_dir, workdir, seed, log=print):
@@ -163,6 +175,12 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
         for m in methods:
             for g in grans:
                 if m in DENSE_ONLY and not g.startswith("dense"):
+                    cells[(m, t, g)] = None
+                    continue
+                limits = _beyond_trained_range(policies[m], g)
+                if limits:
+                    log(f"  {m} {t} {g}: skipped, beyond the specs {m} was trained on (H <= {limits[0]}, "
+                        f"K <= {limits[1]})")
                     cells[(m, t, g)] = None
                     continue
                 path = os.path.join(results_dir, f"{m}_{t}_{g}.json")

@@ -162,6 +162,18 @@ def test_compare_table_format():
              ("heuristic_flow", "sweeping", "sparse_real"): None}
     t = format_table(cells, ["heuristic_flow", "coil"], ["sweeping"], ["sparse_real"])
     assert "General-Flow" in t and "--" in t and "6/10" in t
+    # a learned policy's cells beyond its trained spec range are skipped (not run), scripted ones never
+    import types
+
+    from coil_jax.policy import model_config
+
+    m = model_config("tiny")
+    m.trained_h_max, m.trained_k_max = 16, 12
+    pol = types.SimpleNamespace(model_config=m)
+    assert compare._beyond_trained_range(pol, "dense_real") == (16, 12)
+    assert compare._beyond_trained_range(pol, "medium_real") is None  # 8-12 keypoints x 16 steps
+    assert compare._beyond_trained_range(pol, "medium") is None and compare._beyond_trained_range(object(), "dense") is None
+    assert eval_specs.max_sizes("sparse_real") == (5, 5) and eval_specs.max_sizes("dense") == (32, 32)
     cells[("coil", "sweeping", "sparse_real")].update(progress=0.42, progress_hold=0.1)
     assert "42(10)" in format_table(cells, ["heuristic_flow", "coil"], ["sweeping"], ["sparse_real"],
                                     cell=compare._progress)
@@ -387,6 +399,15 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
     assert res["tracking_error"][ok].max() < 0.01
     # ...and it reaches the moving keypoints' targets in order, where holding still reaches few
     assert res["progress"][ok].min() > 0.9 and (res["progress_hold"][ok] < 0.5).all()
+    # a learned policy is refused specs beyond its trained range before anything runs (inside the compiled
+    # rollout infer cannot see the valid sizes)
+    from coil_jax.policy.inference import random_policy
+
+    small = random_policy()
+    small.model_config.trained_h_max, small.model_config.trained_k_max = 16, 8
+    dense = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "dense")
+    with pytest.raises(ValueError, match=r"specs: 32 valid spec steps \(H\) exceeds 16"):
+        ev.run_policy(batch, small, dense)
     assert res["tracked"].shape == res["keypoints"].shape == (3, ev.length, 32, 3)
     # the tracker is noisy but close to the truth while visible
     vis = res["visible"] & np.asarray(res["spec_keypoint_mask"])[:, None, :]

@@ -144,6 +144,37 @@ def test_masked_entries_are_not_validated(policy):
     np.testing.assert_allclose(a, ref, atol=1e-4)
 
 
+def test_specs_beyond_the_trained_range_are_refused_whatever_the_padding(policy):
+    """A policy trained on H <= 4, K <= 2 refuses 5 valid steps or 3 valid keypoints, padded or not, and takes
+    a spec inside the range padded beyond it; the evaluator's host-side check (rollout) says the same."""
+    import ml_collections
+
+    from coil_jax.policy.config import check_spec_size, spec_limits
+
+    config, params = policy
+    trained = ml_collections.ConfigDict(config.to_dict())
+    trained.trained_h_max, trained.trained_k_max = 4, 2
+    bundle = make_bundle(params.model, trained, _norm_stats(trained))
+    assert spec_limits(trained) == (4, 2) and spec_limits(config) == (config.h_max, config.k_max)
+    obs, spec = _inputs(trained, H=5, K=3)
+    with pytest.raises(ValueError, match=r"5 valid spec steps \(H\) exceeds 4, the largest this policy was "
+                                         r"trained on \(augment.h_max"):
+        infer(bundle, obs, spec, jax.random.PRNGKey(0))
+    spec["step_mask"] = np.arange(5) < 4  # 4 valid steps, still 3 keypoints
+    with pytest.raises(ValueError, match=r"3 valid spec keypoints \(K\) exceeds 2.*augment.k_max"):
+        infer(bundle, obs, spec, jax.random.PRNGKey(0))
+    spec["keypoint_mask"] = np.arange(3) < 2  # inside the range, padded to 5 x 3: accepted, same as unpadded
+    a = np.asarray(infer(bundle, obs, spec, jax.random.PRNGKey(0)))
+    obs2 = dict(obs, keypoints=obs["keypoints"][:2])
+    ref = np.asarray(infer(bundle, obs2, {"targets": spec["targets"][:4, :2]}, jax.random.PRNGKey(0)))
+    np.testing.assert_allclose(a, ref, atol=1e-4)
+    check_spec_size(trained, 4, 2)
+    with pytest.raises(ValueError, match="specs: 3 valid spec keypoints"):
+        check_spec_size(trained, 4, 3, "specs")
+    with pytest.raises(ValueError, match=f"exceeds {config.h_max}, model.h_max"):  # untrained: the model's limit
+        check_spec_size(config, config.h_max + 1, 1)
+
+
 def test_load_policy_from_a_trainer_checkpoint(policy, tmp_path):
     """Round trip through the trainer's checkpoint format (coil_jax.train.checkpoints)."""
     import ml_collections

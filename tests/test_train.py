@@ -31,7 +31,7 @@ OVERRIDES = {
     "model.embed_dim": 16, "model.encoder_hidden": 16, "model.num_layers": 1, "model.num_heads": 2,
     "model.num_context_tokens": 8, "model.knn_k": 4, "model.action_horizon": 8,
     "model.unet_down_dims": (16, 32), "model.time_embed_dim": 16,
-    "augment.h_max": 6, "augment.k_max": 4,
+    "augment.h_max": 6, "augment.k_max": 4, "augment.h_buckets": (), "augment.k_buckets": (),
     "optim.lr": 3e-3, "optim.warmup_steps": 3,
     "log_every": 1, "checkpoint_every": 6, "max_to_keep": 20, "progress_bar": False, "fit_batches": 0,
 }
@@ -601,6 +601,22 @@ def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(st["params"]))
 
 
+def load_policy_spec_limits(ckpt_dir):
+    from coil_jax.policy.config import spec_limits
+    from coil_jax.policy.inference import load_policy
+
+    return spec_limits(load_policy(ckpt_dir).model_config)
+
+
+def test_resolve_config_refuses_an_augment_range_beyond_the_model():
+    from coil_jax.train.loop import resolve_config
+
+    c = tiny_config("unused", **{"augment.k_max": 40, "augment.workspace_lo": (0, 0, 0),
+                                 "augment.workspace_hi": (1, 1, 1)})
+    with pytest.raises(ValueError, match="augment.k_max = 40 exceeds model.k_max = 32"):
+        resolve_config(c, {})
+
+
 def test_load_inference_bundle(run_a, data_dir):
     workdir, out = run_a
     ema, cfg, stats = checkpoints.load_inference_bundle(os.path.join(workdir, "checkpoints"))
@@ -609,6 +625,9 @@ def test_load_inference_bundle(run_a, data_dir):
     assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(ema))
     assert cfg.model.embed_dim == 16 and tuple(cfg.model.unet_down_dims) == (16, 32)
     assert len(cfg.augment.workspace_lo) == 3  # resolved from the data
+    # the trained spec range travels with the model config: infer refuses larger specs (test_infer)
+    assert (cfg.model.trained_h_max, cfg.model.trained_k_max) == (6, 4)
+    assert load_policy_spec_limits(os.path.join(workdir, "checkpoints")) == (6, 4)
     # The data's observation settings travel with the checkpoint (evaluation uses them).
     from coil_jax.data.dataset import load_metadata, observation_settings
 

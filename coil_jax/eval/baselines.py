@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -172,6 +173,7 @@ class InterfacePolicy:
     params: dict
     infer: InterfaceInfer
     mode: str
+    model_config: Any = None  # the inner policy's (spec size limits: Evaluator.run_policy checks them)
 
     def __call__(self, obs, spec, keys):
         return self.infer(self.params, obs, spec, keys)
@@ -187,7 +189,8 @@ def wrap_interface(loaded, mode: str, camera: Camera2D | None = None) -> Interfa
                          "T_base_cam": jnp.asarray(camera.T_base_cam, jnp.float32),
                          "width": jnp.asarray(camera.width, jnp.float32),
                          "height": jnp.asarray(camera.height, jnp.float32)}}
-    return InterfacePolicy(params=params, infer=interface_infer(loaded.infer), mode=mode)
+    return InterfacePolicy(params=params, infer=interface_infer(loaded.infer), mode=mode,
+                           model_config=getattr(loaded, "model_config", None))
 
 
 def wrap_2d(loaded, mode: str, camera: Camera2D | None = None) -> InterfacePolicy:

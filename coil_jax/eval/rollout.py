@@ -29,6 +29,7 @@ from coil_jax.data import pointcloud
 from coil_jax.data import trajectory as tr
 from coil_jax.eval import metrics, oracle as oracle_lib, tasks as tasks_lib, tracker as tracker_lib
 from coil_jax.eval import specs as specs_lib
+from coil_jax.policy.config import check_spec_size
 from coil_jax.spec.spec import POINT_CLOUD_CROP
 
 
@@ -340,6 +341,11 @@ class Evaluator:
         if len(specs) != batch.num_envs:
             raise ValueError(f"specs: expected {batch.num_envs} specs (one per env), got {len(specs)}")
         key = jax.random.key(batch.seed + 2) if key is None else key
+        model_config = getattr(policy_fn, "model_config", None)
+        if model_config is not None:  # inside the compiled rollout infer cannot see the valid sizes: check here
+            given = specs if cond_specs is None else cond_specs
+            check_spec_size(model_config, max(s.targets.shape[0] for s in given),
+                            max(s.targets.shape[1] for s in given), "specs")
         spec_batch = specs_lib.batch_specs(specs)
         spec_batch = jax.tree_util.tree_map(jnp.asarray, spec_batch)
         cond_batch = spec_batch if cond_specs is None else jax.tree_util.tree_map(

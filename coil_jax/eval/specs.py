@@ -41,6 +41,15 @@ def granularity_sizes(name: str, rng: np.random.Generator) -> tuple[int, int]:
     return _draw(k, rng), _draw(h, rng)
 
 
+def max_sizes(name: str) -> tuple[int, int]:
+    """(H, K): the most steps and keypoints a spec of granularity `name` can have."""
+    if name not in GRANULARITIES:
+        raise ValueError(f"granularity: expected one of {sorted(GRANULARITIES)}, got {name!r}")
+    k, h = GRANULARITIES[name]
+    hi = lambda v: v[1] if isinstance(v, tuple) else v  # noqa: E731
+    return int(hi(h)), int(hi(k))
+
+
 def spec_from_tracks(tracks, object_ids, num_keypoints: int, num_steps: int, length: int | None = None,
                      meta: dict | None = None) -> Spec:
     """A Spec [num_steps, num_keypoints, 3] from dense tracks.

@@ -83,6 +83,11 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.n_max = 8192
     c.workspace_low = (-0.6, -1.0, -0.5)
     c.workspace_high = (1.4, 1.0, 1.5)
+    # The largest spec the policy was trained on (the trainer sets them from augment.h_max / k_max; None =
+    # unknown, e.g. an untrained policy): `infer` refuses more valid steps or keypoints than this, as out of
+    # the training distribution, whatever the padded shape (h_max / k_max above bound only that).
+    c.trained_h_max = None
+    c.trained_k_max = None
 
     if preset == "tiny":
         c.embed_dim = 16
@@ -133,6 +138,23 @@ def validate(c: ml_collections.ConfigDict) -> None:
             raise ValueError(f"unet_down_dims entry {d} must be divisible by unet_n_groups ({c.unet_n_groups})")
     if c.h_max < 2 or c.k_max < 1:
         raise ValueError(f"need h_max >= 2 and k_max >= 1, got h_max={c.h_max}, k_max={c.k_max}")
+
+
+def spec_limits(c) -> tuple[int, int]:
+    """(H, K): the most valid spec steps and keypoints the policy takes (trained range, else h_max / k_max)."""
+    h, k = c.get("trained_h_max"), c.get("trained_k_max")
+    return (int(c.h_max) if h is None else int(h)), (int(c.k_max) if k is None else int(k))
+
+
+def check_spec_size(c, h: int, k: int, what: str = "spec") -> None:
+    """Raises ValueError if a spec of h valid steps and k valid keypoints exceeds `spec_limits(c)`."""
+    h_lim, k_lim = spec_limits(c)
+    trained = c.get("trained_h_max") is not None
+    for name, n, lim, field in (("steps (H)", h, h_lim, "h_max"), ("keypoints (K)", k, k_lim, "k_max")):
+        if n > lim:
+            src = (f"the largest this policy was trained on (augment.{field}; retrain with a larger "
+                   f"--config.augment.{field} to use such specs)") if trained else f"model.{field}"
+            raise ValueError(f"{what}: {n} valid spec {name} exceeds {lim}, {src}")
 
 
 def unroll_loops(c) -> bool:

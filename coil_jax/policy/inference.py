@@ -22,7 +22,7 @@ import numpy as np
 
 from coil_jax.policy import flow
 from coil_jax.policy.actions import actions_from_model
-from coil_jax.policy.config import config_from_json, config_to_json, validate
+from coil_jax.policy.config import check_spec_size, config_from_json, config_to_json, validate
 from coil_jax.policy.model import COILPolicy
 from coil_jax.policy.types import Observation, PolicyParams, SpecBatch, check_batch
 
@@ -125,9 +125,9 @@ def prepare_inputs(config, obs, spec):
     if K < 1:
         raise ValueError(f"targets: need K >= 1 keypoints, got K = {K}")
     if H > config.h_max:
-        raise ValueError(f"targets: H = {H} spec steps exceeds h_max = {config.h_max}")
+        raise ValueError(f"targets: H = {H} spec steps exceeds h_max = {config.h_max} (the padded shape's limit)")
     if K > config.k_max:
-        raise ValueError(f"targets: K = {K} keypoints exceeds k_max = {config.k_max}")
+        raise ValueError(f"targets: K = {K} keypoints exceeds k_max = {config.k_max} (the padded shape's limit)")
     if N > config.n_max:
         raise ValueError(f"points: N = {N} points exceeds n_max = {config.n_max}")
     for name in ("points_mask", "step_mask", "keypoint_mask"):
@@ -164,6 +164,7 @@ def _check_values(config, f):
     n_kp = f["keypoint_mask"].sum(-1)
     if np.any(n_kp < 1):
         raise ValueError(f"keypoint_mask: need >= 1 valid keypoint per sample (K >= 1), got {n_kp.tolist()}")
+    check_spec_size(config, int(n_steps.max()), int(n_kp.max()), "step_mask / keypoint_mask")
     if np.any(f["points_mask"].sum(-1) < 1):
         raise ValueError("points_mask: need >= 1 valid point per sample")
     valid = {"points": f["points_mask"], "keypoints": f["keypoint_mask"],

@@ -164,12 +164,20 @@ def workspace_box(points, points_mask, margin: float = 0.0, max_episodes: int = 
 
 
 def resolve_config(config, arrays, observation=None) -> ml_collections.ConfigDict:
-    """A copy of `config` with the data-dependent defaults filled in (saved with the checkpoint).
+    """A copy of `config` with the data-dependent defaults filled in (saved with the checkpoint), and the
+    trained spec range (augment.h_max / k_max) recorded as model.trained_h_max / trained_k_max.
 
     observation: the dataset's observation settings (coil_jax.data.dataset.observation_settings), stored as
     `config.observation` so that evaluation and deployment see what the policy was trained on.
     """
     config = ml_collections.ConfigDict(config.to_dict())
+    for field in ("h_max", "k_max"):
+        trained, limit = int(config.augment[field]), int(config.model[field])
+        if trained > limit:
+            raise ValueError(f"augment.{field} = {trained} exceeds model.{field} = {limit} (the largest spec the "
+                             "policy takes): raise model." + field)
+        # `infer` refuses specs beyond what the policy trained on (policy.config.check_spec_size)
+        config.model["trained_" + field] = trained
     if observation is not None:
         config.observation = dict(observation)
     if not config.augment.workspace_lo or not config.augment.workspace_hi:

@@ -29,5 +29,6 @@ def get_config() -> ml_collections.ConfigDict:
     t.tensorboard = False
     t.progress_bar = False
     t.fit_batches = 0  # 4-step runs: no in-sample metric program to compile
+    t.augment.h_buckets = t.augment.k_buckets = ()  # one compiled step; h_max = k_max = 32 cover Dense
     c.train = t
     return c

@@ -57,13 +57,17 @@ def get_config() -> ml_collections.ConfigDict:
 
     c.augment = ml_collections.ConfigDict()
     c.augment.flow_randomization = True  # ablation "w/o flow randomization": False (H = h_max evenly, K = k_max)
-    c.augment.h_max = 16  # static spec buckets; H ~ U[2, h_max], K ~ U[k_min, k_max]
+    # H ~ U[2, h_max], K ~ U[k_min, k_max]. The policy takes no larger spec than it trained on
+    # (model.trained_h_max / trained_k_max): 32 x 32 covers every evaluation granularity (Dense: 32 x 32).
+    c.augment.h_max = 32
     c.augment.k_min = 1
-    c.augment.k_max = 8
+    c.augment.k_max = 32
     # Spec size buckets (augment.size_buckets): () = every spec padded to (h_max, k_max), one compiled step.
-    # E.g. (8, 16) / (4, 8): each step's batch shares one bucket, drawn so that H and K stay uniform.
-    c.augment.h_buckets = ()
-    c.augment.k_buckets = ()
+    # With (16, 32) each: each step's batch shares one of 4 buckets, drawn so that H and K stay uniform.
+    # On the 2-core CPU (bench_train --preset=cpu, session 10): 95 samples/s against 57 padded to 32 x 32
+    # (243 for the former 16 x 8 range), for 4 compiles (~20 s each) instead of one.
+    c.augment.h_buckets = (16, 32)
+    c.augment.k_buckets = (16, 32)
     c.augment.keypoint_noise = True  # ablation "w/o tracked keypoint noise": False
     c.augment.sigma_visible = 0.005  # m, noise on u_t of keypoints some camera sees
     c.augment.sigma_occluded = 0.03  # m, of keypoints no camera sees
