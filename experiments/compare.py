@@ -95,8 +95,9 @@ def report(cells: dict, methods, tasks, grans) -> str:
     """This run's table, a legend and the paper's Table 1 (same layout) below it."""
     lines = [format_table(cells, methods, tasks, grans),
              "cells: successes / episodes whose oracle succeeded; --: not applicable (General-Flow needs a dense "
-             "flow; a learned policy is not run on specs larger than it was trained on)", "", "progress, % (holding still): share of the moving keypoints' targets reached in order "
-             "within 3 cm, all episodes (coil_jax.eval.metrics.progress)",
+             "flow; a learned policy is not run on specs larger than it was trained on)", "",
+             "progress, % (holding still): share of the moving keypoints' targets reached in order within 3 cm, "
+             "all episodes (coil_jax.eval.metrics.progress)",
              format_table(cells, methods, tasks, grans, _progress), "", "paper Table 1 (real robot):",
              format_table(PAPER, [m for m in methods if m in _P], PAPER_TASKS, PAPER_GRANS)]
     return "\n".join(lines)

@@ -172,7 +172,8 @@ def test_compare_table_format():
     pol = types.SimpleNamespace(model_config=m)
     assert compare._beyond_trained_range(pol, "dense_real") == (16, 12)
     assert compare._beyond_trained_range(pol, "medium_real") is None  # 8-12 keypoints x 16 steps
-    assert compare._beyond_trained_range(pol, "medium") is None and compare._beyond_trained_range(object(), "dense") is None
+    assert compare._beyond_trained_range(pol, "medium") is None
+    assert compare._beyond_trained_range(object(), "dense") is None
     assert eval_specs.max_sizes("sparse_real") == (5, 5) and eval_specs.max_sizes("dense") == (32, 32)
     cells[("coil", "sweeping", "sparse_real")].update(progress=0.42, progress_hold=0.1)
     assert "42(10)" in format_table(cells, ["heuristic_flow", "coil"], ["sweeping"], ["sparse_real"],

@@ -146,7 +146,7 @@ def test_masked_entries_are_not_validated(policy):
 
 def test_specs_beyond_the_trained_range_are_refused_whatever_the_padding(policy):
     """A policy trained on H <= 4, K <= 2 refuses 5 valid steps or 3 valid keypoints, padded or not, and takes
-    a spec inside the range padded beyond it; the evaluator's host-side check (rollout) says the same."""
+    a spec inside the range padded beyond it (the evaluator's host-side check: test_eval)."""
     import ml_collections
 
     from coil_jax.policy.config import check_spec_size, spec_limits

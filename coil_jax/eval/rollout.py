@@ -320,7 +320,8 @@ class Evaluator:
         ok, parts = self._success(state, mon, lab, info, start)
         te = metrics.tracking_error_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask,
                                           jnp.ones(rec["keypoints"].shape[:2], bool))
-        return rec, ok, parts, te
+        progress = metrics.progress_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask)
+        return rec, ok, parts, (te, *progress)
 
     def run_policy(self, batch: Batch, policy_fn: Callable, specs, key=None, policy_id=None, cond_specs=None,
                    extra=None) -> dict:
@@ -368,13 +369,12 @@ class Evaluator:
                 self._policy_cache[pid] = jax.jit(lambda *a: self._policy_impl(*a, policy_fn))
             run = self._policy_cache[pid]
         t0 = time.perf_counter()
-        rec, ok, parts, te = run(batch.state, batch.lab, batch.info, spec_batch, cond_batch, extra, kp_idx, key)
+        rec, ok, parts, (te, prog, hold) = run(batch.state, batch.lab, batch.info, spec_batch, cond_batch, extra,
+                                               kp_idx, key)
         out = _align_qpos(jax.tree_util.tree_map(np.asarray, rec), batch)
         out["scene_fields"] = {k: np.asarray(v) for k, v in batch.scene.fields.items()}
         out["success"] = np.asarray(ok)
         out["tracking_error"] = np.asarray(te)
-        prog, hold = metrics.progress_batch(spec_batch.targets, jnp.asarray(out["keypoints"]), spec_batch.step_mask,
-                                            spec_batch.keypoint_mask)
         out["progress"], out["progress_hold"] = np.asarray(prog), np.asarray(hold)
         out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
         out["spec_targets"] = np.asarray(spec_batch.targets)
@@ -443,8 +443,8 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
 
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict plus
-    per-episode arrays (success, tracking_error, progress, progress_hold, oracle_success) and, with keep_records, the rollout
-    records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
+    per-episode arrays (success, tracking_error, progress, progress_hold, oracle_success) and, with
+    keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
     succ, te, prog, hold, oracle_ok, records = [], [], [], [], [], []

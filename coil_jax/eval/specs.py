@@ -33,19 +33,21 @@ def _draw(v, rng) -> int:
     return int(v)
 
 
-def granularity_sizes(name: str, rng: np.random.Generator) -> tuple[int, int]:
-    """(K, H) for one episode of granularity `name`."""
+def _granularity(name: str) -> tuple:
     if name not in GRANULARITIES:
         raise ValueError(f"granularity: expected one of {sorted(GRANULARITIES)}, got {name!r}")
-    k, h = GRANULARITIES[name]
+    return GRANULARITIES[name]
+
+
+def granularity_sizes(name: str, rng: np.random.Generator) -> tuple[int, int]:
+    """(K, H) for one episode of granularity `name`."""
+    k, h = _granularity(name)
     return _draw(k, rng), _draw(h, rng)
 
 
 def max_sizes(name: str) -> tuple[int, int]:
     """(H, K): the most steps and keypoints a spec of granularity `name` can have."""
-    if name not in GRANULARITIES:
-        raise ValueError(f"granularity: expected one of {sorted(GRANULARITIES)}, got {name!r}")
-    k, h = GRANULARITIES[name]
+    k, h = _granularity(name)
     hi = lambda v: v[1] if isinstance(v, tuple) else v  # noqa: E731
     return int(hi(h)), int(hi(k))
 
