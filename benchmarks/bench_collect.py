@@ -30,9 +30,12 @@ def _load_config(path):
     return mod.get_config()
 
 
-def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: dict | None = None) -> dict:
+def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: dict | None = None,
+              profile: bool = False) -> dict:
     """One row. overrides: --set key=value strings (top-level keys); variant: dotted keys -> values
-    (benchmarks.common.parse_variant), e.g. {"points_every": 1000} to leave ray casting out."""
+    (benchmarks.common.parse_variant), e.g. {"points_every": 1000} to leave ray casting out. profile: add
+    the rollout's device time per named scope (plan, point_cloud, labels, primitive, controller, physics:
+    coil_jax/data/collect.py) under 'profile'."""
     import jax
 
     from coil_jax.data import collect
@@ -57,8 +60,10 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
     rollout, reset, kept, attempts = [], [], 0, 0
     per_prim = {name: [0, 0] for name in ("random_6dof", "tool_use")}  # kept, attempted
     failures = {}  # success check -> attempts that failed it
+    valid = []     # per frame: share of the N cloud points that are valid (fewer rays can starve the cloud)
     for r in range(repeats):
         out = col.run_shard(1 + r)
+        valid.append(np.asarray(out["points_mask"]).mean(-1).reshape(-1))
         rollout.append(out["_time"]["rollout"])
         reset.append(out["_time"]["reset"])
         kept += int(out["success"].sum())
@@ -71,6 +76,14 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
             if np.asarray(v).dtype == bool:
                 failures[k] = failures.get(k, 0) + int(np.sum(~np.asarray(v)))
     t_roll, t_reset = sum(rollout) / repeats, sum(reset) / repeats
+    prof = None
+    if profile:
+        from benchmarks import profile as profiling
+
+        _, _, st, lab, key = col.rollout_inputs(1)
+        hlo = col._rollout.lower(st, lab, key).compile().as_text()
+        prof = profiling.device_time_breakdown(lambda: col._rollout(st, lab, key), hlo, calls=1, depth=1)
+        print(profiling.format_report(prof, top_scopes=10, top_ops=8), flush=True)
     compile_collect = max(0.0, t_first - (t_roll + t_reset))
     # physics only: the same scenes, T env.step calls holding the ctrl, one compiled scan
     scene = col._shard_batch(col.env.scene_from_params(col.sample(1)))
@@ -95,8 +108,10 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
             "ctrl_steps_per_s": steps / t_roll, "physics_ctrl_steps_per_s": steps / t_phys,
             "outside_physics": 1.0 - t_phys / t_roll, "success_rate": kept / max(attempts, 1),
             "first_shard_success": int(first["success"].sum()),
+            "valid_point_fraction": float(np.mean(np.concatenate(valid))),
+            "frames_short_of_points": float(np.mean(np.concatenate(valid) < 1.0)),
             "kept_per_primitive": {k: {"kept": v[0], "attempted": v[1]} for k, v in per_prim.items()},
-            "failed_checks": failures}
+            "failed_checks": failures, **({"profile": prof} if prof is not None else {})}
 
 
 def main():
@@ -110,14 +125,20 @@ def main():
                     help="extra rows 'label:key=value;...' (collection config, dotted keys), repeatable; e.g. "
                          "'no_rays:points_every=1000' (one cloud per episode: the ray casting's share) or "
                          "'ik1:ik_iters=1' (the controller's)")
+    ap.add_argument("--profile", action="store_true",
+                    help="device time of the rollout per named scope (on the GPU, with "
+                         "XLA_FLAGS=--xla_gpu_enable_command_buffer= so that kernels keep their HLO names)")
     args = ap.parse_args()
-    coil_jax.enable_compilation_cache()
+    if not args.profile:
+        # a persistent cache entry keeps the op metadata (named scopes) of the run that wrote it, so a
+        # profiling run compiles afresh
+        coil_jax.enable_compilation_cache()
     overrides = dict(kv.split("=", 1) for kv in args.set)
     rows = []
     for label, variant in [("default", {})] + [parse_variant(v) for v in args.variant]:
         for E in [int(b) for b in args.batch_sizes.split(",")]:
             rows.append({"variant": label, "overrides": variant,
-                         **bench_one(E, args.config, args.repeats, overrides, variant)})
+                         **bench_one(E, args.config, args.repeats, overrides, variant, args.profile)})
             r = rows[-1]
             print(f"{label} batch {E}: compile collect {r['compile_collect_s']:.1f} s, physics "
                   f"{r['compile_physics_s']:.1f} s", flush=True)
@@ -127,15 +148,17 @@ def main():
                     json.dump(rows, f, indent=1)
     print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
     print(f"{'variant':>12} {'batch':>6} {'kept ep/s':>10} {'+reset':>8} {'att ep/s':>9} {'ctrl st/s':>10} "
-          f"{'phys st/s':>10} {'outside':>8} {'success':>8} {'compile s':>10}")
+          f"{'phys st/s':>10} {'outside':>8} {'success':>8} {'valid pts':>9} {'short':>6} {'compile s':>10}")
     for r in rows:
         print(f"{r['variant']:>12} {r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['end_to_end_episodes_per_s']:>8.2f} "
               f"{r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
               f"{r['physics_ctrl_steps_per_s']:>10.0f} {100 * r['outside_physics']:>7.1f}% "
-              f"{100 * r['success_rate']:>7.0f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f}")
+              f"{100 * r['success_rate']:>7.0f}% {100 * r['valid_point_fraction']:>8.1f}% "
+              f"{100 * r['frames_short_of_points']:>5.1f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f}")
     print("ctrl st/s = env control steps per second (x ctrl_dt/sim_dt physics steps each); compile excluded; "
           "+reset = kept ep/s including the shard's scene sampling and reset (the next shard's scenes are "
-          "sampled on a host thread while the device rolls out)")
+          "sampled on a host thread while the device rolls out); valid pts = share of the N cloud points that are "
+          "valid, short = share of frames with fewer than N valid points")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

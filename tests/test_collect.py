@@ -152,6 +152,7 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
     assert obs == {"camera_width": col.cfg.camera_width, "camera_height": col.cfg.camera_height,
                    "num_points": col.cfg.num_points, "crop_low": list(col.cfg.crop_low),
                    "crop_high": list(col.cfg.crop_high), "point_roi": col.cfg.point_roi,
+                   "roi_cells": list(col.cfg.roi_cells), "roi_rays": col.cfg.roi_rays,
                    "visibility_tol": col.cfg.visibility_tol, "ctrl_dt": col.cfg.sim.ctrl_dt}
     from coil_jax.eval import rollout
 
@@ -159,6 +160,11 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
     assert (ec.camera_width, ec.camera_height, ec.num_points, ec.ctrl_dt, ec.n_exec) == \
         (col.cfg.camera_width, col.cfg.camera_height, col.cfg.num_points, col.cfg.sim.ctrl_dt, 4)
     assert ec.crop_low == tuple(col.cfg.crop_low) and ec.point_roi == col.cfg.point_roi
+    assert ec.roi_cells == tuple(col.cfg.roi_cells) and ec.roi_rays == col.cfg.roi_rays
+    # a dataset written before roi_cells existed was cast over the 16 x 9 grid of that time
+    old = {k: v for k, v in d.metadata["config"].items() if k not in ("roi_cells", "roi_rays")}
+    legacy = ds.observation_settings({**d.metadata, "config": old})
+    assert legacy["roi_cells"] == [16, 9] and "roi_rays" not in legacy
     # the written episode replays in MuJoCo (skipped without an OpenGL context)
     from coil_jax.data import render
 
@@ -257,3 +263,14 @@ def test_controller_closes_the_gripper_at_most_gripper_speed_and_opens_at_once(c
     while o > 0:
         o, n = float(ctrl_after(o, 1.0)[7]), n + 1
     assert n == int(np.ceil(full / step - 1e-9))
+
+
+def test_rollout_parts_carry_named_scopes_for_profiles(col):
+    # bench_collect --profile splits the rollout's device time by these scopes (benchmarks/profile.py)
+    import re
+
+    _, _, st, lab, key = col.rollout_inputs(0)
+    text = col._rollout.lower(st, lab, key).as_text(debug_info=True)
+    for scope in ("plan", "point_cloud", "labels", "primitive", "controller", "physics"):
+        assert re.search(r"[/(]%s[/)]" % scope, text), scope
+    assert re.search(r"physics\)?/[^\"]*step", text)  # the MJX step runs inside the physics scope

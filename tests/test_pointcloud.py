@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 from mujoco import mjx
 
 from coil_jax.data import labels, pointcloud
@@ -138,16 +139,18 @@ def test_weighted_sample_points_draws_in_proportion_to_weights():
         assert abs(float(np.mean(picked >= 400)) - share) < 0.02
 
 
-def test_cell_rays_cover_the_marked_cells_uniformly():
-    nx, ny = pointcloud.ROI_CELLS
+@pytest.mark.parametrize("num_rays", [None, 500])
+def test_cell_rays_cover_the_marked_cells_uniformly(num_rays):
+    nx, ny = 16, 9
     cells = np.zeros((2, ny, nx), bool)
     cells[0, 2:4, 5:9] = True          # 8 cells
     cells[1] = True                    # the whole image
     Wc, Hc = 32, 18
+    R = Wc * Hc if num_rays is None else num_rays   # default: one ray per pixel's worth
     Ks = jnp.asarray(np.stack([K, K]), jnp.float32)
-    dirs, area = pointcloud.cell_rays(jnp.asarray(cells), Ks, Wc, Hc, jax.random.key(3))
+    dirs, area = pointcloud.cell_rays(jnp.asarray(cells), Ks, Wc, Hc, jax.random.key(3), num_rays)
     dirs, area = np.asarray(dirs), np.asarray(area)
-    assert dirs.shape == (2, Wc * Hc, 3) and area.shape == (2, Wc * Hc)
+    assert dirs.shape == (2, R, 3) and area.shape == (2, R)
     np.testing.assert_allclose(dirs[..., 2], 1.0)
     u = dirs[..., 0] * K[0, 0] + K[0, 2]
     v = dirs[..., 1] * K[1, 1] + K[1, 2]
@@ -157,26 +160,44 @@ def test_cell_rays_cover_the_marked_cells_uniformly():
         counts = np.zeros((ny, nx))
         np.add.at(counts, (cj[c], ci[c]), 1)
         n = cells[c].sum()
-        assert set(np.unique(counts[cells[c]])) <= {Wc * Hc // n, Wc * Hc // n + 1}
+        assert set(np.unique(counts[cells[c]])) <= {R // n, R // n + 1}
         # each ray's area is its cell's area over the cell's ray count: the areas sum to the marked area
         np.testing.assert_allclose(area[c].sum(), n * (Wc / nx) * (Hc / ny), rtol=1e-5)
-    # uniform inside a cell: the mean position of the whole-image camera's rays is the image centre
-    np.testing.assert_allclose([u[1].mean(), v[1].mean()], [Wc / 2, Hc / 2], atol=0.5)
+    # uniform over the marked area: the area-weighted mean position of the whole-image camera's rays is the
+    # image centre (cells holding one ray more than others weigh each of theirs less)
+    w = area[1] / area[1].sum()
+    np.testing.assert_allclose([w @ u[1], w @ v[1]], [Wc / 2, Hc / 2], atol=0.5)
 
 
 CROP_LO = np.array([0.1, -0.3, -0.19])   # base frame: around the box, above the floor (z = -0.2), off the base
 CROP_HI = np.array([0.6, 0.3, 0.1])
 
 
-def _rig(mj, roi, scale=1):
+def _rig(mj, roi, scale=1, **kw):
     cams = [Camera(f"c{i}", W * scale, H * scale, np.diag([scale, scale, 1.0]) @ K, T) for i, T in enumerate(CAMS)]
     return pointcloud.make_rig(mj, cams, crop_low=CROP_LO, crop_high=CROP_HI, num_points=64,
-                               base_body=mj.body("base").id, roi=roi)
+                               base_body=mj.body("base").id, roi=roi, **kw)
 
 
-def test_roi_point_cloud_lies_on_the_box_and_its_cells_hold_every_valid_pixel():
+def test_rig_roi_options_are_checked():
+    mj, _, _ = setup()
+    assert _rig(mj, True).roi_cells == (W // pointcloud.ROI_CELL_PIXELS, H // pointcloud.ROI_CELL_PIXELS)
+    assert _rig(mj, True, roi_rays=100).num_rays == 200 and _rig(mj, True).num_rays == 2 * W * H
+    assert pointcloud.roi_options((), 0) == {"roi_cells": None, "roi_rays": None}
+    assert pointcloud.roi_options([4, 3], 64) == {"roi_cells": (4, 3), "roi_rays": 64}
+    for kw, field in (({"roi_rays": 0}, "roi_rays"), ({"roi_cells": (0, 3)}, "roi_cells"),
+                      ({"roi_cells": (W + 1, 3)}, "roi_cells"), ({"roi_cells": (4,)}, "roi_cells"),
+                      ({"roi_rays": 20}, "num_points")):
+        with pytest.raises(ValueError, match=field):
+            _rig(mj, True, **kw)
+    with pytest.raises(ValueError, match="roi_rays"):
+        _rig(mj, False, roi_rays=100)
+
+
+@pytest.mark.parametrize("roi_cells,roi_rays", [((16, 9), None), (None, None), (None, 80)])
+def test_roi_point_cloud_lies_on_the_box_and_its_cells_hold_every_valid_pixel(roi_cells, roi_rays):
     mj, m, d = setup()
-    roi, full = _rig(mj, True), _rig(mj, False)
+    roi, full = _rig(mj, True, roi_cells=roi_cells, roi_rays=roi_rays), _rig(mj, False)
     assert roi.roi_geoms is not None and mj.geom("floor").id not in roi.roi_geoms
     # a dense (6x) full-image cast: every pixel whose hit is inside the crop lies in a marked cell
     S = 6
@@ -186,7 +207,8 @@ def test_roi_point_cloud_lies_on_the_box_and_its_cells_hold_every_valid_pixel():
     depth, _ = pointcloud.depth_images(m, d, Tb, dirs, dense.base_body)
     valid = np.asarray(pointcloud.crop_mask(pointcloud.backproject(depth, dirs, Tb), jnp.asarray(dense.bounds)))
     cells = np.asarray(pointcloud.roi_cells(m, d, roi))
-    nx, ny = pointcloud.ROI_CELLS
+    nx, ny = roi.roi_cells
+    assert cells.shape == (2, ny, nx)
     for c in range(2):
         vv, uu = np.divmod(np.flatnonzero(valid[c]), W * S)
         assert len(vv) > 50
@@ -204,7 +226,19 @@ def test_roi_point_cloud_lies_on_the_box_and_its_cells_hold_every_valid_pixel():
         np.testing.assert_allclose(np.abs(w).max(-1), BOX_HALF, atol=1e-3)
         assert np.all((pts[mask] >= CROP_LO - 1e-6) & (pts[mask] <= CROP_HI + 1e-6))
         got[name] = int(mask.sum())
-    assert got["roi"] > 2 * got["full"], got
+    if roi_rays is None:  # the same rays as the full image's, all inside the ROI
+        assert got["roi"] > 2 * got["full"], got
+    else:                 # 80 rays a camera instead of 192 still find more of the box
+        assert got["roi"] > got["full"], got
+
+
+def test_a_finer_roi_grid_marks_a_subset_of_a_coarser_one():
+    # (8, 6) refines (4, 3): every marked fine cell lies in a marked coarse cell, and the fine grid is tighter
+    mj, m, d = setup()
+    fine = np.asarray(pointcloud.roi_cells(m, d, _rig(mj, True, roi_cells=(8, 6))))
+    coarse = np.asarray(pointcloud.roi_cells(m, d, _rig(mj, True, roi_cells=(4, 3))))
+    up = coarse.repeat(2, 1).repeat(2, 2)
+    assert fine.any() and np.all(up[fine]) and fine.mean() < coarse.mean()
 
 
 def test_keypoint_tracks_equal_rigid_transform():

@@ -56,6 +56,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.crop_low = POINT_CLOUD_CROP.lo   # workspace crop, base frame (z > table top: the table is dropped)
     c.crop_high = POINT_CLOUD_CROP.hi
     c.point_roi = True          # cast the rays over the image region of what is inside the crop (pointcloud.py)
+    c.roi_cells = ()            # (nx, ny) ROI grid per camera; () = 2 x 2 pixel cells (pointcloud.ROI_CELL_PIXELS)
+    c.roi_rays = 0              # rays per camera into the ROI; 0 = camera_width * camera_height
     c.visibility_tol = 0.01     # m
     c.p_tool_use = 0.5          # share of tool-use episodes when the scene has a tool and a target
     c.phases = prim.default_phases()
@@ -151,9 +153,11 @@ class Collector:
         self.base_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")
         try:
             self.rig = pointcloud.make_rig(mj, self.cams, crop_low=cfg.crop_low, crop_high=cfg.crop_high,
-                                           num_points=cfg.num_points, base_body=self.base_body, roi=cfg.point_roi)
+                                           num_points=cfg.num_points, base_body=self.base_body, roi=cfg.point_roi,
+                                           **pointcloud.roi_options(cfg.get("roi_cells", ()), cfg.get("roi_rays", 0)))
         except ValueError as e:
-            raise ValueError(f"collect config (num_points, camera_width/height, crop_low/high): {e}") from None
+            raise ValueError(f"collect config (num_points, camera_width/height, crop_low/high, roi_cells, roi_rays): "
+                             f"{e}") from None
         self.slot_body = np.asarray(self.layout.slot_body_ids, np.int32)
         self.n_obj = scene_lib.N_OBJ
         self.T = max(prim.episode_length(cfg.phases, p) for p in (prim.RANDOM_6DOF, prim.TOOL_USE))
@@ -256,7 +260,20 @@ class Collector:
         return pointcloud.point_cloud(m, d, key, self.rig)
 
     def _control_one(self, t, state, carry, info, lab, key):
-        """Replan (tool use, end of lift), compute the action, step the env, update success monitors."""
+        """Replan (tool use, end of lift), compute the action, step the env, update success monitors.
+        Named scopes (primitive, controller, physics; the rollout adds plan, point_cloud, labels) let a
+        profile split the time (benchmarks/bench_collect.py --profile)."""
+        with jax.named_scope("primitive"):
+            carry, action = self._primitive_one(t, state, carry, info, lab, key)
+        with jax.named_scope("controller"):
+            ctrl = self.controller(state.data, action)
+        with jax.named_scope("physics"):
+            state = self.env.step_one(state, ctrl)
+        return state, carry, action
+
+    def _primitive_one(self, t, state, carry, info, lab, key):
+        """-> (carry, action [10]): the scripted primitive's action at control step t, its updated plan and
+        success monitors."""
         cfg = self.cfg
         d = state.data
         m = self.env.model_for(state.scene)
@@ -284,10 +301,7 @@ class Collector:
                              carry["hold_dev"])
         lifted = slot_pos[info["grasp_slot"], 2] - info["slot_pos0"][info["grasp_slot"], 2] > cfg.min_lift
         lift_ok = jnp.where(at_lift, lifted, carry["lift_ok"])
-        ctrl = self.controller(d, action)
-        state = self.env.step_one(state, ctrl)
-        carry = {"plan": plan, "hold_ref": hold_ref, "hold_dev": hold_dev, "lift_ok": lift_ok}
-        return state, carry, action
+        return {"plan": plan, "hold_ref": hold_ref, "hold_dev": hold_dev, "lift_ok": lift_ok}, action
 
     def _success_one(self, state, carry, info, lab):
         cfg = self.cfg
@@ -311,7 +325,8 @@ class Collector:
         """state, lab: batched [E]; key: one key. -> dict of per-env outputs ([E, T, ...] for per-frame)."""
         E = state.nan.shape[0]
         k_init, k_run = jax.random.split(key)
-        carry, info = jax.vmap(self._init_one)(jax.random.split(k_init, E), state, lab)
+        with jax.named_scope("plan"):  # grasp planning, primitive sampling, keypoint sampling
+            carry, info = jax.vmap(self._init_one)(jax.random.split(k_init, E), state, lab)
 
         def obs_all(state, key):
             m_d = lambda st: (self.env.model_for(st.scene), st.data)
@@ -321,19 +336,23 @@ class Collector:
                 return self._points_one(m, d, k)
             return jax.vmap(one)(state, jax.random.split(key, E))
 
-        pts0, mask0 = obs_all(state, jax.random.fold_in(k_run, 10 ** 6))
+        with jax.named_scope("point_cloud"):
+            pts0, mask0 = obs_all(state, jax.random.fold_in(k_run, 10 ** 6))
 
         def body(c, t):
             state, carry, pts, mask = c
             kt = jax.random.fold_in(k_run, t)
-            pts, mask = jax.lax.cond(t % self.cfg.points_every == 0, lambda: obs_all(state, kt), lambda: (pts, mask))
+            with jax.named_scope("point_cloud"):
+                pts, mask = jax.lax.cond(t % self.cfg.points_every == 0, lambda: obs_all(state, kt),
+                                         lambda: (pts, mask))
 
             def per_env(st, ca, inf, lb, k):
                 m = self.env.model_for(st.scene)
-                jp, gr, tcp = self._obs(m, st.data)
-                kp, vis = self._labels_one(m, st.data, inf)
-                bpos, brot = st.data.xpos[self.base_body], st.data.xmat[self.base_body]
-                slot_pos = (st.data.xpos[self.slot_body] - bpos) @ brot
+                with jax.named_scope("labels"):
+                    jp, gr, tcp = self._obs(m, st.data)
+                    kp, vis = self._labels_one(m, st.data, inf)
+                    bpos, brot = st.data.xpos[self.base_body], st.data.xmat[self.base_body]
+                    slot_pos = (st.data.xpos[self.slot_body] - bpos) @ brot
                 qpos = st.data.qpos
                 st, ca, act = self._control_one(t, st, ca, inf, lb, k)
                 return st, ca, {"joint_pos": jp, "gripper": gr, "tcp_pose": tcp, "keypoints": kp,
@@ -385,12 +404,9 @@ class Collector:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="coil-scenes")
         self._pending = (shard_index, self._pool.submit(self._host_scenes, shard_index))
 
-    def run_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
-        """Rolls out one shard's attempts; returns host numpy outputs (all attempts) and timing.
-
-        prefetch_next: sample shard_index + 1's scenes on a host thread while this shard runs on the device.
-        """
-        t0 = time.perf_counter()
+    def rollout_inputs(self, shard_index: int):
+        """(SceneParams, scene fields (numpy), reset state, labels, rollout key) of one shard: the arguments of
+        the compiled rollout `self._rollout(state, lab, key)`, deterministic in (seed, shard)."""
         params, scene = self._take_scenes(shard_index)
         scene_fields = {k: np.asarray(v, np.float32) for k, v in scene.fields.items()}
         key = jax.random.fold_in(jax.random.key(int(self.cfg.seed)), int(shard_index))
@@ -398,6 +414,15 @@ class Collector:
         lab = {k: jnp.asarray(getattr(params, k)) for k in LABEL_FIELDS}
         scene, lab = self._shard_batch((scene, lab))
         state = self.env.reset(jax.random.split(k_reset, int(self.cfg.num_envs)), scene)
+        return params, scene_fields, state, lab, k_roll
+
+    def run_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
+        """Rolls out one shard's attempts; returns host numpy outputs (all attempts) and timing.
+
+        prefetch_next: sample shard_index + 1's scenes on a host thread while this shard runs on the device.
+        """
+        t0 = time.perf_counter()
+        params, scene_fields, state, lab, k_roll = self.rollout_inputs(shard_index)
         t1 = time.perf_counter()
         out = self._rollout(state, lab, k_roll)  # dispatched asynchronously
         if prefetch_next:

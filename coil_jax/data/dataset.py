@@ -459,7 +459,7 @@ _RESUME_KEYS = ("schema_version", "dims", "config", "seed")
 # The collection settings that define what the policy observes; a policy is evaluated and deployed with the
 # settings of the data it was trained on (coil_jax.eval.rollout.eval_config).
 OBSERVATION_KEYS = ("camera_width", "camera_height", "num_points", "crop_low", "crop_high", "point_roi",
-                    "visibility_tol")
+                    "roi_cells", "roi_rays", "visibility_tol")
 
 
 def observation_settings(metadata: Mapping) -> dict:
@@ -467,6 +467,8 @@ def observation_settings(metadata: Mapping) -> dict:
     'ctrl_dt' (s); keys the metadata lacks (e.g. synthetic datasets) are left out."""
     cfg = metadata.get("config") or {}
     out = {k: (list(cfg[k]) if isinstance(cfg[k], (list, tuple)) else cfg[k]) for k in OBSERVATION_KEYS if k in cfg}
+    if out.get("point_roi") and "roi_cells" not in cfg:
+        out["roi_cells"] = [16, 9]  # collected before the ROI grid was a setting (session 11): its fixed grid
     if "ctrl_dt" in metadata:
         out["ctrl_dt"] = float(metadata["ctrl_dt"])
     return out

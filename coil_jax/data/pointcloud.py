@@ -8,12 +8,15 @@ the base frame. Depth is the z coordinate in the camera frame (not the ray lengt
 Region of interest (`Rig.roi_geoms`). A real camera sees the scene at 1280 x 720 and the policy gets N
 points sampled uniformly from the valid (cropped) pixels of both cameras. One ray per pixel of a small
 image wastes most rays on the table, which the crop drops: at 96 x 54 only ~2% of the rays hit something
-inside the workspace, so a 1024-point cloud was mostly padding. With an ROI, each camera casts its
-W x H rays only into the cells of a coarse image grid (ROI_CELLS) that may see a point inside the crop
-box - the cells overlapped by the projection of each non-plane geom's box clipped to the crop - at random
-points of those cells, and the sampler weighs each hit by the pixel area its ray stands for. No valid
-pixel lies outside the marked cells, so the result is a uniform sample of the valid pixels of both
-cameras, as from a denser camera, at the same ray count.
+inside the workspace, so a 1024-point cloud was mostly padding. With an ROI, each camera casts its W x H
+rays (or `roi_rays`) only into the cells of a coarse image grid (`Rig.roi_cells`; by default one cell per
+ROI_CELL_PIXELS x ROI_CELL_PIXELS pixels) that may see a point inside the crop box - the cells overlapped
+by the projection of each non-plane geom's box clipped to the crop - at random points of those cells, and
+the sampler weighs each hit by the pixel area its ray stands for. No valid pixel lies outside the marked
+cells, so the result is a uniform sample of the valid pixels of both cameras, as from a denser camera, at
+the same ray count. Finer cells fit the objects' outlines more tightly, so more rays land inside the crop:
+at 96 x 54 over 32 settled collection scenes, a median 22% of the rays gave valid points with 16 x 9 cells
+and 41% with 48 x 27 (2 x 2 pixel) cells, which lets a rig cast fewer rays (`roi_rays`) for the same N.
 
 All functions here are for ONE env; the collector vmaps them over the env batch (the mjx.Model may carry
 a batch axis on its randomised fields, so vmap with the env's model in_axes).
@@ -32,16 +35,17 @@ from mujoco import mjx
 # ROI corners closer than this to a camera's image plane (or behind it) make that camera cast over its
 # whole image: a perspective projection of such a corner is unbounded.
 ROI_NEAR = 0.02  # m
-ROI_CELLS = (16, 9)  # image cells per camera (x, y) that the ROI marks; 16:9 like the cameras
+ROI_CELL_PIXELS = 2  # default ROI cell size (pixels a side): the grid is ceil(W / 2) x ceil(H / 2) cells
 
 
 @dataclasses.dataclass(frozen=True)
 class Rig:
     """The cameras, the crop and the sampling of a point cloud (static: numpy, closed over by jit).
 
-    K [C, 3, 3], T_base_cam [C, 4, 4] (OpenCV camera -> base frame), width x height: pixels of each camera
-    and rays cast per camera; bounds [2, 3] crop box (base frame); roi_geoms [G] geom ids that can be
-    inside the crop (None: cast over the whole image); geomgroup: as mjx.ray (empty = all groups).
+    K [C, 3, 3], T_base_cam [C, 4, 4] (OpenCV camera -> base frame), width x height: pixels of each camera;
+    bounds [2, 3] crop box (base frame); roi_geoms [G] geom ids that can be inside the crop (None: cast one
+    ray per pixel of the whole image); geomgroup: as mjx.ray (empty = all groups); roi_rays: rays each camera
+    casts into its ROI (None: width * height).
     """
     K: np.ndarray
     T_base_cam: np.ndarray
@@ -52,18 +56,28 @@ class Rig:
     base_body: int
     roi_geoms: np.ndarray | None = None
     geomgroup: tuple = ()
+    roi_rays: int | None = None
+    roi_cells: tuple = (1, 1)  # (nx, ny) image cells per camera that the ROI marks (make_rig sets them)
+
+    @property
+    def rays_per_camera(self) -> int:
+        return self.width * self.height if self.roi_rays is None else self.roi_rays
 
     @property
     def num_rays(self) -> int:
-        return self.K.shape[0] * self.width * self.height
+        return self.K.shape[0] * self.rays_per_camera
 
 
 def make_rig(mj_model: mujoco.MjModel, cams: Sequence, *, crop_low, crop_high, num_points: int, base_body: int,
-             roi: bool = True, geomgroup: Sequence[int] = ()) -> Rig:
+             roi: bool = True, geomgroup: Sequence[int] = (), roi_rays: int | None = None,
+             roi_cells: Sequence[int] | None = None) -> Rig:
     """A Rig from franka_scene.cameras.Camera objects (all of one size). roi: see the module docstring.
 
     Every non-plane geom the rays can hit defines the ROI (planes are unbounded; the table's plane and
-    top face lie below the crop anyway). Raises ValueError if num_points exceeds the rays cast.
+    top face lie below the crop anyway). roi_rays: rays per camera into the ROI (None: one per pixel's
+    worth, width * height); the ROI's rays land at random points of its cells, so their number is free of
+    the resolution, which sets only the intrinsics. roi_cells: (nx, ny) grid of the ROI per camera (None:
+    cells of ROI_CELL_PIXELS x ROI_CELL_PIXELS pixels). Raises ValueError if num_points exceeds the rays cast.
     """
     sizes = {(c.width, c.height) for c in cams}
     if len(sizes) != 1:
@@ -78,14 +92,30 @@ def make_rig(mj_model: mujoco.MjModel, cams: Sequence, *, crop_low, crop_high, n
         if len(geomgroup):
             keep &= np.isin(mj_model.geom_group, np.flatnonzero(np.asarray(geomgroup)))
         roi_geoms = np.flatnonzero(keep).astype(np.int32)
+    if roi_rays is not None and (not roi or int(roi_rays) < 1):
+        raise ValueError(f"roi_rays={roi_rays}: expected a positive ray count per camera, with roi=True "
+                         "(without an ROI every pixel casts one ray)")
+    if roi_cells is None:
+        roi_cells = (-(-int(width) // ROI_CELL_PIXELS), -(-int(height) // ROI_CELL_PIXELS))
+    roi_cells = tuple(int(n) for n in roi_cells)
+    if len(roi_cells) != 2 or min(roi_cells) < 1 or roi_cells[0] > width or roi_cells[1] > height:
+        raise ValueError(f"roi_cells={roi_cells}: expected (nx, ny) with 1 <= nx <= width={width} and "
+                         f"1 <= ny <= height={height}")
     rig = Rig(K=np.stack([c.K for c in cams]).astype(np.float32),
               T_base_cam=np.stack([c.T_base_cam for c in cams]).astype(np.float32), width=int(width),
               height=int(height), bounds=bounds, num_points=int(num_points), base_body=int(base_body),
-              roi_geoms=roi_geoms, geomgroup=tuple(geomgroup))
+              roi_geoms=roi_geoms, geomgroup=tuple(geomgroup), roi_rays=None if roi_rays is None else int(roi_rays),
+              roi_cells=roi_cells)
     if num_points > rig.num_rays:
-        raise ValueError(f"num_points={num_points} exceeds the {rig.num_rays} rays of {len(cams)} cameras at "
-                         f"{width} x {height}; raise the camera resolution or lower num_points")
+        raise ValueError(f"num_points={num_points} exceeds the {rig.num_rays} rays of {len(cams)} cameras "
+                         f"({rig.rays_per_camera} each); raise the camera resolution or roi_rays, or lower num_points")
     return rig
+
+
+def roi_options(roi_cells=(), roi_rays=0) -> dict:
+    """make_rig's roi_cells / roi_rays from config values, where () and 0 mean the defaults (configs hold no
+    None: ml_collections could not type a command-line override of it)."""
+    return {"roi_cells": tuple(roi_cells) if len(roi_cells) else None, "roi_rays": int(roi_rays) or None}
 
 
 def pixel_dirs(K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -174,14 +204,14 @@ def _project_rects(corners: jax.Array, K: jax.Array, T: jax.Array, width: int, h
 
 
 def roi_cells(m: mjx.Model, d: mjx.Data, rig: Rig) -> jax.Array:
-    """Per camera, the image cells (ROI_CELLS grid) that may hold a point inside the crop -> [C, ny, nx] bool.
+    """Per camera, the image cells (rig.roi_cells grid) that may hold a point inside the crop -> [C, ny, nx] bool.
 
     A geom's part inside the crop lies in two boxes: its own box (geom_aabb in the geom frame) and the
     base-frame box around it clipped to the crop; its image rectangle is the intersection of the two boxes'
     projected rectangles. A cell is marked if a rectangle overlaps it; a camera with no marked cell gets
     every cell.
     """
-    nx, ny = ROI_CELLS
+    nx, ny = rig.roi_cells
     W, H = rig.width, rig.height
     g = rig.roi_geoms
     bpos, brot = base_pose(d, rig.base_body)
@@ -206,22 +236,25 @@ def roi_cells(m: mjx.Model, d: mjx.Data, rig: Rig) -> jax.Array:
         live = inside & (r[:, 2] > r[:, 0]) & (r[:, 3] > r[:, 1])
         over_u = (r[:, None, 0] < u_edges[None, 1:]) & (r[:, None, 2] > u_edges[None, :-1])  # [G, nx]
         over_v = (r[:, None, 1] < v_edges[None, 1:]) & (r[:, None, 3] > v_edges[None, :-1])  # [G, ny]
-        cells = jnp.any(live[:, None, None] & over_v[:, :, None] & over_u[:, None, :], 0)
+        # any over geoms of (over_v x over_u), as a [ny, G] @ [G, nx] product: no [G, ny, nx] intermediate
+        cells = jnp.einsum("gy,gx->yx", (live[:, None] & over_v).astype(jnp.float32),
+                           over_u.astype(jnp.float32)) > 0
         return jnp.where(jnp.any(cells), cells, True)
 
     return jax.vmap(one)(jnp.asarray(rig.K), jnp.asarray(rig.T_base_cam))
 
 
-def cell_rays(cells: jax.Array, K: jax.Array, width: int, height: int, key: jax.Array
+def cell_rays(cells: jax.Array, K: jax.Array, width: int, height: int, key: jax.Array, num_rays: int | None = None
               ) -> tuple[jax.Array, jax.Array]:
-    """width * height rays per camera spread over its marked cells, each at a uniform random point of its cell.
+    """R = num_rays (default width * height) rays per camera spread over its marked cells, each at a uniform
+    random point of its cell.
 
-    cells [C, ny, nx] bool, K [C, 3, 3] -> dirs [C, width * height, 3] (z = 1), pixel area per ray [C, R].
+    cells [C, ny, nx] bool, K [C, 3, 3] -> dirs [C, R, 3] (z = 1), pixel area per ray [C, R].
     Ray r goes to the (r mod n)-th of the n marked cells (stratified), so a cell holds R // n or R // n + 1
     rays and each ray stands for the cell's area over that count.
     """
     C, ny, nx = cells.shape
-    R = width * height
+    R = width * height if num_rays is None else int(num_rays)
     cw, ch = width / nx, height / ny
     flat = cells.reshape(C, ny * nx)
     n = flat.sum(-1)                                                   # [C] >= 1
@@ -265,7 +298,7 @@ def rays(m: mjx.Model, d: mjx.Data, rig: Rig, key: jax.Array) -> tuple[jax.Array
     if rig.roi_geoms is None:
         dirs = jnp.asarray(np.stack([pixel_dirs(k, rig.width, rig.height) for k in rig.K]))
         return dirs, jnp.ones(dirs.shape[:2])
-    return cell_rays(roi_cells(m, d, rig), jnp.asarray(rig.K), rig.width, rig.height, key)
+    return cell_rays(roi_cells(m, d, rig), jnp.asarray(rig.K), rig.width, rig.height, key, rig.rays_per_camera)
 
 
 def point_cloud(m: mjx.Model, d: mjx.Data, key: jax.Array, rig: Rig) -> tuple[jax.Array, jax.Array]:

@@ -43,6 +43,8 @@ class EvalConfig:
     crop_low: tuple = POINT_CLOUD_CROP.lo
     crop_high: tuple = POINT_CLOUD_CROP.hi
     point_roi: bool = True  # as the collector's config.point_roi (coil_jax.data.pointcloud)
+    roi_cells: tuple = ()  # as the collector's config.roi_cells / roi_rays: () and 0 = the defaults
+    roi_rays: int = 0
     n_exec: int = 8
     visibility_tol: float = 0.01
     tracker: tracker_lib.TrackerConfig = tracker_lib.TrackerConfig()
@@ -131,7 +133,8 @@ class Evaluator:
         self.base_body = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, "fr3_link0")
         self.rig = pointcloud.make_rig(mj, self.cams, crop_low=config.crop_low, crop_high=config.crop_high,
                                        num_points=config.num_points, base_body=self.base_body,
-                                       roi=config.point_roi)
+                                       roi=config.point_roi,
+                                       **pointcloud.roi_options(config.roi_cells, config.roi_rays))
         self.slot_body = jnp.asarray(self.env.layout.slot_body_ids, jnp.int32)
         self.length = int(config.episode_length or self.task.length)
         self._oracle = jax.jit(self._oracle_impl)

@@ -13,4 +13,8 @@ def get_config():
     c.num_shards = 64
     c.camera_width, c.camera_height = 96, 54   # franka_scene.cameras default
     c.points_every = 1
+    # Ray casting was 39% of the rollout's time on the CPU (benchmarks/results/bench_collect_cpu_s11_profile.json).
+    # 2,560 rays a camera into the 48 x 27 ROI cells instead of 96 x 54 = 5,184 still fill the 1,024 points
+    # (100% valid, 0.3% of frames short) at 1.35x the control steps/s (bench_collect_cpu_s11_rays2.json).
+    c.roi_rays = 2560
     return c
