@@ -84,6 +84,8 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
         hlo = col._rollout.lower(st, lab, key).compile().as_text()
         prof = profiling.device_time_breakdown(lambda: col._rollout(st, lab, key), hlo, calls=1, depth=1)
         print(profiling.format_report(prof, top_scopes=10, top_ops=8), flush=True)
+        # instructions XLA creates without op metadata count as their own "scope": keep the JSON short
+        prof = {**prof, "scopes": prof["scopes"][:30], "scope_kinds": prof["scope_kinds"][:30]}
     compile_collect = max(0.0, t_first - (t_roll + t_reset))
     # physics only: the same scenes, T env.step calls holding the ctrl, one compiled scan
     scene = col._shard_batch(col.env.scene_from_params(col.sample(1)))
