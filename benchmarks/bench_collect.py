@@ -81,8 +81,10 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
         from benchmarks import profile as profiling
 
         _, _, st, lab, key = col.rollout_inputs(1)
-        hlo = col._rollout.lower(st, lab, key).compile().as_text()
-        prof = profiling.device_time_breakdown(lambda: col._rollout(st, lab, key), hlo, calls=1, depth=1)
+        # profile the executable whose HLO text maps the trace's instructions to scopes (a jit call could run
+        # another compilation of the same program, with other instruction names)
+        compiled = col._rollout.lower(st, lab, key).compile()
+        prof = profiling.device_time_breakdown(lambda: compiled(st, lab, key), compiled.as_text(), calls=1, depth=1)
         print(profiling.format_report(prof, top_scopes=10, top_ops=8), flush=True)
         # instructions XLA creates without op metadata count as their own "scope": keep the JSON short
         prof = {**prof, "scopes": prof["scopes"][:30], "scope_kinds": prof["scope_kinds"][:30]}
