@@ -11,8 +11,12 @@ physics steps per second (E * steps * substeps / wall time, after a warm-up call
 and the full / reference ratio. Also the MJX cost drivers per scene: candidate geom pairs, pairs kept
 by max_geom_pairs, contact slots (ncon) and constraint rows (nefc).
 Defaults: --batch-sizes=1,8,64 on the CPU, 1,64,512,4096,8192 on a GPU.
+`--profile` adds, per scene at its largest batch, the device time per MJX stage (kinematics, collision,
+constraint assembly, solver, ...; `benchmarks.profile.mjx_stage_scopes`) from a jax.profiler trace of the
+timed executable (on a GPU also set XLA_FLAGS=--xla_gpu_enable_command_buffer= so kernels keep their names).
 """
 import argparse
+import contextlib
 import json
 import platform
 import time
@@ -92,7 +96,7 @@ def scene_config(name: str, overrides: dict | None = None):
     return apply_overrides(cfg, overrides or {}, open_keys=("scene_config",))
 
 
-def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg) -> list:
+def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg, profile: bool = False) -> list:
     env = Env(cfg)
     drivers = cost_drivers(env)
     print(f"[{name}] {drivers}", flush=True)
@@ -124,6 +128,22 @@ def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg) -> l
                "max_drift_mm": max_drift_mm(env, settled, out, scene), **drivers}
         if E == batch_sizes[0]:
             row["c_active_contacts_env0"] = c_active_contacts(env, state, scene)
+        if profile and E == max(batch_sizes):
+            from benchmarks import profile as profiling
+            held = {"s": out}
+
+            def call():
+                held["s"] = compiled(held["s"])
+                return held["s"]
+
+            prof = profiling.device_time_breakdown(call, compiled.as_text(), calls=2, depth=3)
+            # device ns per env and physics step: what the full / reference ratio is made of
+            prof["ns_per_env_step"] = {s["scope"]: 1e6 * s["ms"] / phys for s in prof["scope_kinds"]}
+            row["profile"] = {k: prof[k] for k in ("wall_ms", "device_busy_ms", "kernels_per_call", "warning")}
+            row["profile"]["ns_per_env_step"] = dict(list(prof["ns_per_env_step"].items())[:20])
+            row["profile"]["ns_per_env_step_total"] = 1e6 * prof["device_busy_ms"] / phys
+            row["profile"]["scopes"] = prof["scope_kinds"][:20]
+            print(profiling.format_report(prof, top_scopes=14, top_ops=0), flush=True)
         rows.append(row)
         print(f"[{name}] E={E:5d} compile {compile_s:7.1f} s  {row['steps_per_s']:10.0f} physics steps/s"
               f"  (nan envs {row['nan_envs']}, max object drift {row['max_drift_mm']:.2f} mm)", flush=True)
@@ -141,25 +161,38 @@ def main(argv=None):
     p.add_argument("--variant", action="append", default=[],
                    help="extra full-scene run 'label:key=value;...' over the env config, e.g. "
                    "'condim3:scene_config.pad_condim=3' or 'mcp24:solver.max_contact_points=24' (repeatable)")
+    p.add_argument("--profile", action="store_true", help="device time per MJX stage at each scene's largest "
+                   "batch (no persistent cache: its entries keep the op metadata of the run that wrote them)")
     p.add_argument("--variant-batch-sizes", default=None, help="batch sizes of the --variant runs (default: all; "
                    "each must also be in --batch-sizes, for the ratio)")
     args = p.parse_args(argv)
-    if args.cache:
+    if args.cache and not args.profile:
         coil_jax.enable_compilation_cache()
+    from benchmarks.profile import mjx_stage_scopes
+    with (mjx_stage_scopes() if args.profile else contextlib.nullcontext()):
+        rows, sweep, batches = _run(args)
+    _report(args, rows, sweep, batches)
+
+
+def _run(args):
     backend = jax.default_backend()
     batches = [int(b) for b in (args.batch_sizes or (CPU_BATCHES if backend == "cpu" else GPU_BATCHES)).split(",")]
     rows = []
     for name in args.scenes.split(","):
-        rows += bench_scene(name, batches, args.steps, args.max_distinct, scene_config(name))
+        rows += bench_scene(name, batches, args.steps, args.max_distinct, scene_config(name), args.profile)
     sweep = []
     vbatches = [int(b) for b in args.variant_batch_sizes.split(",")] if args.variant_batch_sizes else batches
     for text in args.variant:
         label, overrides = parse_variant(text)
         for r in bench_scene(f"full[{label}]", vbatches, args.steps, args.max_distinct,
-                             scene_config("full", overrides)):
+                             scene_config("full", overrides), args.profile):
             r["overrides"] = overrides
             sweep.append(r)
+    return rows, sweep, batches
 
+
+def _report(args, rows, sweep, batches):
+    backend = jax.default_backend()
     by = {(r["scene"], r["batch"]): r for r in rows}
     print(f"\ndevice: {jax.devices()[0].device_kind} ({backend}), jax {jax.__version__}, "
           f"mujoco {mujoco.__version__}, steps {args.steps} x {Env(reference_config()).n_substeps} substeps")
@@ -185,10 +218,19 @@ def main(argv=None):
         print(f"{r['scene']:>24} E={r['batch']:5d}: {r['steps_per_s']:10.0f} steps/s, ratio "
               f"{r['ratio_full_over_ref']:.2f}, ncon {r['ncon']}, nefc {r['nefc']}, pairs kept "
               f"{r['geom_pairs_kept']}, nan envs {r['nan_envs']}, max drift {r['max_drift_mm']:.2f} mm")
+    profiled = [r for r in rows + sweep if "profile" in r]
+    if profiled:
+        stages = list(dict.fromkeys(s for r in profiled for s in list(r["profile"]["ns_per_env_step"])[:10]))
+        print("\ndevice ns per env and physics step, per MJX stage:")
+        print(f"{'stage':<40} " + " ".join(f"{r['scene'] + '@' + str(r['batch']):>18}" for r in profiled))
+        for s in stages + ["(total)"]:
+            vals = [r["profile"]["ns_per_env_step_total"] if s == "(total)"
+                    else r["profile"]["ns_per_env_step"].get(s, 0.0) for r in profiled]
+            print(f"{s[:40]:<40} " + " ".join(f"{v:18.1f}" for v in vals))
     rows += sweep
     meta = {"device": str(jax.devices()[0].device_kind), "backend": backend, "jax": jax.__version__,
             "mujoco": mujoco.__version__, "host": platform.node(), "steps": args.steps,
-            "persistent_cache": args.cache}
+            "persistent_cache": args.cache and not args.profile}
     with open(args.out, "w") as f:
         json.dump({"meta": meta, "rows": rows}, f, indent=1)
     print(f"wrote {args.out}")

@@ -14,6 +14,8 @@ wall time means launch or host overhead (few, small kernels), not arithmetic, is
 from __future__ import annotations
 
 import collections
+import contextlib
+import functools
 import glob
 import os
 import re
@@ -31,6 +33,41 @@ _STRUCTURAL = {"while", "body", "cond", "eval_jaxpr", "checkpoint", "remat", "re
 # container instructions: on the CPU their event spans their body's events (double counting)
 _CONTAINERS = ("while", "conditional", "call")
 _META = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*op_name=\"([^\"]+)\"")
+
+
+# MJX pipeline stages that mujoco.mjx names no scope for (its forward.py names fwd_position, fwd_velocity,
+# fwd_actuation, fwd_acceleration, solve and the integrators only): (module, function).
+MJX_STAGES = (("smooth", "kinematics"), ("smooth", "com_pos"), ("smooth", "crb"), ("smooth", "factor_m"),
+              ("smooth", "transmission"), ("smooth", "com_vel"), ("smooth", "rne"), ("smooth", "solve_m"),
+              ("collision_driver", "collision"), ("constraint", "make_constraint"), ("passive", "passive"))
+
+
+@contextlib.contextmanager
+def mjx_stage_scopes():
+    """While tracing inside this context, each MJX stage of `MJX_STAGES` runs under a `jax.named_scope` of
+    its name, so a profile splits physics into kinematics, collision, constraint assembly, the solver, ...
+    (mujoco.mjx's forward pass looks these functions up on their modules at call time, which is what the
+    patch replaces). The functions are restored on exit. Names only: values are unchanged. Trace the program
+    to profile inside the context in a fresh process (JAX caches the traces of MJX's inner jits, so one traced
+    before may lack the scopes, and one traced after may keep them)."""
+    import importlib
+
+    saved = []
+    try:
+        for mod_name, fn_name in MJX_STAGES:
+            mod = importlib.import_module(f"mujoco.mjx._src.{mod_name}")
+            fn = getattr(mod, fn_name)
+            saved.append((mod, fn_name, fn))
+
+            def scoped(*args, _fn=fn, _name=fn_name, **kwargs):
+                with jax.named_scope(_name):
+                    return _fn(*args, **kwargs)
+
+            setattr(mod, fn_name, functools.wraps(fn)(scoped))
+        yield
+    finally:
+        for mod, fn_name, fn in saved:
+            setattr(mod, fn_name, fn)
 
 
 def hlo_op_names(hlo_text: str) -> dict[str, str]:

@@ -14,18 +14,37 @@ import sys
 GL_DEFAULTED = False
 
 
-def _configure() -> None:
+# XLA's CPU backend (jaxlib 0.11 and 0.12) hands dots to the YNNPACK library by default (single small
+# matmuls, "individual_dot", and dot fusions); MJX's many [E, nv, nv]-sized products pay a per-call cost
+# there. With no YNN fusion, on the 2-core CPU at 64 envs: 1.26x the physics steps/s for both benchmark
+# scenes (bench_sim), the same training step. XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=+individual_dot
+# restores XLA's default (any setting of that flag by the user is kept).
+_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
+
+
+def _add_xla_flag(flag: str) -> None:
+    """Append `flag` to XLA_FLAGS unless the user already set that flag (to any value)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if flag.split("=")[0] not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
+
+
+def _jaxlib_version() -> tuple[int, int]:
     try:
-        jaxlib_version = importlib.metadata.version("jaxlib")
-    except importlib.metadata.PackageNotFoundError:
-        jaxlib_version = ""
+        parts = importlib.metadata.version("jaxlib").split(".")
+        return int(parts[0]), int(parts[1])
+    except (importlib.metadata.PackageNotFoundError, ValueError, IndexError):
+        return (0, 0)
+
+
+def _configure() -> None:
+    version = _jaxlib_version()
     # jaxlib 0.10.x runs MJX ~100x slower on the CPU with the fusion emitters; the flag
     # crashes jaxlib 0.11, so it is set only for 0.10.
-    if jaxlib_version.startswith("0.10."):
-        flag = "--xla_cpu_use_fusion_emitters=false"
-        flags = os.environ.get("XLA_FLAGS", "")
-        if flag not in flags:
-            os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
+    if version[:2] == (0, 10):
+        _add_xla_flag("--xla_cpu_use_fusion_emitters=false")
+    elif version >= (0, 11):  # the YNN flag exists from 0.11 (checked in 0.11.2 and 0.12.1)
+        _add_xla_flag(_YNN_FLAG + "=")  # no YNN fusion of any type
 
 
 def _nvidia_present() -> bool:

@@ -69,3 +69,32 @@ def test_variant_overrides_reach_nested_model_keys():
         assert "model.not_a_key" in str(e)
     else:
         raise AssertionError("unknown key accepted")
+
+
+def test_mjx_stage_scopes_name_the_physics_stages_and_restore_mjx():
+    """bench_sim --profile splits physics by MJX stage: inside the context a traced mjx.step carries a name
+    scope per stage (collision, constraint assembly, kinematics, ...; the solver has its own); on exit MJX's
+    functions are restored, and the scopes change no value."""
+    import mujoco
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver, smooth
+
+    xml = """<mujoco><worldbody><geom type="plane" size="1 1 .1"/>
+      <body pos="0 0 .2"><freejoint/><geom type="box" size=".05 .05 .05"/></body></worldbody></mujoco>"""
+    m = mjx.put_model(mujoco.MjModel.from_xml_string(xml))
+    d = mjx.make_data(m)
+    original = (smooth.crb, collision_driver.collision)
+
+    def stages(compiled):
+        names = profile.hlo_op_names(compiled.as_text()).values()
+        return {s for s in ("collision", "make_constraint", "kinematics", "solve")
+                if any(f"/{s}/" in n for n in names)}
+
+    with profile.mjx_stage_scopes():
+        assert smooth.crb is not original[0]
+        inside = jax.jit(lambda d: mjx.step(m, d)).lower(d).compile()
+    assert (smooth.crb, collision_driver.collision) == original
+    assert stages(inside) == {"collision", "make_constraint", "kinematics", "solve"}
+    # (a program traced after the context may keep the names: JAX caches the traces of MJX's inner jits)
+    d1, d2 = jax.jit(lambda d: mjx.step(m, d))(d), inside(d)
+    np.testing.assert_array_equal(np.asarray(d1.qpos), np.asarray(d2.qpos))  # scopes change no value
