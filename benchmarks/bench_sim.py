@@ -138,11 +138,9 @@ def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg, prof
 
             prof = profiling.device_time_breakdown(call, compiled.as_text(), calls=2, depth=3)
             # device ns per env and physics step: what the full / reference ratio is made of
-            prof["ns_per_env_step"] = {s["scope"]: 1e6 * s["ms"] / phys for s in prof["scope_kinds"]}
             row["profile"] = {k: prof[k] for k in ("wall_ms", "device_busy_ms", "kernels_per_call", "warning")}
-            row["profile"]["ns_per_env_step"] = dict(list(prof["ns_per_env_step"].items())[:20])
+            row["profile"]["ns_per_env_step"] = {s["scope"]: 1e6 * s["ms"] / phys for s in prof["scope_kinds"][:20]}
             row["profile"]["ns_per_env_step_total"] = 1e6 * prof["device_busy_ms"] / phys
-            row["profile"]["scopes"] = prof["scope_kinds"][:20]
             print(profiling.format_report(prof, top_scopes=14, top_ops=0), flush=True)
         rows.append(row)
         print(f"[{name}] E={E:5d} compile {compile_s:7.1f} s  {row['steps_per_s']:10.0f} physics steps/s"
