@@ -174,6 +174,45 @@ def test_normalized_positions_and_encodings():
         np.testing.assert_allclose(np.asarray(layers.vaswani_encoding(pos, 8)), ref, atol=1e-12)
 
 
+def test_coord_features_match_float64_reference_and_separate_points_on_a_ray():
+    cfg = model_config()
+    center, scale = cfg.coord_center, cfg.coord_scale
+    xyz = np.random.default_rng(0).uniform([0.1, -0.65, 0.0], [1.0, 0.65, 0.7], size=(5, 7, 3))
+    with jax.enable_x64(True):
+        f = layers.coord_features(jnp.asarray(xyz, jnp.float64), center, scale, 6)
+        assert f.shape == (5, 7, 3 + 36) and f.dtype == jnp.float64
+        np.testing.assert_allclose(np.asarray(f), layers.numpy_coord_features(xyz, center, scale, 6), rtol=0,
+                                   atol=1e-12)
+    # The bug the features fix: at initialisation (zero biases) the raw-coordinate encoder's LN(W xyz) is the
+    # same for every point on a ray from the origin; the Fourier encoder tells them apart.
+    ray = jnp.asarray([[0.3, 0.1, 0.1], [0.6, 0.2, 0.2]], jnp.float32)
+    for enc, same in (({"encoding": "linear"}, True),
+                      ({"encoding": "fourier", "center": center, "scale": scale, "num_freqs": 6}, False)):
+        m = layers.CoordEncoder(16, 8, **enc)
+        out = m.apply(m.init(jax.random.key(0), ray), ray)
+        assert np.allclose(out[0], out[1], atol=1e-5) == same, enc["encoding"]
+
+
+def test_config_without_coord_encoding_loads_as_raw_coordinates():
+    from coil_jax.policy.config import config_from_json, config_to_json, coord_encoder_options
+    c = model_config("tiny")
+    assert coord_encoder_options(c) == {"encoding": "fourier", "center": tuple(c.coord_center),
+                                        "scale": tuple(c.coord_scale), "num_freqs": c.coord_num_freqs}
+    d = c.to_dict()
+    for k in ("coord_encoding", "coord_center", "coord_scale", "coord_num_freqs"):
+        d.pop(k)
+    import json
+    old = config_from_json(json.dumps(d))
+    validate(old)
+    assert coord_encoder_options(old) == {"encoding": "linear"}
+    # the same parameters serve both (the feature width only changes fc0's input size)
+    p_new = init_params(c, jax.random.key(0))
+    p_old = init_params(old, jax.random.key(0))
+    assert p_new["params"]["x_encoder"]["fc0"]["kernel"].shape == (3 + 6 * c.coord_num_freqs, c.encoder_hidden)
+    assert p_old["params"]["x_encoder"]["fc0"]["kernel"].shape == (3, c.encoder_hidden)
+    assert config_from_json(config_to_json(c)).coord_center == tuple(c.coord_center)
+
+
 def test_config_validation():
     c = model_config("tiny")
     c.action_horizon = 7
@@ -192,6 +231,12 @@ def test_config_validation():
     c.attention_impl = "flash"
     with pytest.raises(ValueError, match="attention_impl"):
         validate(c)
+    for field, value in (("coord_encoding", "sine"), ("coord_scale", (0.5, 0.0, 0.5)), ("coord_center", (0.5,)),
+                         ("coord_num_freqs", 40)):
+        c = model_config("tiny")
+        c[field] = value
+        with pytest.raises(ValueError, match=field):
+            validate(c)
     from coil_jax.policy.config import unroll_loops
     c = model_config("tiny")
     assert c.unroll_loops is None and unroll_loops(c) == (jax.default_backend() != "cpu")

@@ -16,6 +16,7 @@ CONV_IMPLS = ("matmul", "lax")
 PRESETS = ("default", "tiny")
 POSITIONAL_ENCODINGS = ("normalized", "absolute")
 ATTENTION_IMPLS = ("flax", "xla", "cudnn")
+COORD_ENCODINGS = ("fourier", "linear")  # coil_jax.policy.layers.coord_features
 DTYPES = ("float32", "bfloat16")
 
 
@@ -42,6 +43,15 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.num_context_tokens = 64  # point-cloud tokens after farthest-point sampling
     c.knn_k = 16  # neighbours max-pooled into each point-cloud token
     c.pe_num_freqs = 8  # normalised PE: sin/cos(2^i * pi * s), i < pe_num_freqs (2^7 pi separates 1/63)
+    # What the coordinate encoders see (layers.coord_features): "fourier" = (xyz - coord_center) / coord_scale
+    # with sin/cos(2^i pi p), i < coord_num_freqs; "linear" = raw xyz (checkpoints written before the option:
+    # a config without the key loads as "linear"). Default centre / scale: the point-cloud crop's box
+    # (coil_jax.spec.POINT_CLOUD_CROP), so the workspace maps to about [-1, 1]^3; finest period 2^-5 of the
+    # half-size, ~2 cm in x at 6 frequencies.
+    c.coord_encoding = "fourier"
+    c.coord_center = (0.55, 0.0, 0.35)
+    c.coord_scale = (0.45, 0.65, 0.35)
+    c.coord_num_freqs = 6
 
     # Ablations (evaluation issue).
     c.spatio_temporal = True  # False: separate temporal / spatial encoders + pooled point encoder, no cross-attn
@@ -122,6 +132,18 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError(f"dtype must be one of {DTYPES}, got {c.dtype!r}")
     if c.get("unroll_loops", False) not in (True, False, None):
         raise ValueError(f"unroll_loops must be True, False or None (auto), got {c.unroll_loops!r}")
+    enc = c.get("coord_encoding", "linear")
+    if enc not in COORD_ENCODINGS:
+        raise ValueError(f"coord_encoding must be one of {COORD_ENCODINGS}, got {enc!r}")
+    if enc == "fourier":
+        for name in ("coord_center", "coord_scale"):
+            v = tuple(c.get(name) or ())
+            if len(v) != 3:
+                raise ValueError(f"{name}: expected 3 numbers (x, y, z, metres), got {v!r}")
+        if min(c.coord_scale) <= 0:
+            raise ValueError(f"coord_scale: expected 3 positive numbers, got {tuple(c.coord_scale)!r}")
+        if not 0 <= int(c.coord_num_freqs) <= 16:
+            raise ValueError(f"coord_num_freqs must be in [0, 16], got {c.coord_num_freqs!r}")
     impl = c.get("attention_impl", "flax")
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
@@ -138,6 +160,16 @@ def validate(c: ml_collections.ConfigDict) -> None:
             raise ValueError(f"unet_down_dims entry {d} must be divisible by unet_n_groups ({c.unet_n_groups})")
     if c.h_max < 2 or c.k_max < 1:
         raise ValueError(f"need h_max >= 2 and k_max >= 1, got h_max={c.h_max}, k_max={c.k_max}")
+
+
+def coord_encoder_options(c) -> dict:
+    """The coordinate encoders' keyword arguments (layers.CoordEncoder) from a model config; a config
+    written before `coord_encoding` existed gets the raw coordinates it was trained with."""
+    enc = c.get("coord_encoding", "linear")
+    if enc == "linear":
+        return {"encoding": "linear"}
+    return {"encoding": enc, "center": tuple(float(v) for v in c.coord_center),
+            "scale": tuple(float(v) for v in c.coord_scale), "num_freqs": int(c.coord_num_freqs)}
 
 
 def spec_limits(c) -> tuple[int, int]:

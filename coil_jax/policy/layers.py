@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from coil_jax.policy.config import COORD_ENCODINGS
+
 Dtype = Any
 
 
@@ -70,15 +72,53 @@ def numpy_nerf_encoding(s, num_freqs: int):
     return np.concatenate([np.sin(ang), np.cos(ang)], axis=-1)
 
 
+def coord_features(xyz, center, scale, num_freqs: int):
+    """Fourier features of workspace-normalised coordinates: [..., 3] -> [..., 3 + 6 * num_freqs].
+
+    p = (xyz - center) / scale (about [-1, 1] over the workspace), then [p, sin(2^i pi p), cos(2^i pi p)],
+    i < num_freqs. Why not the raw coordinates: the encoder's first layer is bias-free at initialisation
+    and followed by a LayerNorm, so LN(W xyz) is invariant to scaling xyz: every point on a ray from the
+    origin (the robot base) got the same feature, and the bias had to learn depth back. The features are
+    also what lets a small MLP resolve millimetres (Tancik et al. 2020, Fourier features).
+    """
+    p = (xyz - jnp.asarray(center, xyz.dtype)) / jnp.asarray(scale, xyz.dtype)
+    if num_freqs <= 0:
+        return p
+    ang = p[..., None, :] * ((2.0 ** jnp.arange(num_freqs, dtype=xyz.dtype)) * jnp.pi)[:, None]  # [..., F, 3]
+    ang = ang.reshape(ang.shape[:-2] + (3 * num_freqs,))
+    return jnp.concatenate([p, jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+def numpy_coord_features(xyz, center, scale, num_freqs: int):
+    """float64 numpy reference of `coord_features` (used by tests)."""
+    p = (np.asarray(xyz, np.float64) - np.asarray(center, np.float64)) / np.asarray(scale, np.float64)
+    ang = np.concatenate([p * (2.0 ** i) * np.pi for i in range(num_freqs)], axis=-1)
+    return np.concatenate([p, np.sin(ang), np.cos(ang)], axis=-1)
+
+
 class CoordEncoder(nn.Module):
-    """Shared per-point MLP on 3D coordinates: [..., 3] -> [..., out_dim] (same weights for every point)."""
+    """Shared per-point MLP on 3D coordinates: [..., 3] -> [..., out_dim] (same weights for every point).
+
+    encoding: "fourier" (`coord_features` of the coordinates normalised by center / scale) or "linear"
+    (the raw coordinates, as checkpoints written before the option; see `coord_features` for why not).
+    """
     hidden: int
     out_dim: int
     dtype: Dtype = jnp.float32
+    encoding: str = "linear"
+    center: tuple = (0.0, 0.0, 0.0)
+    scale: tuple = (1.0, 1.0, 1.0)
+    num_freqs: int = 0
 
     @nn.compact
     def __call__(self, xyz):
-        h = nn.Dense(self.hidden, dtype=self.dtype, name="fc0")(xyz.astype(self.dtype))
+        if self.encoding == "fourier":
+            x = coord_features(xyz.astype(jnp.float32), self.center, self.scale, self.num_freqs)
+        elif self.encoding == "linear":
+            x = xyz
+        else:
+            raise ValueError(f"coord_encoding must be one of {COORD_ENCODINGS}, got {self.encoding!r}")
+        h = nn.Dense(self.hidden, dtype=self.dtype, name="fc0")(x.astype(self.dtype))
         h = nn.gelu(nn.LayerNorm(dtype=self.dtype, name="ln0")(h))
         h = nn.Dense(self.hidden, dtype=self.dtype, name="fc1")(h)
         h = nn.gelu(nn.LayerNorm(dtype=self.dtype, name="ln1")(h))

@@ -20,7 +20,7 @@ import ml_collections
 import numpy as np
 
 from coil_jax.policy import layers
-from coil_jax.policy.config import unroll_loops, validate
+from coil_jax.policy.config import coord_encoder_options, unroll_loops, validate
 from coil_jax.policy.pointcloud_tokens import tokenize
 from coil_jax.policy.types import Observation, SpecBatch, check_batch
 from coil_jax.policy.unet import ConditionalUnet1D
@@ -79,9 +79,10 @@ class COILPolicy(nn.Module):
         validate(c)
         dt = _dtype(c)
         D = c.embed_dim
-        self.x_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt)
-        self.u_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt)
-        self.c_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt)
+        enc = coord_encoder_options(c)
+        self.x_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
+        self.u_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
+        self.c_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
         self.step_pe_proj = nn.Dense(D, dtype=dt)
         self.current_embed = self.param("current_embed", nn.initializers.normal(0.02), (D,))
         self.proprio_encoder = layers.Mlp(D, D, dt)
