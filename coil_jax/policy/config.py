@@ -46,8 +46,8 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     # What the coordinate encoders see (layers.coord_features): "fourier" = (xyz - coord_center) / coord_scale
     # with sin/cos(2^i pi p), i < coord_num_freqs; "linear" = raw xyz (checkpoints written before the option:
     # a config without the key loads as "linear"). Default centre / scale: the point-cloud crop's box
-    # (coil_jax.spec.POINT_CLOUD_CROP), so the workspace maps to about [-1, 1]^3; finest period 2^-5 of the
-    # half-size, ~2 cm in x at 6 frequencies.
+    # (coil_jax.spec.POINT_CLOUD_CROP), so the workspace maps to about [-1, 1]^3; the finest period is 1/16 of
+    # the half-size at 6 frequencies (~3 cm in x).
     c.coord_encoding = "fourier"
     c.coord_center = (0.55, 0.0, 0.35)
     c.coord_scale = (0.45, 0.65, 0.35)
