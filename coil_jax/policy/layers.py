@@ -84,9 +84,9 @@ def coord_features(xyz, center, scale, num_freqs: int):
     p = (xyz - jnp.asarray(center, xyz.dtype)) / jnp.asarray(scale, xyz.dtype)
     if num_freqs <= 0:
         return p
-    ang = p[..., None, :] * ((2.0 ** jnp.arange(num_freqs, dtype=xyz.dtype)) * jnp.pi)[:, None]  # [..., F, 3]
-    ang = ang.reshape(ang.shape[:-2] + (3 * num_freqs,))
-    return jnp.concatenate([p, jnp.sin(ang), jnp.cos(ang)], axis=-1)
+    enc = nerf_encoding(p, num_freqs).reshape(p.shape + (2, num_freqs))  # [..., 3 (xyz), 2 (sin, cos), F]
+    enc = jnp.moveaxis(enc, -3, -1).reshape(p.shape[:-1] + (6 * num_freqs,))  # sin, cos blocks; xyz fastest
+    return jnp.concatenate([p, enc], axis=-1)
 
 
 def numpy_coord_features(xyz, center, scale, num_freqs: int):
