@@ -439,6 +439,84 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
         assert frames.shape[0] == 2 and frames.shape[-1] == 3 and frames[0].std() > 10
 
 
+def test_task_demos_are_the_oracles_rollouts_in_the_dataset_schema(evaluators, tmp_path):
+    """coil_jax.eval.demos: the oracle's successful rollouts, observed as the collector observes, train-ready."""
+    import os
+
+    import mujoco
+
+    from coil_jax.data import dataset as ds
+    from coil_jax.data import render
+    from coil_jax.eval import demos
+    from coil_jax.spec.spec import POINT_CLOUD_CROP
+    from coil_jax.train.sampler import Sampler
+
+    cfg = demos.default_config()
+    cfg.tasks, cfg.out_dir = ("pick_place", "sweeping"), str(tmp_path / "d")
+    cfg.num_envs, cfg.num_shards, cfg.points_every = 3, 1, 2
+    with pytest.raises(ValueError, match="points_every: expected an integer >= 1"):
+        demos.DemoCollector(_with(cfg, points_every=0))
+    with pytest.raises(ValueError, match="tasks: expected names from .* got 'folding'"):
+        demos.DemoCollector(_with(cfg, tasks=("pick_place,folding",)))
+    # --config.tasks=pick_place,place_beside arrives as one comma-separated name
+    assert demos.task_list(_with(cfg, tasks=("pick_place, place_beside",))) == ("pick_place", "place_beside")
+    writer = demos.collect_demos(cfg, progress=False)
+    d = ds.Dataset(cfg.out_dir)  # validates the schema
+    a = d.load_shard(0)
+    info = writer.meta["shards"][0]["info"]
+    assert info["attempts"] == {"random_6dof": 3} and d.num_episodes == info["success"]["random_6dof"] >= 2
+    # shard 0 is pick_place's (120 frames), padded with its last frame to sweeping's 140
+    assert d.metadata["demos"]["tasks"] == ["pick_place", "sweeping"] and d.dims["M"] == 48 and d.dims["T"] == 140
+    assert (a["length"] == 120).all() and (a["primitive"] == 0).all()
+    for k in ("actions", "keypoints", "qpos", "points"):
+        np.testing.assert_array_equal(a[k][:, 120:], np.repeat(a[k][:, 119:120], 20, 1))
+    a = {k: (v[:, :120] if ds.ALL_FIELDS[k].shape[1:2] == ("T",) else v) for k, v in a.items()}
+    # the same scenes and plans as the evaluator's oracle without observations: the same actions and tracks
+    ev = _evaluator(evaluators, "pick_place")
+    batch = ev.make_batch(demos.shard_seed(cfg.seed, 0), 3)
+    oracle = ev.run_oracle(batch)
+    keep = np.nonzero(oracle["success"])[0]
+    np.testing.assert_allclose(a["actions"], oracle["actions"][keep], atol=1e-5)
+    np.testing.assert_allclose(a["keypoints"], oracle["keypoints"][keep], atol=1e-5)
+    np.testing.assert_array_equal(a["seed"], batch.params.seed[keep])
+    # demo scenes are not evaluation scenes (evaluation batch seeds are 1000 * seed + i)
+    assert not np.isin(a["seed"], ev.make_batch(0, 3).params.seed).any()
+    # proprioception against MuJoCo's kinematics at the recorded qpos (positions lag qpos by one substep)
+    for e in range(d.num_episodes):
+        m = render.episode_model(ev.env.mj_model, ev.env.rows, {k: a[ds.SCENE_PREFIX + k] for k in ds.SCENE_ROW_FIELDS},
+                                 e)
+        md = mujoco.MjData(m)
+        for t in (0, 60, 119):
+            md.qpos[:] = a["qpos"][e, t]
+            mujoco.mj_kinematics(m, md)
+            np.testing.assert_allclose(md.site_xpos[ev.tcp_site] - md.xpos[ev.base_body], a["tcp_pose"][e, t, :3],
+                                       atol=2e-3)
+            q = np.empty(4)
+            mujoco.mju_mat2Quat(q, md.site_xmat[ev.tcp_site])
+            assert abs(abs(q @ a["tcp_pose"][e, t, 3:]) - 1) < 1e-3
+    np.testing.assert_array_equal(a["joint_pos"], a["qpos"][..., :7])
+    # the clouds: held for points_every frames, inside the crop, and the carrot is lifted in them
+    np.testing.assert_array_equal(a["points"][:, 1], a["points"][:, 0])
+    assert not np.array_equal(a["points"][:, 2], a["points"][:, 0])
+    p, mk = a["points"].astype(np.float32), a["points_mask"]
+    assert mk.mean() > 0.9
+    assert (p[mk] >= np.asarray(POINT_CLOUD_CROP.lo) - 1e-3).all() and (p[mk] <= np.asarray(POINT_CLOUD_CROP.hi) + 1e-3).all()
+    assert 0.2 < a["visibility"].any(-1).mean() < 1.0
+    # the trainer's sampler reads it
+    b = Sampler.from_dataset(cfg.out_dir, batch_size=4, action_horizon=16, seed=0).batch(0)
+    assert b["points"].shape == (4, 1024, 3) and b["actions"].shape == (4, 16, 10)
+    # a rerun resumes: nothing is rolled out again
+    before = os.path.getmtime(os.path.join(cfg.out_dir, "shard_00000.npz"))
+    demos.collect_demos(cfg, progress=False)
+    assert os.path.getmtime(os.path.join(cfg.out_dir, "shard_00000.npz")) == before
+
+
+def _with(cfg, **kw):
+    c = cfg.copy_and_resolve_references()
+    c.update(kw)
+    return c
+
+
 # ---------------------------------------------------------------------------------------------- ablation
 @pytest.mark.slow
 def test_ablate_small_pipeline_and_resumability(tmp_path):

@@ -95,6 +95,30 @@ def default_config() -> ml_collections.ConfigDict:
     return c
 
 
+# --------------------------------------------------------------------------------------------------- metadata
+
+def env_scene_metadata(env) -> dict:
+    """metadata['scene'] of a coil_jax.sim.Env: the template (its SceneConfig) and the randomised row ids
+    (dataset.scene_metadata)."""
+    r = env.rows
+    return ds.scene_metadata(dataclasses.asdict(env.scene_config), env.mj_model.nq,
+                             {"geom": r.geom, "body": r.body, "subtree": r.subtree, "dof": r.dof})
+
+
+def camera_metadata(cams) -> dict:
+    """metadata['cameras'] of franka_scene.cameras.make_cameras: size, intrinsics, base-frame extrinsics."""
+    return {c.name: {"width": c.width, "height": c.height, "K": c.K.tolist(), "T_base_cam": c.T_base_cam.tolist(),
+                     "convention": "OpenCV (x right, y down, z fwd)"} for c in cams}
+
+
+def asset_metadata() -> dict:
+    """metadata's asset and slot names (asset_kind and keypoint_slot index them)."""
+    from franka_scene import assets as A
+    from franka_scene import scene as scene_lib
+    return {"asset_names": list(getattr(A, "KIND_NAMES", [])),
+            "slot_names": [f"obj{i}" for i in range(scene_lib.N_OBJ)] + [f"cont{j}" for j in range(scene_lib.N_CONT)]}
+
+
 # --------------------------------------------------------------------------------------------------- control
 
 def _make_controller(env, cfg):
@@ -169,24 +193,16 @@ class Collector:
 
     # ------------------------------------------------------------------ metadata
     def scene_metadata(self) -> dict:
-        """metadata['scene']: the template (its SceneConfig) and the randomised row ids (dataset.scene_metadata)."""
-        r = self.env.rows
-        return ds.scene_metadata(dataclasses.asdict(self.env.scene_config), self.env.mj_model.nq,
-                                 {"geom": r.geom, "body": r.body, "subtree": r.subtree, "dof": r.dof})
+        return env_scene_metadata(self.env)
 
     def dims(self) -> dict:
         return {"T": int(self.T), "N": int(self.cfg.num_points), "M": int(self.cfg.num_keypoints),
                 "C": len(self.cams), "S": int(self.scene_lib.N_SLOT), **ds.scene_dims(self.scene_metadata())}
 
     def metadata(self) -> dict:
-        from franka_scene import assets as A
-        cams = {c.name: {"width": c.width, "height": c.height, "K": c.K.tolist(),
-                         "T_base_cam": c.T_base_cam.tolist(), "convention": "OpenCV (x right, y down, z fwd)"}
-                for c in self.cams}
-        return ds.make_metadata(self.dims(), cameras=cams, config=self.cfg.to_dict(), seed=self.cfg.seed, extra={
-            "asset_names": list(getattr(A, "KIND_NAMES", [])),
-            "slot_names": [f"obj{i}" for i in range(self.scene_lib.N_OBJ)] +
-                          [f"cont{j}" for j in range(self.scene_lib.N_CONT)],
+        return ds.make_metadata(self.dims(), cameras=camera_metadata(self.cams), config=self.cfg.to_dict(),
+                                seed=self.cfg.seed, extra={
+            **asset_metadata(),
             "ctrl_dt": float(self.cfg.sim.ctrl_dt), "points_every": int(self.cfg.points_every),
             "primitives": ["random_6dof", "tool_use"],
             "episode_length": {"random_6dof": int(self.lengths[0]), "tool_use": int(self.lengths[1])},

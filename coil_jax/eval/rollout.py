@@ -137,7 +137,7 @@ class Evaluator:
                                        **pointcloud.roi_options(config.roi_cells, config.roi_rays))
         self.slot_body = jnp.asarray(self.env.layout.slot_body_ids, jnp.int32)
         self.length = int(config.episode_length or self.task.length)
-        self._oracle = jax.jit(self._oracle_impl)
+        self._oracle = jax.jit(self._oracle_impl, static_argnames=("observe", "points_every"))
         self._policy_cache: dict = {}
 
     # ------------------------------------------------------------------ host
@@ -167,6 +167,20 @@ class Evaluator:
         q = d.qpos
         return jnp.concatenate([q[:7], (q[7] + q[8])[None], tcp_pos, tcp_rot[:, 0], tcp_rot[:, 1]])
 
+    def _visibility(self, st, kp):
+        """One env: kp [M, 3] -> [M, C] bool, per camera inside the image and not occluded."""
+        cfg = self.config
+        return labels_lib.visibility(self.env.model_for(st.scene), st.data, kp, K=self.K, T_base_cam=self.T_base_cam,
+                                     width=cfg.camera_width, height=cfg.camera_height, base_body=self.base_body,
+                                     tol=cfg.visibility_tol)
+
+    def _point_cloud(self, state, key):
+        """Batched: -> points [E, N, 3], mask [E, N] (the policy's fused, cropped cloud)."""
+        def one(st, k):
+            return pointcloud.point_cloud(self.env.model_for(st.scene), st.data, k, self.rig)
+
+        return jax.vmap(one)(state, jax.random.split(key, state.nan.shape[0]))
+
     def _control(self, state, action):
         """Batched: action [E, 10] (base frame) -> next state, through the collector's DLS IK controller
         (the same action -> ctrl map the training data was generated with)."""
@@ -176,9 +190,12 @@ class Evaluator:
         return jax.vmap(one)(state, action)
 
     # ------------------------------------------------------------------ oracle
-    def _oracle_impl(self, state, lab, info, key):
+    def _oracle_impl(self, state, lab, info, key, observe=False, points_every=1):
+        """observe: also record what the policy observes (proprio, per-camera visibility of the dense keypoints,
+        the point cloud every `points_every`-th frame, held in between), for demonstrations (eval.demos)."""
         td = self.task
         E = state.nan.shape[0]
+        k_obs = jax.random.fold_in(key, 1)  # the plans keep `key` (same oracle as without observe)
 
         def init_one(st, lb, inf, k):
             slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
@@ -188,23 +205,32 @@ class Evaluator:
 
         plan, start = jax.vmap(init_one)(state, lab, info, jax.random.split(key, E))
         mon = jax.vmap(lambda _: tasks_lib.init_monitor())(jnp.arange(E))
+        cloud = self._point_cloud(state, jax.random.fold_in(k_obs, 0)) if observe else None
 
         def body(carry, t):
-            state, plan, mon = carry
+            state, plan, mon, cloud = carry
 
             def one(st, pl, mn, lb, inf, s0):
                 slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
                 kp = self._keypoints(st.data, inf["kp_slot"], inf["kp_local"])
-                act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tr.mat_to_quat(tcp_rot), slot_pos, slot_rot,
-                                                   lb)
+                tcp_quat = tr.mat_to_quat(tcp_rot)
+                act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tcp_quat, slot_pos, slot_rot, lb)
                 mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb)
-                return act, pl, mn, kp, tcp_pos
+                obs = {}
+                if observe:  # joint positions and the opening are qpos's (recorded either way)
+                    obs = {"tcp_pose": jnp.concatenate([tcp_pos, tcp_quat]), "visibility": self._visibility(st, kp)}
+                return act, pl, mn, kp, tcp_pos, obs
 
-            act, plan, mon, kp, tcp = jax.vmap(one)(state, plan, mon, lab, info, start)
+            act, plan, mon, kp, tcp, obs = jax.vmap(one)(state, plan, mon, lab, info, start)
+            if observe:
+                cloud = jax.lax.cond(t % points_every == 0,
+                                     lambda: self._point_cloud(state, jax.random.fold_in(k_obs, t + 1)), lambda: cloud)
+                obs.update(points=cloud[0].astype(jnp.float16), points_mask=cloud[1])
             state = self._control(state, act)
-            return (state, plan, mon), {"keypoints": kp, "tcp": tcp, "actions": act, "qpos": state.data.qpos}
+            return (state, plan, mon, cloud), {"keypoints": kp, "tcp": tcp, "actions": act, "qpos": state.data.qpos,
+                                               **obs}
 
-        (state, plan, mon), rec = jax.lax.scan(body, (state, plan, mon), jnp.arange(self.length))
+        (state, plan, mon, _), rec = jax.lax.scan(body, (state, plan, mon, cloud), jnp.arange(self.length))
         rec = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rec)
         ok, parts = self._success(state, mon, lab, info, start)
         return rec, ok, parts, plan["grasp_ok"]
@@ -218,14 +244,17 @@ class Evaluator:
 
         return jax.vmap(one)(state, mon, lab, info, start)
 
-    def run_oracle(self, batch: Batch, key=None) -> dict:
-        """Oracle rollout. Returns numpy: keypoints [E, T, M, 3] (ground truth; plus the final frame), tcp
+    def run_oracle(self, batch: Batch, key=None, observe: bool = False, points_every: int = 1) -> dict:
+        """Oracle rollout. Returns numpy: keypoints [E, T, M, 3] (ground truth), tcp
         [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before its action, like
         keypoints) and qpos_end [E, nq] (after the last action), gripper [E, T] (the opening at frame t, m),
-        length [E], kp_slot [E, M], success [E], parts."""
+        length [E], kp_slot [E, M], success [E], parts. With observe, also what the policy sees at frame t:
+        tcp_pose [E, T, 7] (pos + wxyz), visibility [E, T, M, C], points [E, T, N, 3] float16 and points_mask [E, T, N] (cast every `points_every`-th frame,
+        held in between: the collector's convention)."""
         key = jax.random.key(batch.seed + 1) if key is None else key
         t0 = time.perf_counter()
-        rec, ok, parts, grasp_ok = self._oracle(batch.state, batch.lab, batch.info, key)
+        rec, ok, parts, grasp_ok = self._oracle(batch.state, batch.lab, batch.info, key, observe=observe,
+                                                points_every=int(points_every))
         out = _align_qpos(jax.tree_util.tree_map(np.asarray, rec), batch)
         out["gripper"] = out["qpos"][..., 7] + out["qpos"][..., 8]  # finger joints: the opening (proprio[7])
         out["success"] = np.asarray(ok)
@@ -256,11 +285,7 @@ class Evaluator:
         kp_slot = jnp.take_along_axis(info["kp_slot"], kp_idx, 1)
         kp_local = jnp.take_along_axis(info["kp_local"], kp_idx[..., None], 1)
 
-        def vis_one(st, kp):
-            m = self.env.model_for(st.scene)
-            return labels_lib.visibility(m, st.data, kp, K=self.K, T_base_cam=self.T_base_cam,
-                                         width=cfg.camera_width, height=cfg.camera_height, base_body=self.base_body,
-                                         tol=cfg.visibility_tol)
+        vis_one = self._visibility
 
         def start_one(st):
             slot_pos, _, _, _ = self._poses(st.data)
