@@ -113,6 +113,7 @@ class DemoCollector:
         """(arrays of the oracle's successful episodes in the dataset schema, info with the counts)."""
         ev = self.evs[self.tasks[shard % len(self.tasks)]]
         td = ev.task
+        prim = int(td.name == "sweeping")  # the dataset's primitive id: sweeping is tool use
         t0 = time.perf_counter()
         batch = ev.make_batch(shard_seed(self.cfg.seed, shard), int(self.cfg.num_envs))
         rec = ev.run_oracle(batch, observe=True, points_every=int(self.cfg.points_every))
@@ -136,7 +137,7 @@ class DemoCollector:
             "gripper": (qpos[..., 7] + qpos[..., 8])[..., None],
             "tcp_pose": frames(rec["tcp_pose"]).astype(np.float32),
             "actions": frames(rec["actions"]).astype(np.float32),
-            "primitive": np.full(n, int(td.name == "sweeping"), np.int32),
+            "primitive": np.full(n, prim, np.int32),
             "asset_kind": np.asarray(params.asset_kind, np.int32)[keep],
             "seed": np.asarray(params.seed, np.int64)[keep],
             "target_slot": np.full(n, td.obj, np.int32),
@@ -144,8 +145,8 @@ class DemoCollector:
             "qpos": qpos,
             **{ds.SCENE_PREFIX + k: np.asarray(batch.scene.fields[k], np.float32)[keep] for k in ds.SCENE_ROW_FIELDS},
         }
-        prim = PRIMITIVE_NAMES[int(td.name == "sweeping")]
-        info = {"task": td.name, "attempts": {prim: int(batch.num_envs)}, "success": {prim: n},
+        name = PRIMITIVE_NAMES[prim]
+        info = {"task": td.name, "attempts": {name: int(batch.num_envs)}, "success": {name: n},
                 "time_s": time.perf_counter() - t0,
                 "failures": {k: int(np.sum(~np.asarray(v, bool))) for k, v in rec["parts"].items()
                              if np.asarray(v).dtype == bool and k != "nan"}}
