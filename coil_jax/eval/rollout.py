@@ -191,8 +191,9 @@ class Evaluator:
 
     # ------------------------------------------------------------------ oracle
     def _oracle_impl(self, state, lab, info, key, observe=False, points_every=1):
-        """observe: also record what the policy observes (proprio, per-camera visibility of the dense keypoints,
-        the point cloud every `points_every`-th frame, held in between), for demonstrations (eval.demos)."""
+        """observe: also record what the policy observes (the TCP pose, per-camera visibility of the dense
+        keypoints, the point cloud every `points_every`-th frame, held in between), for demonstrations
+        (eval.demos)."""
         td = self.task
         E = state.nan.shape[0]
         k_obs = jax.random.fold_in(key, 1)  # the plans keep `key` (same oracle as without observe)
@@ -205,7 +206,9 @@ class Evaluator:
 
         plan, start = jax.vmap(init_one)(state, lab, info, jax.random.split(key, E))
         mon = jax.vmap(lambda _: tasks_lib.init_monitor())(jnp.arange(E))
-        cloud = self._point_cloud(state, jax.random.fold_in(k_obs, 0)) if observe else None
+        # The scan casts at t = 0; the carry only needs the cloud's shape before that.
+        cloud = (jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype),
+                                        jax.eval_shape(self._point_cloud, state, k_obs)) if observe else None)
 
         def body(carry, t):
             state, plan, mon, cloud = carry
@@ -249,8 +252,8 @@ class Evaluator:
         [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before its action, like
         keypoints) and qpos_end [E, nq] (after the last action), gripper [E, T] (the opening at frame t, m),
         length [E], kp_slot [E, M], success [E], parts. With observe, also what the policy sees at frame t:
-        tcp_pose [E, T, 7] (pos + wxyz), visibility [E, T, M, C], points [E, T, N, 3] float16 and points_mask [E, T, N] (cast every `points_every`-th frame,
-        held in between: the collector's convention)."""
+        tcp_pose [E, T, 7] (pos + wxyz), visibility [E, T, M, C], points [E, T, N, 3] float16 and points_mask
+        [E, T, N] (cast every `points_every`-th frame, held in between: the collector's convention)."""
         key = jax.random.key(batch.seed + 1) if key is None else key
         t0 = time.perf_counter()
         rec, ok, parts, grasp_ok = self._oracle(batch.state, batch.lab, batch.info, key, observe=observe,
@@ -304,13 +307,12 @@ class Evaluator:
             state, trk, trk_pts, mon = carry
             kc = jax.random.fold_in(key, c)
 
-            def obs_one(st, k):
-                m = self.env.model_for(st.scene)
-                pts, mask = pointcloud.point_cloud(m, st.data, k, self.rig)
+            def proprio_one(st):
                 _, _, tcp_pos, tcp_rot = self._poses(st.data)
-                return pts, mask, self._proprio(st.data, tcp_pos, tcp_rot)
+                return self._proprio(st.data, tcp_pos, tcp_rot)
 
-            pts, mask, proprio = jax.vmap(obs_one)(state, jax.random.split(jax.random.fold_in(kc, 0), E))
+            pts, mask = self._point_cloud(state, jax.random.fold_in(kc, 0))
+            proprio = jax.vmap(proprio_one)(state)
             from coil_jax.policy.types import Observation
             obs = Observation(points=pts, points_mask=mask, keypoints=trk_pts, proprio=proprio)
             keys = jax.random.split(jax.random.fold_in(kc, 1), E)
