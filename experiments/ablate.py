@@ -3,6 +3,8 @@ each evaluated on `episodes` episodes per granularity (Sparse, Medium, Dense) of
 
     python -m experiments.ablate --config=experiments/configs/ablate_small.py      # CPU, minutes
     python -m experiments.ablate --config=experiments/configs/ablate_full.py       # GPU machine
+    python -m experiments.ablate --config=experiments/configs/ablate_demos.py      # CPU, ~1 h a variant, on
+                                                                                   # one task's oracle demos
 
 Resumable: a variant whose checkpoint already reached train.num_steps is not retrained (an unfinished one
 resumes from its last checkpoint), and a (variant, granularity) whose results JSON exists is not

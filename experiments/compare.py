@@ -41,7 +41,7 @@ NAMES = {"ee_path_2d": "RT-Trajectory", "heuristic_flow": "General-Flow", "objec
          "coil": "COIL (Ours)"}
 METHODS = tuple(NAMES)
 TASK_NAMES = {"pick_place": "Pick-and-Place", "sweeping": "Sweeping", "place_beside": "Place-Beside",
-              "folding": "Folding"}
+              "place_front": "Place-Front", "folding": "Folding"}
 DENSE_ONLY = {"heuristic_flow"}
 
 # Paper Table 1 (real robot, 10 episodes per cell; Folding is not simulated here, Place-Beside is not in it).

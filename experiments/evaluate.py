@@ -18,8 +18,10 @@ import os
 
 from absl import app, flags
 
+from coil_jax.eval import tasks as tasks_lib
+
 _CKPT = flags.DEFINE_string("checkpoint", None, "checkpoint directory (or 'random')", required=True)
-_TASK = flags.DEFINE_enum("task", "sweeping", ["sweeping", "pick_place", "place_beside"], "evaluation task")
+_TASK = flags.DEFINE_enum("task", "sweeping", list(tasks_lib.TASKS), "evaluation task")
 _GRAN = flags.DEFINE_string("granularity", "sparse", "sparse|medium|dense|sparse_real|medium_real|dense_real|all")
 _EPISODES = flags.DEFINE_integer("episodes", 100, "episodes per granularity")
 _NUM_ENVS = flags.DEFINE_integer("num_envs", 10, "episodes per compiled batch")

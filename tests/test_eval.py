@@ -347,7 +347,7 @@ def _evaluator(evaluators, task):
     return cache[task]
 
 
-@pytest.mark.parametrize("task", ["sweeping", "pick_place", "place_beside"])
+@pytest.mark.parametrize("task", ["sweeping", "pick_place", "place_beside", "place_front"])
 def test_oracle_succeeds_on_most_episodes(evaluators, task):
     ev = _evaluator(evaluators, task)
     batch = ev.make_batch(seed=0, num_envs=3)
@@ -373,17 +373,20 @@ def ev_success_now(ev, td, st, lb, goal):
 
 
 class _Replay:
-    """Replays recorded actions open loop (a policy with takes_step)."""
+    """Replays the actions given as `extra` ([E, T, 10]) open loop (a policy with takes_step); blind to its
+    observation and spec. One instance serves every test (one compiled rollout per evaluator)."""
 
     takes_step = True
 
-    def __init__(self, actions, horizon):
-        self.actions = jnp.asarray(actions)  # [E, T, 10]
+    def __init__(self, horizon):
         self.horizon = horizon
 
-    def __call__(self, obs, spec, keys, t, extra=None):
-        idx = jnp.clip(t + jnp.arange(self.horizon), 0, self.actions.shape[1] - 1)
-        return self.actions[:, idx]
+    def __call__(self, obs, spec, keys, t, extra):
+        idx = jnp.clip(t + jnp.arange(self.horizon), 0, extra.shape[1] - 1)
+        return extra[:, idx]
+
+
+_REPLAY = _Replay(8)
 
 
 def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking_error(evaluators, tmp_path):
@@ -391,7 +394,7 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
     batch = ev.make_batch(seed=0, num_envs=3)
     oracle = ev.run_oracle(batch)
     specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "medium")
-    res = ev.run_policy(batch, _Replay(oracle["actions"], 8), specs)
+    res = ev.run_policy(batch, _REPLAY, specs, extra=jnp.asarray(oracle["actions"]))
     np.testing.assert_array_equal(res["success"], oracle["success"])
     ok = res["success"]
     assert ok.any()
@@ -437,6 +440,47 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
         path = save_video(str(tmp_path / "ep0.gif"), res, 0, stride=ev.length // 2, env=ev.env, camera="cam_left")
         frames = iio.imread(path)
         assert frames.shape[0] == 2 and frames.shape[-1] == 3 and frames[0].std() > 10
+
+
+def test_place_front_shares_pick_place_scenes_so_only_the_spec_tells_the_tasks_apart(evaluators):
+    """place_front: pick_place's scenes and keypoints, another goal; a spec-blind policy cannot tell them apart."""
+    from coil_jax.eval import tasks
+
+    pp, pf = _evaluator(evaluators, "pick_place"), _evaluator(evaluators, "place_front")
+    bp, bf = pp.make_batch(seed=0, num_envs=3), pf.make_batch(seed=0, num_envs=3)
+    for f in ("qpos", "active", "asset_kind", "surface_points", "geom_size", "seed"):
+        np.testing.assert_array_equal(getattr(bp.params, f), getattr(bf.params, f), err_msg=f)
+    for k in ("kp_slot", "kp_local"):
+        np.testing.assert_array_equal(bp.info[k], bf.info[k], err_msg=k)
+    np.testing.assert_array_equal(bp.state.data.qpos, bf.state.data.qpos)  # settled alike
+    # the goals: inside the bin (at its wall top) vs on the table 6 cm beyond its -x wall, in the bin's frame
+    gp, gf = np.asarray(bp.info["goal"]), np.asarray(bf.info["goal"])
+    adr = pp.env.layout.slot_qpos_adr[tasks.CONT0]
+    bin_xy, bin_quat = bp.params.qpos[:, adr:adr + 2], bp.params.qpos[:, adr + 3:adr + 7]
+    yaw = 2 * np.arctan2(bin_quat[:, 3], bin_quat[:, 0])  # the bins are only yawed
+    from franka_scene import scene as scene_lib
+
+    hx = bp.params.geom_size[:, scene_lib.N_OBJ * scene_lib.OBJ_GEOMS, 0]  # cont0's floor: [hx, hy, wall]
+    rot = np.stack([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]).transpose(2, 0, 1)  # [E, 2, 2]
+    local = np.einsum("eji,ej->ei", rot, gf[:, :2] - bin_xy)  # R^T (goal - bin)
+    np.testing.assert_allclose(local, np.stack([-(hx + tasks.BESIDE_GAP), np.zeros(3)], 1), atol=1e-5)
+    assert (gf[:, 2] == 0).all() and (gp[:, 2] > 0.05).all()
+    op, of = pp.run_oracle(bp), pf.run_oracle(bf)
+    assert op["success"].all() and of["success"].sum() >= 2
+    # the specs share their keypoints and c[0]; their last targets lie apart (bin vs table)
+    sp = eval_specs.make_specs(op["keypoints"], op["length"], op["kp_slot"], "medium", seed=0)
+    sf = eval_specs.make_specs(of["keypoints"], of["length"], of["kp_slot"], "medium", seed=0)
+    for a, b in zip(sp, sf):
+        np.testing.assert_allclose(a.targets[0], b.targets[0], atol=1e-6)
+        assert np.linalg.norm(a.targets[-1] - b.targets[-1], axis=-1).mean() > 0.1
+    # a spec-blind policy (pick_place's oracle actions replayed) rolls out identically in both tasks, tracker
+    # noise included (the rollout keys depend on the batch seed, not on the task), and succeeds only in one
+    acts = jnp.asarray(op["actions"])
+    rp = pp.run_policy(bp, _REPLAY, sp, extra=acts)
+    rf = pf.run_policy(bf, _REPLAY, sf, extra=acts)
+    for k in ("qpos", "keypoints", "tracked", "tcp"):
+        np.testing.assert_array_equal(rp[k], rf[k], err_msg=k)
+    assert rp["success"].all() and not rf["success"].any()
 
 
 def test_task_demos_are_the_oracles_rollouts_in_the_dataset_schema(evaluators, tmp_path):

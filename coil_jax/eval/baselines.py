@@ -312,14 +312,14 @@ class HeuristicFlowPolicy:
 
 def grasped_slot(task) -> int:
     """The slot the oracle grasps (coil_jax.eval.oracle.initial_plan): the tool when sweeping, else the object."""
-    return task.tool if task.name == "sweeping" else task.obj
+    return task.tool if task.goal == "sweep" else task.obj
 
 
 def grasp_extra(oracle: dict, task) -> dict:
     """The oracle's actions up to the end of its lift (its scripted grasp): {"grasp_actions": [E, Tg, 10]}."""
     from coil_jax.eval import oracle as oracle_lib
 
-    t_lift = int(sum((oracle_lib.SWEEP_TIMES if task.name == "sweeping" else oracle_lib.PICK_TIMES)[:4]))
+    t_lift = int(sum((oracle_lib.SWEEP_TIMES if task.goal == "sweep" else oracle_lib.PICK_TIMES)[:4]))
     return {"grasp_actions": jnp.asarray(oracle["actions"][:, :t_lift])}
 
 

@@ -113,7 +113,7 @@ class DemoCollector:
         """(arrays of the oracle's successful episodes in the dataset schema, info with the counts)."""
         ev = self.evs[self.tasks[shard % len(self.tasks)]]
         td = ev.task
-        prim = int(td.name == "sweeping")  # the dataset's primitive id: sweeping is tool use
+        prim = int(td.goal == "sweep")  # the dataset's primitive id: sweeping is tool use
         t0 = time.perf_counter()
         batch = ev.make_batch(shard_seed(self.cfg.seed, shard), int(self.cfg.num_envs))
         rec = ev.run_oracle(batch, observe=True, points_every=int(self.cfg.points_every))

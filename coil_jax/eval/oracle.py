@@ -3,7 +3,7 @@
 
 All functions are for ONE env (vmap over the batch); poses in the robot base frame.
 
-  pick_place / place_beside (plan at t = 0 from the settled poses):
+  pick_place / place_beside / place_front (plan at t = 0 from the settled poses):
       home -> pregrasp -> grasp -> close -> lift -> above the goal (wrist yawed so the carrot lies along the
       bin's diagonal / parallel to its wall) -> lower -> open -> retreat.
   sweeping (grasp planned at t = 0, the rest replanned at the end of the lift from the measured
@@ -50,7 +50,7 @@ def _key_times(durations) -> jax.Array:
 
 def plan_end(task: TaskDef) -> int:
     """Control step at which the oracle's last keyframe is reached."""
-    return int(sum(SWEEP_TIMES if task.name == "sweeping" else PICK_TIMES))
+    return int(sum(SWEEP_TIMES if task.goal == "sweep" else PICK_TIMES))
 
 
 def _yaw_rot(angle):
@@ -91,13 +91,13 @@ def _preshaped(grip, g):
 def initial_plan(task: TaskDef, key, tcp_pos, tcp_quat, slot_pos, slot_rot, lab, goal) -> dict:
     """The plan at t = 0. tcp_pos [3], tcp_quat [4]; slot_pos [S, 3], slot_rot [S, 3, 3]; lab: this env's
     label arrays (tasks.labels_from_params); goal [3] (tasks.sample_task_scenes)."""
-    grasp_slot = task.tool if task.name == "sweeping" else task.obj
+    grasp_slot = task.tool if task.goal == "sweep" else task.obj
     g = _grasp(key, grasp_slot, tcp_quat, slot_pos, slot_rot, lab)
     lift = g["pos"] + jnp.array([0.0, 0.0, LIFT_HEIGHT])
     lift = lift.at[2].set(jnp.maximum(lift[2], MIN_LIFT_Z))
     R_g = tr.quat_to_mat(g["quat"])
     knots, ctrl, bq = _dummy_bezier(tcp_pos)
-    if task.name == "sweeping":
+    if task.goal == "sweep":
         # Placeholder keys after the lift (hold the lift); replan_sweep fills them at the end of the lift.
         pos = jnp.stack([tcp_pos, g["pre_pos"], g["pos"], g["pos"], lift] + [lift] * 5)
         quat = jnp.stack([tcp_quat] + [g["quat"]] * 9)
@@ -107,11 +107,11 @@ def initial_plan(task: TaskDef, key, tcp_pos, tcp_quat, slot_pos, slot_rot, lab,
         obj_c = slot_pos[task.obj] + slot_rot[task.obj] @ lab["bounds"][task.obj].mean(0)
         c_tcp = R_g.T @ (obj_c - g["pos"])  # the carrot's centre in the hand (assumed rigid once grasped)
         cont_heading = _heading(slot_rot[task.cont])
-        want = cont_heading + (jnp.pi / 4 if task.name == "pick_place" else jnp.pi / 2)
+        want = cont_heading + (jnp.pi / 4 if task.goal == "inside" else jnp.pi / 2)
         dyaw = _wrap_half_pi(want - _heading(slot_rot[task.obj]))
         R_new = _yaw_rot(dyaw) @ R_g
         half_z = 0.5 * (lab["bounds"][task.obj, 1, 2] - lab["bounds"][task.obj, 0, 2])
-        if task.name == "pick_place":
+        if task.goal == "inside":
             # goal: interior centre at wall-top height (start pose of the bin).
             target_c = goal.at[2].add(half_z + PLACE_DROP)
             above_c = target_c + jnp.array([0.0, 0.0, 0.03])
@@ -165,7 +165,7 @@ def replan_sweep(task: TaskDef, plan, tcp_pos, tcp_quat, slot_pos, slot_rot, lab
 
 def oracle_action(task: TaskDef, plan, t, tcp_pos, tcp_quat, slot_pos, slot_rot, lab):
     """(action [10], plan) at control step t: replans the sweep at the end of the lift."""
-    if task.name == "sweeping":
+    if task.goal == "sweep":
         at_lift = t == plan["key_t"][prim.K_LIFT]
         new = replan_sweep(task, plan, tcp_pos, tcp_quat, slot_pos, slot_rot, lab)
         plan = jax.tree_util.tree_map(lambda a, b: jnp.where(at_lift, a, b), new, plan)

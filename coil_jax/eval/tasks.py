@@ -15,6 +15,11 @@ dustpan, bin), so no evaluated object kind was seen in training. Scenes are writ
                 of the bin (goal 6 cm beyond its -x wall, in the bin's frame). Success: the carrot's centre
                 within 4 cm (horizontally) of the goal, resting on the table (< 5 cm up), and the bin moved
                 less than 2 cm. Keypoints lie on both objects; the bin's targets are constant.
+  place_front   place_beside's goal and success check in pick_place's scenes: for one seed the two tasks have
+                the same scenes and the same 48 carrot keypoints (so the same c[0]); only the spec's later
+                targets differ. A policy that ignores the spec rolls out identically in both (the evaluation's
+                keys are the task-independent batch seeds), so no scene can succeed at both: the pair
+                measures whether a policy reads its spec.
 
 Displacements are horizontal (xy) distances of the slot body origin from its settled start. Success is a
 pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
@@ -30,7 +35,9 @@ import numpy as np
 from franka_scene import assets as A
 from franka_scene import scene as scene_lib
 
-TASKS = ("sweeping", "pick_place", "place_beside")
+TASKS = ("sweeping", "pick_place", "place_beside", "place_front")
+LAYOUTS = ("sweeping", "pick_place", "place_beside")  # scene distributions; a scene's seed is (seed, layout)
+GOALS = ("sweep", "inside", "beside")
 N_OBJ = scene_lib.N_OBJ
 CONT0 = N_OBJ  # slot index of cont0
 NUM_KEYPOINTS = 48  # dense keypoints per episode (all granularities are subsets)
@@ -39,7 +46,9 @@ NUM_KEYPOINTS = 48  # dense keypoints per episode (all granularities are subsets
 @dataclasses.dataclass(frozen=True)
 class TaskDef:
     """name; tool / obj / cont: slot indices (-1 none); keypoint_share: (slot, count) pairs summing to
-    NUM_KEYPOINTS; container_tol: m the container may move; length: control steps of an episode."""
+    NUM_KEYPOINTS; container_tol: m the container may move; length: control steps of an episode; layout: the
+    scene distribution (LAYOUTS); goal: what success asks (GOALS: sweep the object into the container, put it
+    inside the container, place it on the table beside the container)."""
 
     name: str
     tool: int
@@ -48,12 +57,16 @@ class TaskDef:
     keypoint_share: tuple
     container_tol: float
     length: int
+    layout: str
+    goal: str
 
 
 TASK_DEFS = {
-    "sweeping": TaskDef("sweeping", 0, 1, CONT0, ((0, 24), (1, 24)), 0.10, 140),
-    "pick_place": TaskDef("pick_place", -1, 0, CONT0, ((0, 48),), 0.02, 120),
-    "place_beside": TaskDef("place_beside", -1, 0, CONT0, ((0, 24), (CONT0, 24)), 0.02, 120),
+    "sweeping": TaskDef("sweeping", 0, 1, CONT0, ((0, 24), (1, 24)), 0.10, 140, "sweeping", "sweep"),
+    "pick_place": TaskDef("pick_place", -1, 0, CONT0, ((0, 48),), 0.02, 120, "pick_place", "inside"),
+    "place_beside": TaskDef("place_beside", -1, 0, CONT0, ((0, 24), (CONT0, 24)), 0.02, 120, "place_beside",
+                            "beside"),
+    "place_front": TaskDef("place_front", -1, 0, CONT0, ((0, 48),), 0.02, 120, "pick_place", "beside"),
 }
 
 # success thresholds (m)
@@ -103,11 +116,11 @@ def _layout_sweeping(rng):
             (CONT0, pan, pan_xy, pan_yaw)], np.zeros(3)
 
 
-def _layout_bin_and_carrot(rng, task):
+def _layout_bin_and_carrot(rng, layout, goal):
     bin_ = A.sample("bin", rng, "eval")
     carrot = A.sample("carrot", rng, "eval")
     bin_yaw = rng.uniform(-0.3, 0.3)
-    if task == "pick_place":
+    if layout == "pick_place":
         bin_xy = np.array([rng.uniform(0.45, 0.55), rng.uniform(0.12, 0.2)])
         carrot_c = np.array([rng.uniform(0.45, 0.58), rng.uniform(-0.22, -0.12)])
     else:
@@ -115,7 +128,7 @@ def _layout_bin_and_carrot(rng, task):
         carrot_c = np.array([rng.uniform(0.40, 0.52), rng.uniform(-0.25, -0.15)])
     carrot_yaw = rng.uniform(-np.pi / 2, np.pi / 2)
     carrot_xy = carrot_c - _rot2(carrot_yaw) @ carrot.bounds.mean(0)[:2]
-    if task == "pick_place":
+    if goal == "inside":
         it = bin_.interior
         goal_xy = bin_xy + _rot2(bin_yaw) @ it.center[:2]
         goal = np.array([*goal_xy, 2 * A.WALL_HALF + 2 * it.half[2]])
@@ -138,16 +151,16 @@ def sample_task_scenes(task: str, mj_model, num_envs: int, seed: int,
     goals = np.zeros((num_envs, 3))
     kp_slot = np.zeros((num_envs, NUM_KEYPOINTS), np.int32)
     kp_local = np.zeros((num_envs, NUM_KEYPOINTS, 3), np.float32)
-    ss = np.random.SeedSequence([int(seed), TASKS.index(task)])
+    ss = np.random.SeedSequence([int(seed), LAYOUTS.index(td.layout)])
     for e, child in enumerate(ss.spawn(num_envs)):
         env_seed = int(child.generate_state(1, np.uint64)[0] >> np.uint64(2))
         rng = np.random.default_rng(env_seed)
         p["seed"][e] = env_seed
         p["qpos"][e] = layout.home_qpos
-        if task == "sweeping":
+        if td.layout == "sweeping":
             placed, goal = _layout_sweeping(rng)
         else:
-            placed, goal = _layout_bin_and_carrot(rng, task)
+            placed, goal = _layout_bin_and_carrot(rng, td.layout, td.goal)
         goals[e] = goal
         filled = set()
         for s, asset, xy, yaw in placed:
@@ -216,14 +229,14 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
     cont_ok = cont_moved < td.container_tol
     obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
     parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan}
-    if td.name == "sweeping":
+    if td.goal == "sweep":
         pts = slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
         lifted = mon["tool_lift"] > TOOL_LIFT
         beside = mon["tool_dist"] < TOOL_BESIDE
         parts.update(object_inside=inside, tool_lifted=lifted, tool_beside=beside)
         ok = inside & lifted & beside & cont_ok
-    elif td.name == "pick_place":
+    elif td.goal == "inside":
         inside = _inside_container(obj_c[None], slot_pos[td.cont], slot_rot[td.cont], lab, td.cont)[0]
         parts.update(object_inside=inside)
         ok = inside & cont_ok

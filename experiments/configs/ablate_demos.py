@@ -1,0 +1,38 @@
+"""Ablation on oracle demonstrations, CPU-sized: the variants of experiments/ablate.py trained with the
+`train_cpu.py` model on one task's oracle demos (coil_jax.eval.demos), evaluated closed loop on that task's
+held-out scenes at Sparse and Medium (train_cpu.py's specs stop at H = 16, K = 12, so no Dense).
+
+A diagnostic, not the paper's Table 2 (which trains on random primitives): the full method reaches 96-98% here
+on a CPU, so what each variant removes shows up at a scale where the full method succeeds.
+
+    python -m experiments.collect_demos --config=experiments/configs/demos_default.py --config.tasks=pick_place \
+        --config.num_envs=16 --config.num_shards=10 --config.out_dir=data/demos_pp
+    python -m experiments.ablate --config=experiments/configs/ablate_demos.py \
+        [--config.variants="('full','no_flow_randomization')"]
+
+~1 h of training per variant on 2 cores (4,000 steps of batch 32). The `full` variant is the README's
+section-6 run (same data, config and seed): a copy of its workdir at <workdir>/full is reused.
+"""
+import ml_collections
+
+from experiments.configs import train_cpu
+
+
+def get_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.workdir = "runs/ablate_demos"
+    c.data_dir = "data/demos_pp"
+    c.synthetic_episodes = 0
+    c.task = "pick_place"
+    c.granularities = ("sparse", "medium")
+    c.episodes = 50
+    c.num_envs = 25
+    c.episode_length = 0  # the task's own length
+    c.seed = 0
+    c.variants = ("full", "no_spatio_temporal", "no_normalized_pe", "no_flow_randomization", "no_keypoint_noise")
+    t = train_cpu.get_config()
+    t.num_steps = 4000
+    t.val_every = 1000
+    t.checkpoint_every = 1000
+    c.train = t
+    return c
