@@ -288,15 +288,13 @@ class Evaluator:
         kp_slot = jnp.take_along_axis(info["kp_slot"], kp_idx, 1)
         kp_local = jnp.take_along_axis(info["kp_local"], kp_idx[..., None], 1)
 
-        vis_one = self._visibility
-
         def start_one(st):
             slot_pos, _, _, _ = self._poses(st.data)
             return slot_pos
 
         start = jax.vmap(start_one)(state)
         kp0 = jax.vmap(lambda st, s, l: self._keypoints(st.data, s, l))(state, kp_slot, kp_local)
-        vis0 = jax.vmap(vis_one)(state, kp0)
+        vis0 = jax.vmap(self._visibility)(state, kp0)
         trk = jax.vmap(tracker_lib.init)(spec.targets[:, 0], vis0)
         trk_pts = spec.targets[:, 0]
         cam_pos = self.T_base_cam[:, :3, 3]
@@ -325,7 +323,7 @@ class Evaluator:
             def step(carry, i):
                 state, trk, trk_pts, mon = carry
                 kp = jax.vmap(lambda st, s, l: self._keypoints(st.data, s, l))(state, kp_slot, kp_local)
-                vis = jax.vmap(vis_one)(state, kp)
+                vis = jax.vmap(self._visibility)(state, kp)
                 trk, trk_pts, visible, cam = jax.vmap(
                     lambda ts, k, p, v: tracker_lib.step(ts, k, p, v, cam_pos, cfg.tracker))(
                     trk, jax.random.split(jax.random.fold_in(kc, 2 + i), E), kp, vis)

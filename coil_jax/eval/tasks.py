@@ -37,7 +37,6 @@ from franka_scene import scene as scene_lib
 
 TASKS = ("sweeping", "pick_place", "place_beside", "place_front")
 LAYOUTS = ("sweeping", "pick_place", "place_beside")  # scene distributions; a scene's seed is (seed, layout)
-GOALS = ("sweep", "inside", "beside")
 N_OBJ = scene_lib.N_OBJ
 CONT0 = N_OBJ  # slot index of cont0
 NUM_KEYPOINTS = 48  # dense keypoints per episode (all granularities are subsets)
@@ -47,8 +46,8 @@ NUM_KEYPOINTS = 48  # dense keypoints per episode (all granularities are subsets
 class TaskDef:
     """name; tool / obj / cont: slot indices (-1 none); keypoint_share: (slot, count) pairs summing to
     NUM_KEYPOINTS; container_tol: m the container may move; length: control steps of an episode; layout: the
-    scene distribution (LAYOUTS); goal: what success asks (GOALS: sweep the object into the container, put it
-    inside the container, place it on the table beside the container)."""
+    scene distribution (LAYOUTS); goal: what success asks ("sweep" the object into the container, put it
+    "inside" the container, place it on the table "beside" the container)."""
 
     name: str
     tool: int

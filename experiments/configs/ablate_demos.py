@@ -11,25 +11,22 @@ on a CPU, so what each variant removes shows up at a scale where the full method
         [--config.variants="('full','no_flow_randomization')"]
 
 ~1 h of training per variant on 2 cores (4,000 steps of batch 32). The `full` variant is the README's
-section-6 run (same data, config and seed): a copy of its workdir at <workdir>/full is reused.
+section-6 run (same data, config and seed): a copy of (or link to) its workdir at <workdir>/full is
+reused.
 """
 import ml_collections
 
-from experiments.configs import train_cpu
+from experiments.configs import ablate_full, train_cpu
 
 
 def get_config() -> ml_collections.ConfigDict:
-    c = ml_collections.ConfigDict()
+    c = ablate_full.get_config()  # the same five variants and seed
     c.workdir = "runs/ablate_demos"
     c.data_dir = "data/demos_pp"
-    c.synthetic_episodes = 0
     c.task = "pick_place"
     c.granularities = ("sparse", "medium")
     c.episodes = 50
     c.num_envs = 25
-    c.episode_length = 0  # the task's own length
-    c.seed = 0
-    c.variants = ("full", "no_spatio_temporal", "no_normalized_pe", "no_flow_randomization", "no_keypoint_noise")
     t = train_cpu.get_config()
     t.num_steps = 4000
     t.val_every = 1000
