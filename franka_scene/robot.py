@@ -109,7 +109,13 @@ SIM_OPTIONS = {"timestep": SIM_DT, "integrator": "implicitfast", "cone": "ellipt
 ARM_CONTYPE, ARM_CONAFFINITY = 2, 1 | 16
 GRIPPER_CONTYPE, GRIPPER_CONAFFINITY = 4, 1 | 8 | 16
 
-MENAGERIE_ENV = "COIL_MENAGERIE_DIR"
+# MuJoCo's geom groups: the renderer draws 0-2 by default, the rays skip 2 (coil_jax.data.pointcloud).
+# Built-in geoms are in group 0; with Menagerie's visual meshes (group 2) the link capsules move to 3.
+VISUAL_GROUP = 2
+COLLISION_GROUP = 3
+MENAGERIE_FR3_XML = ("franka_fr3", "fr3.xml")
+MENAGERIE_MATERIAL = "fr3_menagerie_visual"
+MENAGERIE_KIN_TOL = 1e-4  # m (and rad): Menagerie's link frames must equal the DH chain's
 
 
 def _fmt(values) -> str:
@@ -244,17 +250,75 @@ def _mjcf(with_floor: bool) -> str:
 """
 
 
-def _check_menagerie(menagerie_path: str | None) -> str | None:
-    path = menagerie_path or os.environ.get(MENAGERIE_ENV) or None
-    if path is None:
-        return None
-    needed = [os.path.join(path, "franka_fr3", "fr3.xml"), os.path.join(path, "robotiq_2f85", "2f85.xml")]
-    missing = [p for p in needed if not os.path.isfile(p)]
-    if missing:
+def _check_menagerie(menagerie_path: str) -> str:
+    xml = os.path.join(menagerie_path, *MENAGERIE_FR3_XML)
+    if not os.path.isfile(xml):
         raise FileNotFoundError(
-            f"menagerie_path / ${MENAGERIE_ENV} = {path!r} lacks {missing}; coil-jax never downloads "
-            "MuJoCo Menagerie: clone it there yourself, or unset it to use the built-in robot")
-    return path
+            f"SceneConfig.menagerie_dir / menagerie_path = {menagerie_path!r} lacks {xml}; coil-jax never "
+            "downloads MuJoCo Menagerie: clone it there yourself, or leave it empty for the built-in robot")
+    return xml
+
+
+def _same_rotation(q1, q2, tol: float = 1e-6) -> bool:
+    return abs(abs(float(np.dot(q1, q2))) - 1.0) < tol
+
+
+def _adopt_menagerie_arm(spec: mujoco.MjSpec, menagerie_path: str) -> None:
+    """Gives the built-in arm in `spec` the link inertials and visual meshes of Menagerie's franka_fr3.
+
+    Checked first: Menagerie's body frames fr3_link1..7 equal the DH chain's (Franka's URDF frames are the
+    DH frames) and its joint ranges the datasheet's, so that everything tested against the built-in
+    kinematics holds. What is taken: each moving link's mass, centre of mass and principal inertia, and
+    its visual-only mesh geoms (group VISUAL_GROUP, no contacts, one plain material: Menagerie's PBR
+    textures are not copied). What stays built-in: collision capsules (MJX-fast; Menagerie's collision
+    meshes are dropped), joint armature and damping, actuators and gains (tuned for them, module doc),
+    the gripper and the TCP.
+    """
+    xml = _check_menagerie(menagerie_path)
+    try:
+        src = mujoco.MjSpec.from_file(xml)
+        src_model = src.compile()
+    except Exception as e:  # MuJoCo raises ValueError for parse and compile errors alike
+        raise ValueError(f"{xml}: MuJoCo cannot load it: {e}") from e
+    ours = spec.compile()
+    for name in BODY_NAMES[1:8]:
+        if mujoco.mj_name2id(src_model, mujoco.mjtObj.mjOBJ_BODY, name) < 0:
+            raise ValueError(f"{xml}: no body {name!r} (expected Menagerie's franka_fr3 naming, fr3_link0..7)")
+        a, b = src_model.body(name), ours.body(name)
+        if np.abs(a.pos - b.pos).max() > MENAGERIE_KIN_TOL or not _same_rotation(a.quat, b.quat):
+            raise ValueError(f"{xml}: body {name!r} sits at pos {a.pos.tolist()} quat {a.quat.tolist()} in its "
+                             f"parent; the FR3 DH table puts it at {b.pos.tolist()} {b.quat.tolist()}")
+    for i, name in enumerate(JOINT_NAMES):
+        if mujoco.mj_name2id(src_model, mujoco.mjtObj.mjOBJ_JOINT, name) < 0:
+            raise ValueError(f"{xml}: no joint {name!r} (expected fr3_joint1..7)")
+        rng = src_model.joint(name).range
+        if np.abs(rng - [Q_MIN[i], Q_MAX[i]]).max() > MENAGERIE_KIN_TOL:
+            raise ValueError(f"{xml}: joint {name!r} range {rng.tolist()} differs from the FR3 datasheet's "
+                             f"[{Q_MIN[i]}, {Q_MAX[i]}]")
+
+    spec.add_material(name=MENAGERIE_MATERIAL, rgba=[0.95, 0.95, 0.95, 1.0])
+    meshdir = os.path.join(os.path.dirname(xml), src.meshdir)
+    src_meshes = {m.name or os.path.splitext(os.path.basename(m.file))[0]: m for m in src.meshes}
+    mesh_type = mujoco.mjtGeom.mjGEOM_MESH
+    for i, name in enumerate(BODY_NAMES[:8]):
+        body = spec.body(name)
+        if i > 0:  # fr3_link0 is welded to the world: its inertia never enters the dynamics
+            a = src_model.body(name)
+            body.mass, body.ipos, body.iquat, body.inertia = float(a.mass[0]), a.ipos, a.iquat, a.inertia
+            body.fullinertia = [np.nan] * 6  # the built-in's full inertia would override the principal one
+        for g in body.geoms:  # the capsules collide but are not drawn where the meshes are
+            g.group = COLLISION_GROUP
+        for g in src.body(name).geoms:
+            if g.type != mesh_type or g.contype or g.conaffinity:
+                continue  # Menagerie's collision meshes: the capsules replace them
+            m = src_meshes[g.meshname]
+            mesh_name = f"menagerie_{g.meshname}"
+            if spec.mesh(mesh_name) is None:
+                spec.add_mesh(name=mesh_name, file=os.path.join(meshdir, m.file), scale=m.scale,
+                              refpos=m.refpos, refquat=m.refquat, inertia=m.inertia)
+            body.add_geom(name=f"{name}_{g.meshname}_visual", type=mesh_type, meshname=mesh_name, pos=g.pos,
+                          quat=g.quat, group=VISUAL_GROUP, contype=0, conaffinity=0, density=0.0,
+                          material=MENAGERIE_MATERIAL)
 
 
 def apply_sim_options(spec: mujoco.MjSpec) -> mujoco.MjSpec:
@@ -266,22 +330,22 @@ def apply_sim_options(spec: mujoco.MjSpec) -> mujoco.MjSpec:
     return spec
 
 
-def build_robot_spec(menagerie_path: str | None = None) -> mujoco.MjSpec:
+def build_robot_spec(menagerie_path: str = "") -> mujoco.MjSpec:
     """The robot alone as an MjSpec: base body `fr3_link0` at the origin, a light, nothing else.
 
     Attach it into a scene with `frame = scene.worldbody.add_frame(pos=...)` and
     `scene.attach(build_robot_spec(), frame=frame, prefix="")`.
-    `menagerie_path` (or $COIL_MENAGERIE_DIR) selecting Menagerie's franka_fr3 + robotiq_2f85 is
-    validated but not supported yet: the built-in model is the only one whose names, gains and TCP the
-    rest of coil-jax is tested against.
+    menagerie_path: a MuJoCo Menagerie checkout (holding franka_fr3/fr3.xml) whose FR3 link inertials and
+    visual meshes the arm takes (`_adopt_menagerie_arm`); empty: the built-in robot alone. Names, gains,
+    collision geometry, the gripper and the TCP are the built-in's either way. Menagerie's robotiq_2f85 is
+    not used: its four-bar linkage (8 joints, a 0..255 control, an opening nonlinear in the driver angle)
+    does not fit the gripper interface the collector, grasp planner and dataset share (opening =
+    q_left + q_right in metres); the built-in gripper has the 2F-85's stroke and pad size.
     """
-    path = _check_menagerie(menagerie_path)
-    if path is not None:
-        raise NotImplementedError(
-            f"Menagerie models found at {path!r}, but mapping their joint/actuator names and the "
-            "2F-85's 0..255 control to coil-jax's conventions is not implemented; unset "
-            f"${MENAGERIE_ENV} to use the built-in robot")
-    return mujoco.MjSpec.from_string(_mjcf(with_floor=False))
+    spec = mujoco.MjSpec.from_string(_mjcf(with_floor=False))
+    if menagerie_path:
+        _adopt_menagerie_arm(spec, menagerie_path)
+    return spec
 
 
 def robot_xml() -> str:

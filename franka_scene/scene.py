@@ -112,6 +112,9 @@ class SceneConfig:
     object_radius: tuple = (0.3, 0.75)  # distance of an object centre from the base axis
     container_region: tuple = ((0.28, 0.75), (-0.42, 0.42))
     gap: float = 0.01  # m between footprints on the table
+    # a MuJoCo Menagerie checkout: the arm takes franka_fr3's link inertials and visual meshes
+    # (franka_scene.robot.build_robot_spec); empty: the built-in robot alone
+    menagerie_dir: str = ""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -152,12 +155,12 @@ def _slot_body(spec, name, park_xyz, geoms, material):
 def build_scene_spec(config: SceneConfig = SceneConfig(), robot_spec=None) -> mujoco.MjSpec:
     """The scene as an MjSpec: floor, table, lights, cameras, the robot, object and container slots.
 
-    robot_spec: an MjSpec of the robot (default franka_scene.robot.build_robot_spec()).
+    robot_spec: an MjSpec of the robot (default franka_scene.robot.build_robot_spec(config.menagerie_dir)).
     Slot geoms get placeholder sizes here; their real per-env geometry comes from SceneParams.
     """
     if robot_spec is None:
         from franka_scene.robot import build_robot_spec
-        robot_spec = build_robot_spec()
+        robot_spec = build_robot_spec(config.menagerie_dir)
     spec = mujoco.MjSpec()
     spec.modelname = "coil_scene"
     spec.compiler.autolimits = True

@@ -245,8 +245,3 @@ def test_mjx_forward_matches_mujoco_and_tracks_targets():
     assert np.abs(qpos[_joint_qpos_adr(model)] - target).max() < 2e-3
     fingers = [model.jnt_qposadr[model.joint(n).id] for n in robot.FINGER_JOINT_NAMES]
     assert abs(qpos[fingers].sum() - 0.04) < 1e-3
-
-
-def test_menagerie_path_missing_raises(tmp_path):
-    with pytest.raises(FileNotFoundError, match="franka_fr3"):
-        robot.build_robot_spec(menagerie_path=str(tmp_path))

@@ -52,6 +52,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.num_keypoints = 64        # M
     c.keypoint_focus_frac = 0.5  # share of keypoints on the grasped object (+ target in tool use)
     c.camera_width, c.camera_height = 64, 36   # 16:9 (franka_scene.cameras); low res keeps ray casting cheap
+    c.menagerie_dir = ""        # a MuJoCo Menagerie checkout: the arm takes franka_fr3's inertials and meshes
     c.points_every = 1          # ray-cast the point cloud every k-th frame (held in between)
     c.crop_low = POINT_CLOUD_CROP.lo   # workspace crop, base frame (z > table top: the table is dropped)
     c.crop_high = POINT_CLOUD_CROP.hi
@@ -167,6 +168,7 @@ class Collector:
             env_cfg.solver.impratio = float(cfg.sim.impratio)
         env_cfg.scene_config.camera_width = cfg.camera_width
         env_cfg.scene_config.camera_height = cfg.camera_height
+        env_cfg.scene_config.menagerie_dir = cfg.get("menagerie_dir", "")
         self.env = sim.Env(env_cfg)
         self.scene_lib = scene_lib
         mj = self.env.mj_model

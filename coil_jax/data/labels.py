@@ -67,7 +67,8 @@ def project(points_base: jax.Array, K: jax.Array, T_base_cam: jax.Array) -> tupl
 
 
 def visibility(m: mjx.Model, d: mjx.Data, points_base: jax.Array, *, K: jax.Array, T_base_cam: jax.Array,
-               width: int, height: int, base_body: int, geomgroup: Sequence[int] = (), tol: float = 0.01,
+               width: int, height: int, base_body: int,
+               geomgroup: Sequence[int] = pointcloud.RAY_GEOMGROUP, tol: float = 0.01,
                near: float = 0.05) -> jax.Array:
     """Per camera: inside the image and not occluded. points_base [M, 3] -> [M, C] bool.
 

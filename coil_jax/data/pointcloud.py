@@ -38,13 +38,19 @@ ROI_NEAR = 0.02  # m
 ROI_CELL_PIXELS = 2  # default ROI cell size (pixels a side): the grid is ceil(W / 2) x ceil(H / 2) cells
 
 
+# Geom groups the rays see (mjx.ray's mask): all but group 2, MuJoCo's group of visual-only geoms (Menagerie's
+# arm meshes, franka_scene.robot.VISUAL_GROUP): mjx.ray tests a mesh triangle by triangle, so its thousands of
+# faces would cost more than the whole scene; the collision geometry (capsules, boxes) stands in for them.
+RAY_GEOMGROUP = (1, 1, 0, 1, 1, 1)
+
+
 @dataclasses.dataclass(frozen=True)
 class Rig:
     """The cameras, the crop and the sampling of a point cloud (static: numpy, closed over by jit).
 
     K [C, 3, 3], T_base_cam [C, 4, 4] (OpenCV camera -> base frame), width x height: pixels of each camera;
     bounds [2, 3] crop box (base frame); roi_geoms [G] geom ids that can be inside the crop (None: cast one
-    ray per pixel of the whole image); geomgroup: as mjx.ray (empty = all groups); roi_rays: rays each camera
+    ray per pixel of the whole image); geomgroup: as mjx.ray (default RAY_GEOMGROUP); roi_rays: rays each camera
     casts into its ROI (None: width * height).
     """
     K: np.ndarray
@@ -55,7 +61,7 @@ class Rig:
     num_points: int
     base_body: int
     roi_geoms: np.ndarray | None = None
-    geomgroup: tuple = ()
+    geomgroup: tuple = RAY_GEOMGROUP
     roi_rays: int | None = None
     roi_cells: tuple = (1, 1)  # (nx, ny) image cells per camera that the ROI marks (make_rig sets them)
 
@@ -69,7 +75,7 @@ class Rig:
 
 
 def make_rig(mj_model: mujoco.MjModel, cams: Sequence, *, crop_low, crop_high, num_points: int, base_body: int,
-             roi: bool = True, geomgroup: Sequence[int] = (), roi_rays: int | None = None,
+             roi: bool = True, geomgroup: Sequence[int] = RAY_GEOMGROUP, roi_rays: int | None = None,
              roi_cells: Sequence[int] | None = None) -> Rig:
     """A Rig from franka_scene.cameras.Camera objects (all of one size). roi: see the module docstring.
 
@@ -136,7 +142,7 @@ def base_pose(d: mjx.Data, base_body: int) -> tuple[jax.Array, jax.Array]:
 
 
 def cast_rays(m: mjx.Model, d: mjx.Data, origin_w: jax.Array, dirs_w: jax.Array,
-              geomgroup: Sequence[int] = ()) -> tuple[jax.Array, jax.Array]:
+              geomgroup: Sequence[int] = RAY_GEOMGROUP) -> tuple[jax.Array, jax.Array]:
     """Ray parameter t (hit = origin + t * dir; -1 = no hit) and geom id for a bundle of rays.
 
     origin_w [3], dirs_w [R, 3] (need not be unit) -> t [R], geom [R].
@@ -153,7 +159,7 @@ def camera_world(T_base_cam: jax.Array, base_pos_w: jax.Array, base_rot_w: jax.A
 
 
 def depth_images(m: mjx.Model, d: mjx.Data, T_base_cam: jax.Array, dirs_cam: jax.Array, base_body: int,
-                 geomgroup: Sequence[int] = ()) -> tuple[jax.Array, jax.Array]:
+                 geomgroup: Sequence[int] = RAY_GEOMGROUP) -> tuple[jax.Array, jax.Array]:
     """Ray-cast depth of every ray of every camera.
 
     T_base_cam [C, 4, 4], dirs_cam [P, 3] (shared) or [C, P, 3] (per camera), with z = 1 (`pixel_dirs`,
