@@ -22,6 +22,9 @@ actuators only fight dynamics and payload; gains and armature are set for stabil
 Collision bits (contype = own bit, conaffinity = what it hits): world 1; arm links contype 2,
 conaffinity 1|16; gripper contype 4, conaffinity 1|8|16; objects 8; containers 16. The arm and the
 gripper therefore never collide with themselves or each other (no self-collision pairs for MJX).
+
+Optionally (`build_robot_spec(menagerie_path)`) the arm takes the link inertials and visual meshes of a MuJoCo
+Menagerie checkout's franka_fr3 whose frames match the DH chain; everything else stays as above.
 """
 import os
 
