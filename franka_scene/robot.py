@@ -134,6 +134,12 @@ def _rotx(alpha: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
+def _link_frame(i: int) -> tuple[np.ndarray, np.ndarray]:
+    """Body fr3_link{i} (1..7) in its parent: pos [3] and wxyz quat [4] from the DH table (module doc)."""
+    a, d, alpha = _dh.DH_A[i - 1], _dh.DH_D[i - 1], _dh.DH_ALPHA[i - 1]
+    return _rotx(alpha) @ np.array([a, 0.0, d]), _rotx_quat(alpha)
+
+
 def _cylinder_inertial(p0, p1, radius: float, mass: float) -> str:
     """`<inertial>` of a solid cylinder of `mass` along the segment p0-p1 (a plausible link inertia)."""
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
@@ -186,11 +192,10 @@ def _arm_bodies() -> str:
         </body>"""
     inner = f'<site name="{FLANGE_SITE}" pos="0 0 {FLANGE_D}" size="0.005"/>' + hand
     for i in range(7, 0, -1):
-        a, d, alpha = _dh.DH_A[i - 1], _dh.DH_D[i - 1], _dh.DH_ALPHA[i - 1]
-        pos = _rotx(alpha) @ np.array([a, 0.0, d])
+        pos, quat = _link_frame(i)
         p0, p1, r = LINK_CAPSULES[i]
         inner = f"""
-      <body name="fr3_link{i}" pos="{_fmt(pos)}" quat="{_fmt(_rotx_quat(alpha))}" gravcomp="1">
+      <body name="fr3_link{i}" pos="{_fmt(pos)}" quat="{_fmt(quat)}" gravcomp="1">
         {_cylinder_inertial(p0, p1, r, LINK_MASS[i])}
         <joint name="{JOINT_NAMES[i - 1]}" axis="0 0 1" range="{Q_MIN[i - 1]} {Q_MAX[i - 1]}"
                armature="{ARMATURE[i - 1]}" damping="1"/>
@@ -283,14 +288,13 @@ def _adopt_menagerie_arm(spec: mujoco.MjSpec, menagerie_path: str) -> None:
         src_model = src.compile()
     except Exception as e:  # MuJoCo raises ValueError for parse and compile errors alike
         raise ValueError(f"{xml}: MuJoCo cannot load it: {e}") from e
-    ours = spec.compile()
-    for name in BODY_NAMES[1:8]:
+    for i, name in enumerate(BODY_NAMES[1:8], start=1):
         if mujoco.mj_name2id(src_model, mujoco.mjtObj.mjOBJ_BODY, name) < 0:
             raise ValueError(f"{xml}: no body {name!r} (expected Menagerie's franka_fr3 naming, fr3_link0..7)")
-        a, b = src_model.body(name), ours.body(name)
-        if np.abs(a.pos - b.pos).max() > MENAGERIE_KIN_TOL or not _same_rotation(a.quat, b.quat):
+        a, (pos, quat) = src_model.body(name), _link_frame(i)
+        if np.abs(a.pos - pos).max() > MENAGERIE_KIN_TOL or not _same_rotation(a.quat, quat):
             raise ValueError(f"{xml}: body {name!r} sits at pos {a.pos.tolist()} quat {a.quat.tolist()} in its "
-                             f"parent; the FR3 DH table puts it at {b.pos.tolist()} {b.quat.tolist()}")
+                             f"parent; the FR3 DH table puts it at {pos.tolist()} {quat.tolist()}")
     for i, name in enumerate(JOINT_NAMES):
         if mujoco.mj_name2id(src_model, mujoco.mjtObj.mjOBJ_JOINT, name) < 0:
             raise ValueError(f"{xml}: no joint {name!r} (expected fr3_joint1..7)")

@@ -110,7 +110,7 @@ def check_adopted(menagerie_dir):
     assert not np.any(model.geom_contype[vis] | model.geom_conaffinity[vis])
     np.testing.assert_array_equal(model.geom_contype[~vis], builtin.geom_contype)
     np.testing.assert_array_equal(model.geom_type[~vis], builtin.geom_type)
-    # ... and where Menagerie draws them: each visual geom's world pose at random q equals the source's
+    # ... and where Menagerie draws them: the visual geoms' world positions at random q equal the source's
     data, sdata = mujoco.MjData(model), mujoco.MjData(src)
     rng = np.random.default_rng(0)
     src_adr = [src.jnt_qposadr[src.joint(n).id] for n in robot.JOINT_NAMES]
