@@ -104,8 +104,7 @@ def ensure_evaluated(name: str, checkpoint: str, ev, granularity: str, config, r
 
     path = os.path.join(results_dir, f"{name}_{granularity}.json")
     if os.path.exists(path):
-        with open(path) as f:
-            return json.load(f)["summary"]
+        return rollout.load_summary(path, ev.config)
     if policy is None:
         import coil_jax
 
@@ -172,12 +171,14 @@ def write_outputs(rows: list[dict], workdir: str) -> None:
 def run(config, log=print) -> list[dict]:
     import coil_jax
     from coil_jax.eval import rollout
+    from coil_jax.eval import tracker as tracker_lib
 
     coil_jax.enable_compilation_cache()
+    trk = tracker_lib.parse_config(config.get("tracker", ""))
     os.makedirs(config.workdir, exist_ok=True)
     data_dir = ensure_data(config)
     # Every variant trains on data_dir, so they all see its cameras and point clouds.
-    eval_cfg = rollout.dataset_eval_config(data_dir, episode_length=int(config.episode_length) or None)
+    eval_cfg = rollout.dataset_eval_config(data_dir, episode_length=int(config.episode_length) or None, tracker=trk)
     ev = rollout.Evaluator(config.task, eval_cfg)
     rows = []
     for variant in config.variants:

@@ -27,6 +27,8 @@ Resumable: a baseline whose checkpoint reached train_config.num_steps is reused 
 and a (method, task, granularity) whose <workdir>/results/<method>_<task>_<granularity>.json exists is not
 re-evaluated; oracle rollouts are cached in <workdir>/oracle_cache, so every method sees the same scenes and
 specs. Writes <workdir>/compare.{txt,json} and prints the table with the paper's numbers below it.
+`--tracker=perfect` (or field=value overrides of coil_jax.eval.tracker.TrackerConfig) evaluates with another
+simulated tracker; each result records its tracker, and a stored one from another tracker is refused.
 """
 from __future__ import annotations
 
@@ -103,15 +105,10 @@ def report(cells: dict, methods, tasks, grans) -> str:
     return "\n".join(lines)
 
 
-def _load_summary(path: str) -> dict:
-    with open(path) as f:
-        d = json.load(f)
-    return d.get("summary", d)
-
-
 def _beyond_trained_range(policy, granularity: str) -> tuple[int, int] | None:
     """The policy's (H, K) limits if some spec of `granularity` exceeds them, else None (scripted: None)."""
     from coil_jax.eval import specs as specs_lib
+    from coil_jax.eval import tracker as tracker_lib
     from coil_jax.policy.config import spec_limits
 
     cfg = getattr(policy, "model_config", None)
@@ -143,13 +140,16 @@ def learned_policy(method, checkpoint, train_config, data_dir, workdir, seed, lo
 
 
 def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, grans, methods, seed, log=print,
-        evaluators: dict | None = None):
+        evaluators: dict | None = None, tracker: str = ""):
     """Trains / loads every method, evaluates each on every (task, granularity) and returns the cells dict
     (see format_table). evaluators: task -> rollout.Evaluator to use (and fill), e.g. to reuse compiled
-    programs across calls."""
+    programs across calls (built with the same tracker). tracker: the simulated tracker's settings
+    (`tracker.parse_config`: '' the default, 'perfect', or field=value overrides); stored results under
+    another tracker are refused, not mixed in."""
     import coil_jax
     from coil_jax.eval import baselines, rollout
     from coil_jax.eval import specs as specs_lib
+    from coil_jax.eval import tracker as tracker_lib
 
     coil_jax.enable_compilation_cache()
     for m in methods:
@@ -167,7 +167,8 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
         else:
             loaded = learned_policy(m, checkpoint, train_config, data_dir, workdir, seed, log)
             policies[m] = baselines.wrap_interface(loaded, m)
-    eval_cfg = rollout.dataset_eval_config(data_dir)  # the learned methods train on data_dir: its cameras
+    # the learned methods train on data_dir: its cameras
+    eval_cfg = rollout.dataset_eval_config(data_dir, tracker=tracker_lib.parse_config(tracker))
     cells = {}
     results_dir = os.path.join(workdir, "results")
     os.makedirs(results_dir, exist_ok=True)
@@ -186,13 +187,16 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
                     continue
                 path = os.path.join(results_dir, f"{m}_{t}_{g}.json")
                 if os.path.exists(path):
-                    cells[(m, t, g)] = _load_summary(path)
+                    cells[(m, t, g)] = rollout.load_summary(path, eval_cfg)
                     continue
                 if ev is None:
                     evaluators = {} if evaluators is None else evaluators
                     if t not in evaluators:
                         evaluators[t] = rollout.Evaluator(t, eval_cfg)
                     ev = evaluators[t]
+                    if ev.config.tracker != eval_cfg.tracker:
+                        raise ValueError(f"evaluators[{t!r}]: built with tracker {ev.config.tracker}, "
+                                         f"not the requested {eval_cfg.tracker}")
                 kw = {}
                 if m == "ee_path_2d":
                     kw["cond_spec_fn"] = baselines.ee_path_specs
@@ -235,8 +239,10 @@ def define_flags() -> dict:
     grans = flags.DEFINE_string("granularities", "sparse_real,medium_real,dense_real", "comma-separated")
     methods = flags.DEFINE_string("methods", "ee_path_2d,heuristic_flow,object_flow_2d,coil", "comma-separated")
     seed = flags.DEFINE_integer("seed", 0, "scene seed")
+    tracker = flags.DEFINE_string("tracker", "", "simulated tracker: '' (default noise), 'perfect' (no noise), or "
+                                  "field=value overrides of coil_jax.eval.tracker.TrackerConfig, comma-separated")
     return dict(checkpoint=ckpt, train_config=train, data_dir=data, workdir=workdir, episodes=episodes,
-                num_envs=num_envs, tasks=tasks, grans=grans, methods=methods, seed=seed)
+                num_envs=num_envs, tasks=tasks, grans=grans, methods=methods, seed=seed, tracker=tracker)
 
 
 def main(argv, holders: dict):

@@ -9,7 +9,9 @@ keypoints at the chosen granularity (coil_jax/eval/specs.py). Prints the table, 
 episodes (<out>/<task>_<granularity>_ep<i>.gif): the MuJoCo scene replayed offscreen (--video_camera) with the
 specified flow (spec c, blue) and the executed flow (ground-truth keypoints, orange) drawn in
 (coil_jax.data.render; a matplotlib plot when no OpenGL context can be created).
-`--checkpoint=random` evaluates an untrained tiny policy (pipeline smoke test).
+`--checkpoint=random` evaluates an untrained tiny policy (pipeline smoke test). `--tracker=perfect` replaces
+the simulated tracker's noise with the true keypoint positions (or `--tracker=sigma_visible=0.01,...` sets
+fields of coil_jax.eval.tracker.TrackerConfig); the JSON records the tracker used.
 """
 from __future__ import annotations
 
@@ -29,6 +31,8 @@ _SEED = flags.DEFINE_integer("seed", 0, "scene seed")
 _OUT = flags.DEFINE_string("out", "runs/eval", "output directory")
 _VIDEOS = flags.DEFINE_string("videos", "", "comma-separated episode indices to save as GIFs")
 _VIDEO_CAMERA = flags.DEFINE_string("video_camera", "overview", "camera of the videos: overview, cam_left, cam_right")
+_TRACKER = flags.DEFINE_string("tracker", "", "simulated tracker: '' (default noise), 'perfect' (no noise), or "
+                               "field=value overrides of coil_jax.eval.tracker.TrackerConfig, comma-separated")
 
 
 def random_policy(seed: int = 0, preset: str = "tiny"):
@@ -73,15 +77,19 @@ def save_video(path: str, record: dict, env_index: int, fps: float | None = None
                                       ctrl_dt=ctrl_dt, title=title)
 
 
-def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview"):
+def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview",
+        tracker=""):
     import coil_jax
     from coil_jax.eval import rollout
+    from coil_jax.eval import tracker as tracker_lib
 
     coil_jax.enable_compilation_cache()
+    trk = tracker_lib.parse_config(tracker)  # before loading: a typo fails at once
     policy = load(checkpoint, seed)
-    cfg = rollout.policy_eval_config(policy)  # the cameras it was trained with
+    cfg = rollout.policy_eval_config(policy, tracker=trk)  # the cameras it was trained with
     print(f"observation: {cfg.camera_width} x {cfg.camera_height} cameras, {cfg.num_points} points, "
-          f"ctrl_dt {cfg.ctrl_dt} s ({'from the checkpoint' if policy.config.get('observation') else 'defaults'})")
+          f"ctrl_dt {cfg.ctrl_dt} s ({'from the checkpoint' if policy.config.get('observation') else 'defaults'}); "
+          f"tracker {tracker_lib.describe(trk)}")
     ev = rollout.Evaluator(task, cfg)
     os.makedirs(out, exist_ok=True)
     rows = []
@@ -115,7 +123,7 @@ def main(argv):
             raise ValueError(f"--granularity: expected one of {sorted(GRANULARITIES)} or 'all', got {g!r}")
     videos = [v for v in _VIDEOS.value.split(",") if v.strip()]
     run(_CKPT.value, _TASK.value, grans, _EPISODES.value, _NUM_ENVS.value, _SEED.value, _OUT.value, videos,
-        _VIDEO_CAMERA.value)
+        _VIDEO_CAMERA.value, _TRACKER.value)
 
 
 if __name__ == "__main__":

@@ -108,6 +108,43 @@ def test_tracker_init_rule_and_growing_occlusion_noise():
     assert int(state.occluded[0]) == 55
 
 
+def test_perfect_tracker_reports_the_truth_and_keeps_the_init_rule():
+    # keypoint 0 visible, then occluded on every camera (default noise would grow to sigma_max); keypoint 1
+    # never initialised: still held at c_0 (the rule, not the noise, decides that)
+    init_vis = jnp.array([[True, False], [False, False]])
+    c0 = jnp.array([[0.5, 0.0, 0.02], [0.45, 0.12, 0.03]])
+    truth = jnp.array([[0.52, -0.01, 0.05], [0.5, 0.1, 0.02]])
+    state = trk.init(c0, init_vis)
+    cfg = trk.parse_config("perfect")
+    for t in range(12):
+        vis = jnp.array([[t < 3, False], [True, True]])
+        state, pts, visible, cam = trk.step(state, jax.random.key(t), truth, vis, CAM_POS, cfg)
+        np.testing.assert_array_equal(np.asarray(pts[0]), np.asarray(truth[0]))
+        np.testing.assert_array_equal(np.asarray(pts[1]), np.asarray(c0[1]))
+        assert bool(visible[0]) == (t < 3) and int(cam[1]) == -1
+    assert int(state.occluded[0]) == 9
+
+
+def test_tracker_config_strings():
+    assert trk.parse_config("") == trk.TrackerConfig() == trk.parse_config("default")
+    p = trk.parse_config("perfect")
+    assert p.sigma_visible == p.occluded_growth == p.sigma_max == 0.0 and p.min_confidence == 0.5
+    c = trk.parse_config("sigma_visible=0.01, depth_ratio=1")
+    assert c == trk.TrackerConfig()._replace(sigma_visible=0.01, depth_ratio=1.0)
+    assert trk.parse_config("perfect,sigma_max=0.02") == p._replace(sigma_max=0.02)
+    assert trk.describe(p)["preset"] == "perfect" and trk.describe(c)["preset"] is None
+    assert trk.describe(c)["sigma_visible"] == 0.01
+    for text, match in (("noisy", "unknown preset 'noisy'"), ("sigma=1", "field=value"),
+                        ("depth_ratio", "field=value"), ("sigma_visible=abc", r"tracker.sigma_visible: .*number"),
+                        ("sigma_visible=-0.1", r"tracker.sigma_visible: expected >= 0"),
+                        ("sigma_visible=0.05", r"tracker.sigma_max: expected >= sigma_visible"),
+                        ("min_confidence=1.5", r"tracker.min_confidence: expected in \[0, 1\]"),
+                        ("sigma_max=nan", r"tracker.sigma_max: expected >= 0"),
+                        ("sigma_visible=0,perfect", "field=value")):
+        with pytest.raises(ValueError, match=match):
+            trk.parse_config(text)
+
+
 # ---------------------------------------------------------------------------------------------- baselines
 def test_image_coords_match_the_tracking_projection():
     from coil_jax.eval import baselines
@@ -643,3 +680,7 @@ def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):
     assert not any(l.startswith("train ") or l.startswith("evaluate ") for l in logs2)
     assert sum(l.startswith("reuse ") for l in logs2) == 3
     assert cells2 == cells and logs2[-1] == table
+    assert all(c["tracker"]["preset"] == "default" for c in cells.values() if c is not None)
+    # stored results come from the default tracker: under another they are refused, not mixed in
+    with pytest.raises(ValueError, match=r"results/.*\.json: evaluated with tracker .*'default'"):
+        compare.run(log=logs2.append, **{**kw, "tracker": "perfect"})

@@ -16,6 +16,7 @@ runs every control step. The reported tracking error uses the *ground-truth* key
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from typing import Callable
 
@@ -112,6 +113,7 @@ class Evaluator:
         from franka_scene import robot as robot_lib
 
         self.task = tasks_lib.get_task(task)
+        tracker_lib.check_config(config.tracker)
         self.config = config
         env_cfg = sim.default_config()
         env_cfg.ctrl_dt = config.ctrl_dt
@@ -464,6 +466,21 @@ def per_episode(res: dict) -> dict:
     return {k: np.asarray(res[k]).tolist() for k in PER_EPISODE_KEYS}
 
 
+def load_summary(path: str, config: EvalConfig) -> dict:
+    """The summary of a stored `evaluate_policy` result (a results JSON, or a bare summary), checked to come
+    from the same tracker as `config` (a result without the record predates the option: the default tracker).
+    A reused result under another tracker would silently mix settings: ValueError naming the file."""
+    with open(path) as f:
+        d = json.load(f)
+    s = d.get("summary", d)
+    want = tracker_lib.describe(config.tracker)
+    got = s.get("tracker", tracker_lib.describe(tracker_lib.TrackerConfig()))
+    if got != want:
+        raise ValueError(f"{path}: evaluated with tracker {got}, not the requested {want}; "
+                         "evaluate into another output directory (or delete the file)")
+    return s
+
+
 def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episodes: int = 100, num_envs: int = 10,
                     seed: int = 0, cache_dir: str | None = None, policy_id=None, keep_records: bool = False,
                     cond_spec_fn: Callable | None = None, extra_fn: Callable | None = None) -> dict:
@@ -493,7 +510,7 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     succ, te, prog, hold, oracle_ok = (np.concatenate(x)[:episodes] for x in (succ, te, prog, hold, oracle_ok))
     summary = metrics.summarize(succ[oracle_ok], te[oracle_ok], prog[oracle_ok], hold[oracle_ok])
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
-                   oracle_successes=int(oracle_ok.sum()))
+                   oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,
            "oracle_success": oracle_ok}
     if keep_records:

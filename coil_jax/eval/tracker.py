@@ -36,6 +36,56 @@ class TrackerConfig(NamedTuple):
     min_confidence: float = 0.5
 
 
+# `perfect`: the true positions of every keypoint initialised on a camera (the init and lost rules still
+# apply), to separate what tracking noise costs a policy from what the policy itself does.
+PRESETS = {"default": TrackerConfig(), "perfect": TrackerConfig(sigma_visible=0.0, occluded_growth=0.0, sigma_max=0.0)}
+
+
+def check_config(config: TrackerConfig) -> TrackerConfig:
+    """ValueError naming the field for values outside their ranges; returns config."""
+    for name in ("sigma_visible", "depth_ratio", "occluded_growth", "sigma_max"):
+        v = getattr(config, name)
+        if not v >= 0:  # NaN fails too
+            raise ValueError(f"tracker.{name}: expected >= 0, got {v}")
+    if not config.sigma_max >= config.sigma_visible:
+        raise ValueError(f"tracker.sigma_max: expected >= sigma_visible = {config.sigma_visible}, "
+                         f"got {config.sigma_max}")
+    if not 0.0 <= config.min_confidence <= 1.0:
+        raise ValueError(f"tracker.min_confidence: expected in [0, 1], got {config.min_confidence}")
+    return config
+
+
+def parse_config(text: str) -> TrackerConfig:
+    """TrackerConfig from a command-line string: '' or a preset name (`PRESETS`), optionally followed by
+    comma-separated field=value overrides, e.g. 'perfect', 'sigma_visible=0.01,depth_ratio=1' or
+    'perfect,sigma_max=0.02' (the fields of TrackerConfig, in m where lengths)."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    base = PRESETS["default"]
+    if items and "=" not in items[0]:
+        if items[0] not in PRESETS:
+            raise ValueError(f"tracker: unknown preset {items[0]!r}; expected one of {sorted(PRESETS)} "
+                             "or field=value overrides")
+        base = PRESETS[items.pop(0)]
+    kw = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in TrackerConfig._fields:
+            raise ValueError(f"tracker: expected field=value with a field of {list(TrackerConfig._fields)} "
+                             f"(a preset only first), got {item!r}")
+        try:
+            kw[name] = float(value)
+        except ValueError:
+            raise ValueError(f"tracker.{name}: expected a number, got {value.strip()!r}") from None
+    return check_config(base._replace(**kw))
+
+
+def describe(config: TrackerConfig) -> dict:
+    """The config as a JSON-able dict, with the preset's name when it is one (results record it)."""
+    name = next((k for k, v in PRESETS.items() if v == config), None)
+    return {"preset": name, **config._asdict()}
+
+
 @struct.dataclass
 class TrackerState:
     """init_mask [K, C] bool; last [K, 3] last reported position; occluded [K] int32 consecutive occluded

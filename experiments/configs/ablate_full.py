@@ -19,6 +19,7 @@ def get_config() -> ml_collections.ConfigDict:
     c.num_envs = 50
     c.episode_length = 0  # 0 -> the task's own length
     c.seed = 0
+    c.tracker = ""  # simulated tracker at evaluation: "" default noise, "perfect", or field=value,...
     c.variants = ("full", "no_spatio_temporal", "no_normalized_pe", "no_flow_randomization", "no_keypoint_noise")
     c.train = train_gpu.get_config()
     return c
