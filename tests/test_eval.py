@@ -2,6 +2,8 @@
 
 The MJX tests compile one rollout program per task (~2 min each on a 2-core CPU the first time; the
 persistent compilation cache makes reruns fast)."""
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -660,6 +662,15 @@ def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):
         if c is not None:
             assert c["n"] >= 1 and 0 <= c["successes"] <= c["n"] and c["episodes"] == 3, (m, g, c)
     assert ds.Dataset(str(tmp_path / "cmp" / "data_ee_path_2d")).dims["M"] == 1
+    # every result says why its episodes failed: pick_place's success is inside & bin still & no NaN
+    for path in (tmp_path / "cmp" / "results").glob("*.json"):
+        r = json.loads(path.read_text())
+        p = {k: np.asarray(v) for k, v in r["parts"].items()}
+        assert all(len(v) == 3 for v in p.values()), path
+        np.testing.assert_array_equal(np.asarray(r["success"]), p["object_inside"] & p["container_ok"] & ~p["nan"])
+        np.testing.assert_array_equal(p["container_ok"], p["container_moved"] < 0.02)
+        ok = np.asarray(r["oracle_success"])
+        assert r["summary"]["parts_mean"]["container_ok"] == pytest.approx(p["container_ok"][ok].mean())
     # the table: paper Table 1's layout (methods x tasks x settings, successes / episodes), then the paper's
     table = logs[-1]
     lines = table.splitlines()

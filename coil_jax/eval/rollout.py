@@ -462,8 +462,12 @@ PER_EPISODE_KEYS = ("success", "tracking_error", "progress", "progress_hold", "o
 
 
 def per_episode(res: dict) -> dict:
-    """The per-episode results of `evaluate_policy` as JSON-ready lists (PER_EPISODE_KEYS)."""
-    return {k: np.asarray(res[k]).tolist() for k in PER_EPISODE_KEYS}
+    """The per-episode results of `evaluate_policy` as JSON-ready lists (PER_EPISODE_KEYS, and `parts`: the
+    task's success terms per episode, e.g. container_moved / object_placed, to tell why an episode failed)."""
+    out = {k: np.asarray(res[k]).tolist() for k in PER_EPISODE_KEYS}
+    if "parts" in res:
+        out["parts"] = {k: np.asarray(v).tolist() for k, v in res["parts"].items()}
+    return out
 
 
 def load_summary(path: str, config: EvalConfig) -> dict:
@@ -487,12 +491,13 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     """Success rate (Wilson 95% CI) and tracking error (m, mean over successful episodes) of a policy.
 
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
-    excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict plus
-    per-episode arrays (success, tracking_error, progress, progress_hold, oracle_success) and, with
+    excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
+    the tracker and `parts_mean`: each success term's mean over the counted episodes), per-episode arrays
+    (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
-    succ, te, prog, hold, oracle_ok, records = [], [], [], [], [], []
+    succ, te, prog, hold, oracle_ok, parts, records = [], [], [], [], [], [], []
     for i, (batch, oracle) in enumerate(oracle_batches(ev, episodes, num_envs, seed, cache_dir)):
         specs = specs_lib.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], granularity,
                                      seed=seed * 1000 + i)
@@ -505,14 +510,18 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
         prog.append(res["progress"])
         hold.append(res["progress_hold"])
         oracle_ok.append(oracle["success"].astype(bool))
+        parts.append(res["parts"])
         if keep_records:
             records.append(res)
     succ, te, prog, hold, oracle_ok = (np.concatenate(x)[:episodes] for x in (succ, te, prog, hold, oracle_ok))
+    parts = {k: np.concatenate([p[k] for p in parts])[:episodes] for k in parts[0]}
     summary = metrics.summarize(succ[oracle_ok], te[oracle_ok], prog[oracle_ok], hold[oracle_ok])
+    # why episodes fail: each success term's mean over the counted episodes (rates for the boolean ones)
+    summary["parts_mean"] = {k: float(np.mean(v[oracle_ok])) if oracle_ok.any() else None for k, v in parts.items()}
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,
-           "oracle_success": oracle_ok}
+           "oracle_success": oracle_ok, "parts": parts}
     if keep_records:
         out["records"] = records
     return out
