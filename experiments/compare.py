@@ -108,7 +108,6 @@ def report(cells: dict, methods, tasks, grans) -> str:
 def _beyond_trained_range(policy, granularity: str) -> tuple[int, int] | None:
     """The policy's (H, K) limits if some spec of `granularity` exceeds them, else None (scripted: None)."""
     from coil_jax.eval import specs as specs_lib
-    from coil_jax.eval import tracker as tracker_lib
     from coil_jax.policy.config import spec_limits
 
     cfg = getattr(policy, "model_config", None)
