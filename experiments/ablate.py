@@ -8,7 +8,8 @@ each evaluated on `episodes` episodes per granularity (Sparse, Medium, Dense) of
 
 Resumable: a variant whose checkpoint already reached train.num_steps is not retrained (an unfinished one
 resumes from its last checkpoint), and a (variant, granularity) whose results JSON exists is not
-re-evaluated. Writes <workdir>/ablation.{csv,json,png} and prints the table beside the paper's numbers.
+re-evaluated. Writes <workdir>/ablation.{csv,json,png} and prints the table beside the paper's numbers, with
+the Wilson 95% interval of each variant's success over all its counted episodes.
 
 Variants (what changes relative to the full method's config):
     no_spatio_temporal     model.spatio_temporal = False   (separate temporal / spatial encoders)
@@ -126,12 +127,28 @@ def average(summaries: list[dict]) -> tuple[float, float | None]:
     return sr, (sum(tes) / len(tes) if tes else None)
 
 
+def pooled_interval(summaries: list[dict]) -> tuple[int, int, tuple[float, float]]:
+    """(successes, episodes, Wilson 95% interval in %) over every counted episode of the granularities.
+
+    The interval of the pooled proportion: the table's mean of per-granularity rates equals it when every
+    granularity counted the same episodes, and the ablation's granularities share one set of scenes."""
+    from coil_jax.eval.metrics import wilson_interval
+
+    k = sum(int(s["successes"]) for s in summaries)
+    n = sum(int(s["n"]) for s in summaries)
+    lo, hi = wilson_interval(k, n)
+    return k, n, (100.0 * lo, 100.0 * hi)
+
+
 def format_table(rows: list[dict]) -> str:
-    head = f"{'Model Variant':<42} {'Success (%)':>11} {'Track. Err.':>11} | {'paper SR':>8} {'paper TE':>8}"
+    head = (f"{'Model Variant':<42} {'Success (%)':>11} {'95% CI':>11} {'Track. Err.':>11} | "
+            f"{'paper SR':>8} {'paper TE':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         te = "-" if r["tracking_error"] is None else f"{r['tracking_error']:.3f}"
-        lines.append(f"{LABELS.get(r['variant'], r['variant']):<42} {r['success_rate']:>10.1f}% {te:>11} | "
+        lo, hi = r["ci95"]
+        lines.append(f"{LABELS.get(r['variant'], r['variant']):<42} {r['success_rate']:>10.1f}% "
+                     f"{f'{lo:.0f}-{hi:.0f}%':>11} {te:>11} | "
                      f"{r['paper_success_rate']:>7.0f}% {r['paper_tracking_error']:>8.3f}")
     return "\n".join(lines)
 
@@ -141,11 +158,13 @@ def write_outputs(rows: list[dict], workdir: str) -> None:
         json.dump(rows, f, indent=1)
     with open(os.path.join(workdir, "ablation.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["variant", "success_rate", "tracking_error", "paper_success_rate", "paper_tracking_error"]
+        w.writerow(["variant", "success_rate", "ci95_low", "ci95_high", "successes", "episodes", "tracking_error",
+                    "paper_success_rate", "paper_tracking_error"]
                    + [f"success_rate_{g}" for g in rows[0]["per_granularity"]])
         for r in rows:
-            w.writerow([r["variant"], r["success_rate"], r["tracking_error"], r["paper_success_rate"],
-                        r["paper_tracking_error"]] + [100 * s["success_rate"] for s in r["per_granularity"].values()])
+            w.writerow([r["variant"], r["success_rate"], *r["ci95"], r["successes"], r["episodes"],
+                        r["tracking_error"], r["paper_success_rate"], r["paper_tracking_error"]]
+                       + [100 * s["success_rate"] for s in r["per_granularity"].values()])
     import matplotlib
 
     matplotlib.use("Agg")
@@ -158,7 +177,10 @@ def write_outputs(rows: list[dict], workdir: str) -> None:
     for ax, key, pkey, title in ((axes[0], "success_rate", "paper_success_rate", "success rate (%)"),
                                  (axes[1], "tracking_error", "paper_tracking_error", "tracking error (m)")):
         ours = [r[key] if r[key] is not None else 0.0 for r in rows]
-        ax.bar(x - 0.2, ours, 0.4, label="coil-jax")
+        # success: the pooled 95% interval as error bars (the paper reports none)
+        err = (np.array([[r[key] - r["ci95"][0], r["ci95"][1] - r[key]] for r in rows]).T.clip(0)
+               if key == "success_rate" else None)
+        ax.bar(x - 0.2, ours, 0.4, yerr=err, capsize=3, label="coil-jax")
         ax.bar(x + 0.2, [r[pkey] for r in rows], 0.4, label="paper")
         ax.set_xticks(x, names, fontsize=7)
         ax.set_title(title)
@@ -191,7 +213,9 @@ def run(config, log=print) -> list[dict]:
         per = {g: ensure_evaluated(variant, ckpt, ev, g, config, os.path.join(config.workdir, "results"), log)
                for g in config.granularities}
         sr, te = average(list(per.values()))
-        rows.append({"variant": variant, "success_rate": sr, "tracking_error": te,
+        k, n, ci = pooled_interval(list(per.values()))
+        rows.append({"variant": variant, "success_rate": sr, "ci95": ci, "successes": k, "episodes": n,
+                     "tracking_error": te,
                      "paper_success_rate": PAPER[variant][0], "paper_tracking_error": PAPER[variant][1],
                      "per_granularity": per})
     write_outputs(rows, config.workdir)

@@ -603,6 +603,7 @@ def _with(cfg, **kw):
 # ---------------------------------------------------------------------------------------------- ablation
 @pytest.mark.slow
 def test_ablate_small_pipeline_and_resumability(tmp_path):
+    from coil_jax.eval.metrics import wilson_interval
     from experiments import ablate
     from experiments.configs import ablate_small
 
@@ -619,6 +620,11 @@ def test_ablate_small_pipeline_and_resumability(tmp_path):
         assert set(r["per_granularity"]) == {"sparse", "dense"}
         assert 0.0 <= r["success_rate"] <= 100.0
         assert r["per_granularity"]["sparse"]["n"] >= 1  # the oracle succeeded on the episode batch
+        per = r["per_granularity"].values()
+        assert r["successes"] == sum(s["successes"] for s in per) and r["episodes"] == sum(s["n"] for s in per)
+        lo, hi = wilson_interval(r["successes"], r["episodes"])
+        np.testing.assert_allclose(r["ci95"], (100 * lo, 100 * hi))
+        assert r["ci95"][0] <= 100 * r["successes"] / r["episodes"] <= r["ci95"][1]
     for f in ("ablation.csv", "ablation.json", "ablation.png"):
         assert (tmp_path / "ablate" / f).exists()
     assert any(l.startswith("train ") for l in logs) and any(l.startswith("evaluate ") for l in logs)
