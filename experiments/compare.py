@@ -225,6 +225,8 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
 def define_flags() -> dict:
     """The command-line flags (defined only when run as a program, so that importing this module next to
     another entry point, e.g. experiments.evaluate with its own --checkpoint, defines nothing)."""
+    from coil_jax.eval import tracker as tracker_lib
+
     ckpt = flags.DEFINE_string("checkpoint", None, "COIL checkpoint directory; 'train' trains COIL here with "
                                 "--train_config on --data_dir; 'random' an untrained policy (smoke test)",
                                 required=True)
@@ -238,8 +240,7 @@ def define_flags() -> dict:
     grans = flags.DEFINE_string("granularities", "sparse_real,medium_real,dense_real", "comma-separated")
     methods = flags.DEFINE_string("methods", "ee_path_2d,heuristic_flow,object_flow_2d,coil", "comma-separated")
     seed = flags.DEFINE_integer("seed", 0, "scene seed")
-    tracker = flags.DEFINE_string("tracker", "", "simulated tracker: '' (default noise), 'perfect' (no noise), or "
-                                  "field=value overrides of coil_jax.eval.tracker.TrackerConfig, comma-separated")
+    tracker = flags.DEFINE_string("tracker", "", tracker_lib.FLAG_HELP)
     return dict(checkpoint=ckpt, train_config=train, data_dir=data, workdir=workdir, episodes=episodes,
                 num_envs=num_envs, tasks=tasks, grans=grans, methods=methods, seed=seed, tracker=tracker)
 

@@ -21,6 +21,7 @@ import os
 from absl import app, flags
 
 from coil_jax.eval import tasks as tasks_lib
+from coil_jax.eval import tracker as tracker_lib
 
 _CKPT = flags.DEFINE_string("checkpoint", None, "checkpoint directory (or 'random')", required=True)
 _TASK = flags.DEFINE_enum("task", "sweeping", list(tasks_lib.TASKS), "evaluation task")
@@ -31,8 +32,7 @@ _SEED = flags.DEFINE_integer("seed", 0, "scene seed")
 _OUT = flags.DEFINE_string("out", "runs/eval", "output directory")
 _VIDEOS = flags.DEFINE_string("videos", "", "comma-separated episode indices to save as GIFs")
 _VIDEO_CAMERA = flags.DEFINE_string("video_camera", "overview", "camera of the videos: overview, cam_left, cam_right")
-_TRACKER = flags.DEFINE_string("tracker", "", "simulated tracker: '' (default noise), 'perfect' (no noise), or "
-                               "field=value overrides of coil_jax.eval.tracker.TrackerConfig, comma-separated")
+_TRACKER = flags.DEFINE_string("tracker", "", tracker_lib.FLAG_HELP)
 
 
 def random_policy(seed: int = 0, preset: str = "tiny"):
@@ -81,7 +81,6 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
         tracker=""):
     import coil_jax
     from coil_jax.eval import rollout
-    from coil_jax.eval import tracker as tracker_lib
 
     coil_jax.enable_compilation_cache()
     trk = tracker_lib.parse_config(tracker)  # before loading: a typo fails at once

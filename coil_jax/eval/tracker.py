@@ -41,6 +41,11 @@ class TrackerConfig(NamedTuple):
 PRESETS = {"default": TrackerConfig(), "perfect": TrackerConfig(sigma_visible=0.0, occluded_growth=0.0, sigma_max=0.0)}
 
 
+# The --tracker flag's help, shared by the entry points that take one (parse_config reads the value).
+FLAG_HELP = ("simulated tracker: '' (default noise), 'perfect' (no noise), or field=value overrides of "
+             "coil_jax.eval.tracker.TrackerConfig, comma-separated")
+
+
 def check_config(config: TrackerConfig) -> TrackerConfig:
     """ValueError naming the field for values outside their ranges; returns config."""
     for name in ("sigma_visible", "depth_ratio", "occluded_growth", "sigma_max"):
