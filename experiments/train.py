@@ -5,6 +5,7 @@
 
 Checkpoints (orbax, async, keep-last-N) + config.json + norm_stats.json go to <workdir>/checkpoints,
 TensorBoard events to <workdir>/tb. Re-running the same command resumes from the latest checkpoint.
+SIGTERM or Ctrl-C checkpoints the step in flight before exiting (a second Ctrl-C aborts).
 Multi-host: add --config.distributed=True on every host (coil_jax/train/sharding.py).
 """
 from absl import app, flags, logging
@@ -31,6 +32,8 @@ def main(argv):
         logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO; --verbosity=0 restores it
     print(f"devices: {jax.devices()} ({jax.process_count()} processes)")
     out = train(config, config.workdir, stop_at=_STOP_AT.value)
+    if out["stopped_at"] is not None:
+        print(f"stopped by a signal at step {out['stopped_at']} (checkpointed); rerun the same command to resume")
     if out["history"]:
         last = out["history"][-1]
         logging.info("done: step %d loss %.5f (%.1f samples/s)", last["step"], last["loss"],

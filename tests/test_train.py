@@ -7,6 +7,7 @@ CLI subprocess gets the same program from the persistent compilation cache.
 import glob
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -454,7 +455,8 @@ def test_policy_batch_with_relative_action_positions(data_dir):
     cfg.workspace_lo, cfg.workspace_hi = (0.0, -1.0, 0.0), (1.0, 1.0, 0.5)
     rng = np.random.default_rng(0)
     norm = {"action_mean": rng.normal(size=10).astype(np.float32),
-            "action_std": rng.uniform(0.5, 2, 10).astype(np.float32), "proprio_mean": np.zeros(17, np.float32), "proprio_std": np.ones(17, np.float32)}
+            "action_std": rng.uniform(0.5, 2, 10).astype(np.float32),
+            "proprio_mean": np.zeros(17, np.float32), "proprio_std": np.ones(17, np.float32)}
     key = jax.random.PRNGKey(2)
     oa, sa, aa, ma = augment.make_policy_batch(batch, key, norm, cfg, "absolute")
     orel, srel, ar, mr = augment.make_policy_batch(batch, key, norm, cfg, "relative")
@@ -580,6 +582,28 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
     # Resuming on a dataset whose split differs is refused, naming the file.
     with pytest.raises(ValueError, match="split.json"):
         loop.train(tiny_config(data_dir, val_fraction=0.4, val_every=3, val_batches=2, num_steps=9), workdir)
+
+
+def test_sigterm_checkpoints_the_step_in_flight_and_resume_is_exact(run_a, data_dir, tmp_path, monkeypatch):
+    orig = Sampler.batch
+
+    def batch_then_sigterm(self, step):
+        if step == 3:  # a real SIGTERM to this process, as `timeout` or a scheduler sends it
+            os.kill(os.getpid(), signal.SIGTERM)
+        return orig(self, step)
+
+    monkeypatch.setattr(Sampler, "batch", batch_then_sigterm)
+    previous = signal.getsignal(signal.SIGTERM)
+    workdir = str(tmp_path / "term")
+    out = loop.train(tiny_config(data_dir), workdir)  # 30 steps, checkpoints every 6
+    assert out["stopped_at"] == 4 and int(out["state"]["step"]) == 4
+    assert signal.getsignal(signal.SIGTERM) is previous  # the handler is uninstalled
+    # Step 4 is no checkpoint_every step: it is on disk only because of the signal.
+    assert checkpoints.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps() == [4]
+    monkeypatch.undo()
+    out = loop.train(tiny_config(data_dir), workdir, stop_at=6)
+    assert out["stopped_at"] is None
+    assert _max_diff(_restore_state(run_a[0], 6), _restore_state(workdir, 6)) == 0.0
 
 
 def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):

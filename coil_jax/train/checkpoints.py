@@ -54,6 +54,11 @@ class Checkpointer:
             state=ocp.args.StandardRestore(abstract_state), sampler=ocp.args.JsonRestore()))
         return out["state"], dict(out["sampler"])
 
+    def reached_preemption(self, step: int) -> bool:
+        """True at the step on which all processes agreed to stop after a SIGTERM (multi-host runs with
+        JAX's preemption sync manager; always False on one process, see coil_jax.train.preemption)."""
+        return bool(self.manager.reached_preemption(int(step)))
+
     def wait(self) -> None:
         self.manager.wait_until_finished()
 

@@ -28,7 +28,7 @@ import optax
 from coil_jax.data.dataset import Dataset, observation_settings
 from coil_jax.policy import flow
 from coil_jax.policy.model import COILPolicy, example_batch, init_params
-from coil_jax.train import augment, checkpoints, normalize, sharding, validate
+from coil_jax.train import augment, checkpoints, normalize, preemption, sharding, validate
 from coil_jax.train.optim import apply_lr, lr_at, make_optimizer
 from coil_jax.train.sampler import FIELDS, MMAP_FIELDS, Sampler
 
@@ -199,6 +199,8 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     workdir: checkpoints go to <workdir>/checkpoints (+ config.json, norm_stats.json, split.json), TensorBoard
       events to <workdir>/tb. Resumes from the latest checkpoint there when config.resume.
     stop_at: stop (after checkpointing) once this step is reached, as if killed there (for tests).
+    A SIGTERM or Ctrl-C also stops it: the step in flight finishes and is checkpointed
+    (`coil_jax.train.preemption`); 'stopped_at' in the result is that step (None otherwise).
     history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
     val_history: per validation step {'step', validate.METRICS...} of the held-out episodes (absent when no
       episode is held out: config.val_fraction * episodes < 1), plus 'fit_<metric>' of fixed frames of
@@ -283,59 +285,70 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
 
         bar = tqdm(total=config.num_steps, initial=start, desc="train", dynamic_ncols=True)
 
-    history, val_history, pending = [], [], None
+    history, val_history, pending, stopped_at = [], [], None, None
     t_log, n_log = time.perf_counter(), 0
     try:
-        for step in range(start, end):
-            batch = sharding.shard_batch(sampler.batch(step), mesh)
-            lr = sharding.replicate(np.float32(lr_at(config, step)), mesh)
-            fn, new_program = step_fn_for(step)
-            t_call = time.perf_counter()
-            state, metrics = fn(state, batch, norm, lr)
-            if new_program and step != start:
-                t_log += time.perf_counter() - t_call  # leave a later bucket's compilation out of the throughput
-            # Check the previous step while this one runs (no pipeline stall).
-            if pending is not None:
-                _check_finite(*pending)
-            pending = (step, metrics)
-            if step == start:
-                # Leave the first step (compilation) out of the throughput.
-                jax.block_until_ready(metrics)
-                t_log, n_log = time.perf_counter(), -1
-            n_log += 1
-            done = step + 1
-            if done % config.log_every == 0 or done == end:
-                _check_finite(*pending)
-                m = jax.device_get(metrics)
-                dt = time.perf_counter() - t_log
-                rec = {"step": done, "loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]),
-                       "lr": float(m["lr"]), "param_norm": float(m["param_norm"]),
-                       "samples_per_s": n_log * global_bs / dt if n_log > 0 else float("nan")}
-                history.append(rec)
-                if writer is not None:
-                    for k in ("loss", "grad_norm", "lr", "param_norm", "samples_per_s"):
-                        if np.isfinite(rec[k]):
-                            writer.add_scalar(f"train/{k}", rec[k], done)
-                if bar is not None:
-                    bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rec['samples_per_s']:.1f}")
-                t_log, n_log = time.perf_counter(), 0
-            if bar is not None:
-                bar.update(1)
-            if validators and (done % config.get("val_every", config.checkpoint_every) == 0 or done == end):
-                _check_finite(*pending)
-                rec = {"step": done}
-                for prefix, validator in validators.items():
-                    m = validator(state["ema_params"], norm)
-                    # Held-out metrics keep their plain names; in-sample ones are 'fit_<metric>'.
-                    rec.update(m if prefix == "val" else {f"{prefix}_{k}": v for k, v in m.items()})
+        with preemption.StopRequest() as stop:
+            for step in range(start, end):
+                batch = sharding.shard_batch(sampler.batch(step), mesh)
+                lr = sharding.replicate(np.float32(lr_at(config, step)), mesh)
+                fn, new_program = step_fn_for(step)
+                t_call = time.perf_counter()
+                state, metrics = fn(state, batch, norm, lr)
+                if new_program and step != start:
+                    t_log += time.perf_counter() - t_call  # leave a later bucket's compilation out of the throughput
+                # Check the previous step while this one runs (no pipeline stall).
+                if pending is not None:
+                    _check_finite(*pending)
+                pending = (step, metrics)
+                if step == start:
+                    # Leave the first step (compilation) out of the throughput.
+                    jax.block_until_ready(metrics)
+                    t_log, n_log = time.perf_counter(), -1
+                n_log += 1
+                done = step + 1
+                if done % config.log_every == 0 or done == end:
+                    _check_finite(*pending)
+                    m = jax.device_get(metrics)
+                    dt = time.perf_counter() - t_log
+                    rec = {"step": done, "loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]),
+                           "lr": float(m["lr"]), "param_norm": float(m["param_norm"]),
+                           "samples_per_s": n_log * global_bs / dt if n_log > 0 else float("nan")}
+                    history.append(rec)
                     if writer is not None:
-                        for k in validate.METRICS:
-                            writer.add_scalar(f"{prefix}/{k}", m[k], done)
-                val_history.append(rec)
-                log.info("step %d validation %s", done, {k: round(v, 5) for k, v in rec.items()})
-            if done % config.checkpoint_every == 0 or done == end:
-                _check_finite(*pending)
-                ckpt.save(done, state, sampler.state(done))
+                        for k in ("loss", "grad_norm", "lr", "param_norm", "samples_per_s"):
+                            if np.isfinite(rec[k]):
+                                writer.add_scalar(f"train/{k}", rec[k], done)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rec['samples_per_s']:.1f}")
+                    t_log, n_log = time.perf_counter(), 0
+                if bar is not None:
+                    bar.update(1)
+                if validators and (done % config.get("val_every", config.checkpoint_every) == 0 or done == end):
+                    _check_finite(*pending)
+                    rec = {"step": done}
+                    for prefix, validator in validators.items():
+                        m = validator(state["ema_params"], norm)
+                        # Held-out metrics keep their plain names; in-sample ones are 'fit_<metric>'.
+                        rec.update(m if prefix == "val" else {f"{prefix}_{k}": v for k, v in m.items()})
+                        if writer is not None:
+                            for k in validate.METRICS:
+                                writer.add_scalar(f"{prefix}/{k}", m[k], done)
+                    val_history.append(rec)
+                    log.info("step %d validation %s", done, {k: round(v, 5) for k, v in rec.items()})
+                scheduled = done % config.checkpoint_every == 0 or done == end
+                if scheduled:
+                    _check_finite(*pending)
+                    ckpt.save(done, state, sampler.state(done))
+                if stop.requested or ckpt.reached_preemption(done):
+                    # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.
+                    if not scheduled:
+                        _check_finite(*pending)
+                        ckpt.save(done, state, sampler.state(done))
+                    stopped_at = done
+                    log.warning("stop requested (signal %s): checkpoint at step %d, rerun to resume", stop.signum,
+                                done)
+                    break
         if pending is not None:
             _check_finite(*pending)
     finally:
@@ -345,5 +358,5 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         if bar is not None:
             bar.close()
     return {"state": state, "history": history, "val_history": val_history, "norm_stats": norm_stats,
-            "config": config}
+            "config": config, "stopped_at": stopped_at}
 
