@@ -29,7 +29,8 @@ lowered until its bottom is flush with the capsule's. Static friction then holds
 Mass properties are computed analytically from the primitives (solid, uniform density) and summed, the
 same convention MuJoCo uses when it infers inertia from geoms; the few primitives that overlap (a tool
 handle entering its head) overlap by a few millimetres only. Tests check them against trimesh's mass
-properties of the tessellated surface (a flat foot overlaps its round primitive by ~2% of the volume, counted twice: a slightly heavier base). The inertia is given as principal moments `inertia` in the
+properties of the tessellated surface (a flat foot overlaps its round primitive by ~2% of the volume,
+counted twice: a slightly heavier base). The inertia is given as principal moments `inertia` in the
 principal frame `iquat` (MuJoCo's body_inertia / body_iquat), plus the full tensor about the COM.
 
 Surface points are sampled analytically on the exact primitives (patches area-weighted, uniform on each)

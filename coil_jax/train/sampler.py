@@ -17,8 +17,8 @@ A batch is a dict of numpy arrays (leading axis B = this host's share of the glo
 
 (episode, t) is drawn uniformly over all valid frames of the chosen episodes (default: all). The batch of
 step `s` on host `p` is a pure function of (seed, s, p): resuming at step s gives exactly the batches an
-uninterrupted run would have seen, whatever happened before. The correspondence / noise augmentation is not done here but on the
-device (`coil_jax.train.augment`), from these raw arrays.
+uninterrupted run would have seen, whatever happened before. The correspondence / noise augmentation is
+not done here but on the device (`coil_jax.train.augment`), from these raw arrays.
 """
 from __future__ import annotations
 
