@@ -67,12 +67,16 @@ def test_rollout_shapes_and_success_consistent_with_motion(col, shard0):
             assert out["gripper"][e, kt[prim.K_LIFT], 0] > 0.001
             # the target really moved (carried or pushed)
             assert np.linalg.norm(sp[-1, tgt, :2] - sp[0, tgt, :2]) > cfg.min_displacement
-            # keypoints on slots nobody touched stay put
-            ks = out["keypoint_slot"][e]
+            # each keypoint's track is tied to its own body: where that body stayed put (< 1 mm), so did the
+            # keypoint (a few mm allowed for a slight tilt at a container's rim)
+            ks, L = out["keypoint_slot"][e], col.lengths[p]
+            moved = np.linalg.norm(out["keypoints"][e, L - 1] - out["keypoints"][e, 0], axis=-1)
+            body_moved = np.linalg.norm(sp[L - 1, ks] - sp[0, ks], axis=-1)
+            assert np.all(moved[body_moved < 0.001] < 0.005), (e, moved, body_moved)
+            # ... and a carried object leaves the others where they were. Not asked of tool use: a sweep pushes
+            # its target along the table, and the target may shove a neighbour (seen: 5 cm, a legal episode)
             untouched = (ks != tgt) & (ks != g)
-            if untouched.any():
-                L = col.lengths[p]
-                moved = np.linalg.norm(out["keypoints"][e, L - 1] - out["keypoints"][e, 0], axis=-1)
+            if p == prim.RANDOM_6DOF and untouched.any():
                 assert np.median(moved[untouched]) < 0.05
         else:
             assert not (out["why"]["grasp_ok"][e] & out["why"]["held"][e] & out["why"]["moved"][e]
