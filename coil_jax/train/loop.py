@@ -336,15 +336,12 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                                 writer.add_scalar(f"{prefix}/{k}", m[k], done)
                     val_history.append(rec)
                     log.info("step %d validation %s", done, {k: round(v, 5) for k, v in rec.items()})
-                scheduled = done % config.checkpoint_every == 0 or done == end
-                if scheduled:
+                # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.
+                stopping = stop.requested or ckpt.reached_preemption(done)
+                if stopping or done % config.checkpoint_every == 0 or done == end:
                     _check_finite(*pending)
                     ckpt.save(done, state, sampler.state(done))
-                if stop.requested or ckpt.reached_preemption(done):
-                    # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.
-                    if not scheduled:
-                        _check_finite(*pending)
-                        ckpt.save(done, state, sampler.state(done))
+                if stopping:
                     stopped_at = done
                     log.warning("stop requested (signal %s): checkpoint at step %d, rerun to resume", stop.signum,
                                 done)
