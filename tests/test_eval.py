@@ -638,6 +638,32 @@ def test_ablate_small_pipeline_and_resumability(tmp_path):
     assert [r["success_rate"] for r in rows2] == [r["success_rate"] for r in rows]
 
 
+def test_evaluator_keeps_only_its_most_recent_policy_programs():
+    """The compiled-rollout cache is least-recently-used with a bound: a long ablation or comparison on a
+    CPU would otherwise hold every policy's XLA kernels (memory maps) until the process hits the cap."""
+    import collections
+    import types
+    from coil_jax.eval import rollout
+
+    with pytest.raises(ValueError, match="max_policy_programs"):
+        rollout.Evaluator("pick_place", max_policy_programs=0)
+    ev = types.SimpleNamespace(_policy_cache=collections.OrderedDict(), max_policy_programs=2)
+    built = []
+
+    def program(pid):
+        def build():
+            built.append(pid)
+            return lambda: pid
+        return rollout.Evaluator._policy_program(ev, pid, build)
+
+    assert program("a")() == "a" and program("b")() == "b"
+    assert program("a")() == "a" and built == ["a", "b"]  # a hit builds nothing and makes "a" the newest
+    program("c")                                            # evicts "b", the least recently used
+    assert list(ev._policy_cache) == ["a", "c"]
+    program("b")
+    assert list(ev._policy_cache) == ["c", "b"] and built == ["a", "b", "c", "b"]
+
+
 # ---------------------------------------------------------------------------------------------- comparison
 @pytest.mark.slow
 def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):

@@ -15,6 +15,7 @@ runs every control step. The reported tracking error uses the *ground-truth* key
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import time
@@ -105,9 +106,16 @@ class Batch:
 
 
 class Evaluator:
-    """Env + controller + cameras for one task; compiled rollouts are cached per shape."""
+    """Env + controller + cameras for one task; compiled rollouts are cached per shape.
 
-    def __init__(self, task: str, config: EvalConfig = EvalConfig()):
+    max_policy_programs: how many policies' compiled closed-loop rollouts are kept (least recently used
+    dropped first). On a CPU each holds ~1,300 XLA kernels at three memory maps apiece, against Linux's
+    cap of 65,530 maps a process (vm.max_map_count): an ablation or a comparison visits its policies one
+    after another, so keeping every one would crash a long run with "Cannot allocate memory"."""
+
+    def __init__(self, task: str, config: EvalConfig = EvalConfig(), max_policy_programs: int = 2):
+        if max_policy_programs < 1:
+            raise ValueError(f"max_policy_programs: expected >= 1, got {max_policy_programs}")
         from coil_jax import sim
         from franka_scene import cameras as cam_lib
         from franka_scene import robot as robot_lib
@@ -140,7 +148,8 @@ class Evaluator:
         self.slot_body = jnp.asarray(self.env.layout.slot_body_ids, jnp.int32)
         self.length = int(config.episode_length or self.task.length)
         self._oracle = jax.jit(self._oracle_impl, static_argnames=("observe", "points_every"))
-        self._policy_cache: dict = {}
+        self.max_policy_programs = int(max_policy_programs)
+        self._policy_cache: collections.OrderedDict = collections.OrderedDict()
 
     # ------------------------------------------------------------------ host
     def make_batch(self, seed: int, num_envs: int) -> Batch:
@@ -353,6 +362,16 @@ class Evaluator:
         progress = metrics.progress_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask)
         return rec, ok, parts, (te, *progress)
 
+    def _policy_program(self, pid, build: Callable) -> Callable:
+        """The cached jitted rollout under key `pid` (built by `build()` if absent), most recent last."""
+        if pid in self._policy_cache:
+            self._policy_cache.move_to_end(pid)
+        else:
+            self._policy_cache[pid] = build()
+            while len(self._policy_cache) > self.max_policy_programs:
+                self._policy_cache.popitem(last=False)  # its executables are freed with the jit object
+        return self._policy_cache[pid]
+
     def run_policy(self, batch: Batch, policy_fn: Callable, specs, key=None, policy_id=None, cond_specs=None,
                    extra=None) -> dict:
         """Closed-loop policy rollout on `batch` with one spec per env (coil_jax.spec.Spec list).
@@ -388,16 +407,12 @@ class Evaluator:
             # A LoadedPolicy: weights travel as a jit argument, so policies of one architecture share one
             # compiled rollout (make_infer returns one InferFn per model config).
             infer, params = policy_fn.infer, policy_fn.params
-            pid = ("infer", id(infer))
-            if pid not in self._policy_cache:
-                self._policy_cache[pid] = jax.jit(lambda prm, *a: self._policy_impl(
-                    *a, lambda o, s, k: infer(prm, o, s, k)))
-            run = lambda *a: self._policy_cache[pid](params, *a)
+            program = self._policy_program(("infer", id(infer)), lambda: jax.jit(lambda prm, *a: self._policy_impl(
+                *a, lambda o, s, k: infer(prm, o, s, k))))
+            run = lambda *a: program(params, *a)
         else:
             pid = id(policy_fn) if policy_id is None else policy_id
-            if pid not in self._policy_cache:
-                self._policy_cache[pid] = jax.jit(lambda *a: self._policy_impl(*a, policy_fn))
-            run = self._policy_cache[pid]
+            run = self._policy_program(pid, lambda: jax.jit(lambda *a: self._policy_impl(*a, policy_fn)))
         t0 = time.perf_counter()
         rec, ok, parts, (te, prog, hold) = run(batch.state, batch.lab, batch.info, spec_batch, cond_batch, extra,
                                                kp_idx, key)
