@@ -142,9 +142,9 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
         evaluators: dict | None = None, tracker: str = ""):
     """Trains / loads every method, evaluates each on every (task, granularity) and returns the cells dict
     (see format_table). evaluators: task -> rollout.Evaluator to use (and fill), e.g. to reuse compiled
-    programs across calls (built with the same tracker; without it each task's is freed when done). tracker: the simulated tracker's settings
-    (`tracker.parse_config`: '' the default, 'perfect', or field=value overrides); stored results under
-    another tracker are refused, not mixed in."""
+    programs across calls (built with the same tracker; without it each task's is freed when done).
+    tracker: the simulated tracker's settings (`tracker.parse_config`: '' the default, 'perfect', or
+    field=value overrides); stored results under another tracker are refused, not mixed in."""
     import coil_jax
     from coil_jax.eval import baselines, rollout
     from coil_jax.eval import specs as specs_lib
@@ -191,9 +191,11 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
                 if ev is None:
                     # Without a caller's dict a task's evaluator goes when the task is done: its compiled
                     # programs are XLA:CPU memory maps that would pile up over the tasks (rollout.Evaluator).
-                    ev = (evaluators or {}).get(t) or rollout.Evaluator(t, eval_cfg)
-                    if evaluators is not None:
-                        evaluators[t] = ev
+                    ev = evaluators.get(t) if evaluators is not None else None
+                    if ev is None:
+                        ev = rollout.Evaluator(t, eval_cfg)
+                        if evaluators is not None:
+                            evaluators[t] = ev
                     if ev.config.tracker != eval_cfg.tracker:
                         raise ValueError(f"evaluators[{t!r}]: built with tracker {ev.config.tracker}, "
                                          f"not the requested {eval_cfg.tracker}")

@@ -109,9 +109,10 @@ class Evaluator:
     """Env + controller + cameras for one task; compiled rollouts are cached per shape.
 
     max_policy_programs: how many policies' compiled closed-loop rollouts are kept (least recently used
-    dropped first). On a CPU each holds ~1,300 XLA kernels at three memory maps apiece, against Linux's
-    cap of 65,530 maps a process (vm.max_map_count): an ablation or a comparison visits its policies one
-    after another, so keeping every one would crash a long run with "Cannot allocate memory"."""
+    dropped first). On a CPU each holds ~4,000 memory maps (XLA:CPU maps three per kernel; measured in the
+    test suite), against Linux's cap of 65,530 a process (vm.max_map_count): an ablation or a comparison
+    visits its policies one after another, so keeping every one would crash a long run with "Cannot
+    allocate memory"."""
 
     def __init__(self, task: str, config: EvalConfig = EvalConfig(), max_policy_programs: int = 2):
         if max_policy_programs < 1:
