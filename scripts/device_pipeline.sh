@@ -8,6 +8,10 @@
 # (../shared/device/wheels.sh) and they are installed into /tmp/site first. Each stage is bounded by
 # `timeout`: collection keeps every shard it finished (the dataset lists only complete shards), training
 # keeps its last checkpoint (checkpoint_every), evaluation uses that checkpoint.
+#
+# Across calls on a machine that stays warm: W under the repository (an ignored path such as runs/device
+# is kept there between calls) and STAGES=train,eval in the second call resumes training from W's last
+# checkpoint (same STEPS: the LR schedule's length) and evaluates it.
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
 TC=${TC:-150}            # s of collection
@@ -25,6 +29,8 @@ GR=${GR:-dense_real}     # evaluation granularity
 TASKS=${TASKS:-pick_place}
 EXTRA=${EXTRA:-}         # extra training overrides
 W=${W:-/tmp/coil}
+STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval run (comma-separated)
+has() { [[ ",$STAGES," == *",$1,"* ]]; }
 t0=$(date +%s)
 left() { echo $(( $1 - ($(date +%s) - t0) )); }
 mkdir -p "$OUT" "$W"
@@ -37,12 +43,15 @@ fi
 export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=$W/xla
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
+if has collect; then
 echo "[$(($(date +%s)-t0))s] collect"
 timeout "$TC" python3 -m experiments.collect --config=experiments/configs/collect_gpu.py \
   --config.num_envs="$NE" --config.num_shards="$NS" --config.out_dir="$W/data" 2>&1 \
   | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/collect.log"
 tail -n 8 "$OUT/collect.log"
 python3 -m experiments.dataset_summary "$W/data" > "$OUT/summary.txt" 2>&1; tail -n 30 "$OUT/summary.txt"
+fi
+if has train; then
 echo "[$(($(date +%s)-t0))s] train"
 # shellcheck disable=SC2086
 timeout "$(left "$T_TRAIN_END")" python3 -m experiments.train --config=experiments/configs/train_gpu.py \
@@ -51,7 +60,10 @@ timeout "$(left "$T_TRAIN_END")" python3 -m experiments.train --config=experimen
   --config.progress_bar=False $EXTRA 2>&1 | tail -n 60 > "$OUT/train.log"
 tail -n 25 "$OUT/train.log"
 ls "$W/run/checkpoints" 2>&1 | tee -a "$OUT/train.log"
-for task in ${TASKS//,/ }; do
+# the TensorBoard scalars (loss, learning rate, gradient norm, throughput), newest file only
+ev=$(ls -t "$W"/run/tb/events.* 2>/dev/null | head -n 1); [ -n "$ev" ] && cp "$ev" "$OUT/"
+fi
+has eval && for task in ${TASKS//,/ }; do
   echo "[$(($(date +%s)-t0))s] evaluate $task"
   timeout "$(left "$TOT")" python3 -m experiments.evaluate --checkpoint="$W/run/checkpoints" --task="$task" \
     --granularity="$GR" --episodes="$EP" --num_envs="$NENV" --out="$W/eval_$task" 2>&1 \
