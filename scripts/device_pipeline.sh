@@ -6,8 +6,8 @@
 #
 # On a machine without mujoco / mujoco-mjx / trimesh / mink / tensorboardX, put their wheels in .whl/
 # (../shared/device/wheels.sh tensorboardX==2.6.5) and they are installed into /tmp/site first. Each
-# stage is bounded by `timeout`: collection keeps every shard it finished (the dataset lists only complete shards), training
-# keeps its last checkpoint (checkpoint_every), evaluation uses that checkpoint.
+# stage is bounded by `timeout`: collection keeps every shard it finished (the dataset lists only complete
+# shards), training keeps its last checkpoint (checkpoint_every), evaluation uses that checkpoint.
 #
 # Across calls on a machine that stays warm: W under the repository (an ignored path such as runs/device
 # is kept there between calls) and STAGES=train,eval in the second call resumes training from W's last
