@@ -799,16 +799,23 @@ def _fill_invweight(model, layout, params: SceneParams) -> None:
         np.broadcast_to(model.dof_armature[dofs], params.body_inertia.shape[:-1] + (6,)))
 
 
+def check_distribution(config: SceneConfig) -> None:
+    """ValueError naming the field unless the scene distribution's counts and probability are in range."""
+    for name, lo, hi in (("num_containers", 0, N_CONT), ("num_objects", 1, N_OBJ)):
+        r = getattr(config, name)
+        if len(r) != 2 or not lo <= r[0] <= r[1] <= hi:
+            raise ValueError(f"config.{name} must be an inclusive range (lo, hi) within [{lo}, {hi}], got {r}")
+    if not 0.0 <= config.p_in_container <= 1.0:
+        raise ValueError(f"config.p_in_container must be in [0, 1], got {config.p_in_container}")
+
+
 def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
                   config: SceneConfig = SceneConfig()) -> SceneParams:
     """Sample `num_envs` random scenes. model_or_layout: the compiled scene MjModel (or its SceneLayout,
     in which case the model is rebuilt from `config` to compute the mass-dependent constants)."""
     if num_envs <= 0:
         raise ValueError(f"num_envs must be positive, got {num_envs}")
-    if not 0 <= config.num_containers[0] <= config.num_containers[1] <= N_CONT:
-        raise ValueError(f"config.num_containers must be a range within [0, {N_CONT}], got {config.num_containers}")
-    if not 1 <= config.num_objects[0] <= config.num_objects[1] <= N_OBJ:
-        raise ValueError(f"config.num_objects must be a range within [1, {N_OBJ}], got {config.num_objects}")
+    check_distribution(config)
     if isinstance(model_or_layout, mujoco.MjModel):
         model = model_or_layout
         layout = scene_layout(model)

@@ -128,6 +128,22 @@ def test_prefetched_scenes_equal_sampling_on_demand(col):
     assert "_pending" not in col.__dict__  # consumed, not reused for another index
 
 
+def test_scene_distribution_comes_from_the_config():
+    """config.scene narrows the sampler's counts (a curriculum); out-of-range values name the field."""
+    from franka_scene import scene as S
+    c = tiny_config()
+    c.scene.num_objects, c.scene.num_containers = (1, 2), (1, 1)
+    narrow = collect.Collector(c)
+    params = [narrow.sample(i) for i in range(6)]
+    n_obj = np.concatenate([p.active[:, :S.N_OBJ].sum(1) for p in params])
+    n_cont = np.concatenate([p.active[:, S.N_OBJ:].sum(1) for p in params])
+    assert (n_cont == 1).all() and set(n_obj.tolist()) <= {1, 2} and len(set(n_obj.tolist())) == 2
+    assert narrow.metadata()["scene"]["scene_config"]["num_objects"] == [1, 2]
+    c.scene.num_objects = (0, 9)
+    with pytest.raises(ValueError, match=r"collect config scene: config\.num_objects .*\(0, 9\)"):
+        collect.Collector(c)
+
+
 def test_written_shards_validate(col, made, shard0, tmp_path):
     assert sum(int(made[i][1]["success"][k]) for i in made for k in made[i][1]["success"]) > 0, \
         "no successful episode in 8 attempts"

@@ -54,6 +54,12 @@ def default_config() -> ml_collections.ConfigDict:
     c.camera_width, c.camera_height = 64, 36   # 16:9 (franka_scene.cameras); low res keeps ray casting cheap
     c.menagerie_dir = ""        # a MuJoCo Menagerie checkout: the arm takes franka_fr3's inertials and meshes
     c.points_every = 1          # ray-cast the point cloud every k-th frame (held in between)
+    # The scene distribution (franka_scene.scene.SceneConfig; the paper's appendix by default). Narrower
+    # ranges give a curriculum a small model can fit, e.g. --config.scene.num_objects="(1, 2)".
+    c.scene = ml_collections.ConfigDict()
+    c.scene.num_containers = (0, 2)   # inclusive range, at most franka_scene.scene.N_CONT
+    c.scene.num_objects = (1, 5)      # inclusive range, at most franka_scene.scene.N_OBJ (tools included)
+    c.scene.p_in_container = 0.4      # each object starts inside a container with this probability
     c.crop_low = POINT_CLOUD_CROP.lo   # workspace crop, base frame (z > table top: the table is dropped)
     c.crop_high = POINT_CLOUD_CROP.hi
     c.point_roi = True          # cast the rays over the image region of what is inside the crop (pointcloud.py)
@@ -169,7 +175,13 @@ class Collector:
         env_cfg.scene_config.camera_width = cfg.camera_width
         env_cfg.scene_config.camera_height = cfg.camera_height
         env_cfg.scene_config.menagerie_dir = cfg.get("menagerie_dir", "")
+        for key, value in (cfg.get("scene") or {}).items():
+            env_cfg.scene_config[key] = tuple(value) if isinstance(value, list) else value
         self.env = sim.Env(env_cfg)
+        try:
+            scene_lib.check_distribution(self.env.scene_config)
+        except ValueError as e:
+            raise ValueError(f"collect config scene: {e}") from None
         self.scene_lib = scene_lib
         mj = self.env.mj_model
         self.layout = self.env.layout
