@@ -54,12 +54,13 @@ def default_config() -> ml_collections.ConfigDict:
     c.camera_width, c.camera_height = 64, 36   # 16:9 (franka_scene.cameras); low res keeps ray casting cheap
     c.menagerie_dir = ""        # a MuJoCo Menagerie checkout: the arm takes franka_fr3's inertials and meshes
     c.points_every = 1          # ray-cast the point cloud every k-th frame (held in between)
-    # The scene distribution (franka_scene.scene.SceneConfig; the paper's appendix by default). Narrower
-    # ranges give a curriculum a small model can fit, e.g. --config.scene.num_objects="(1, 2)".
-    c.scene = ml_collections.ConfigDict()
-    c.scene.num_containers = (0, 2)   # inclusive range, at most franka_scene.scene.N_CONT
-    c.scene.num_objects = (1, 5)      # inclusive range, at most franka_scene.scene.N_OBJ (tools included)
-    c.scene.p_in_container = 0.4      # each object starts inside a container with this probability
+    # The scene distribution: SceneConfig's fields and defaults (the paper's appendix): num_containers and
+    # num_objects (inclusive ranges, tools included), p_in_container. Narrower ranges give a curriculum a
+    # small model can fit, e.g. --config.scene.num_objects="(1, 2)".
+    from franka_scene.scene import SceneConfig
+    scene_defaults = SceneConfig()
+    c.scene = ml_collections.ConfigDict({k: getattr(scene_defaults, k)
+                                         for k in ("num_containers", "num_objects", "p_in_container")})
     c.crop_low = POINT_CLOUD_CROP.lo   # workspace crop, base frame (z > table top: the table is dropped)
     c.crop_high = POINT_CLOUD_CROP.hi
     c.point_roi = True          # cast the rays over the image region of what is inside the crop (pointcloud.py)
