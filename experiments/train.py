@@ -44,7 +44,10 @@ def main(argv):
             if p + "loss" in v:
                 print(f"{name} step {v['step']}: loss {v[p + 'loss']:.4f}, TCP position error "
                       f"{1e3 * v[p + 'pos_err']:.1f} mm (holding still: {1e3 * v[p + 'pos_err_hold']:.1f} mm), "
-                      f"rotation {v[p + 'rot_err_deg']:.1f} deg, gripper {v[p + 'grip_err']:.3f}")
+                      f"rotation {v[p + 'rot_err_deg']:.1f} deg, gripper {v[p + 'grip_err']:.3f}; "
+                      f"carrying {1e3 * v[p + 'pos_err_closed']:.1f} mm (holding still: "
+                      f"{1e3 * v[p + 'pos_err_hold_closed']:.1f} mm), with another example's spec "
+                      f"{1e3 * v[p + 'pos_err_other_spec']:.1f} mm")
 
 
 if __name__ == "__main__":

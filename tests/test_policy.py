@@ -17,7 +17,13 @@ def _ablation_config():
     return c
 
 
-CONFIGS = {"full": lambda: model_config("tiny"), "ablation": _ablation_config}
+def _offsets_config():
+    c = model_config("tiny")
+    c.spec_offsets = True
+    return c
+
+
+CONFIGS = {"full": lambda: model_config("tiny"), "ablation": _ablation_config, "offsets": _offsets_config}
 
 
 @pytest.fixture(scope="module", params=sorted(CONFIGS))
@@ -100,6 +106,22 @@ def test_shapes_and_ablation_structure(setup):
         assert {"temporal_layers_0", "spatial_layers_0", "point_mlp"} <= names
         assert not any("cross" in "/".join(map(str, k)) for k, _ in
                        jax.tree_util.tree_flatten_with_path(params)[0])
+
+
+def test_spec_offsets_encode_target_minus_tracked_keypoint():
+    """With `spec_offsets`, the fourth encoder sees c[j, k] - u[k] (numpy); without it there is no such encoder."""
+    config = _offsets_config()
+    obs, spec, _ = example_batch(config, B=2, N=96, H=5, K=3)
+    params = init_params(config, jax.random.PRNGKey(0), (obs, spec, None))
+    model = COILPolicy(config)
+    _, inter = model.apply(params, obs, spec, method="encode", capture_intermediates=True)
+    got = inter["intermediates"]["offset_encoder"]["__call__"][0]
+    enc = layers.CoordEncoder(config.encoder_hidden, config.embed_dim, encoding="fourier", center=(0.0,) * 3,
+                              scale=(config.spec_offset_scale,) * 3, num_freqs=config.coord_num_freqs)
+    offsets = np.asarray(spec.targets) - np.asarray(obs.keypoints)[:, None]
+    want = enc.apply({"params": params["params"]["offset_encoder"]}, jnp.asarray(offsets, jnp.float32))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert "offset_encoder" not in init_params(model_config("tiny"), jax.random.PRNGKey(0), (obs, spec, None))["params"]
 
 
 def test_bad_batch_shapes_raise(setup):
@@ -237,6 +259,10 @@ def test_config_validation():
         c[field] = value
         with pytest.raises(ValueError, match=field):
             validate(c)
+    c = model_config("tiny")
+    c.spec_offsets, c.spec_offset_scale = True, 0.0
+    with pytest.raises(ValueError, match="spec_offset_scale"):
+        validate(c)
     from coil_jax.policy.config import unroll_loops
     c = model_config("tiny")
     assert c.unroll_loops is None and unroll_loops(c) == (jax.default_backend() != "cpu")

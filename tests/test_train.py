@@ -250,12 +250,49 @@ def test_chunk_errors_match_numpy():
     mask = rng.random((B, Ta)) > 0.3
     got = jax.device_get(validate.chunk_errors(jnp.asarray(pred, jnp.float32), jnp.asarray(target, jnp.float32),
                                                jnp.asarray(mask)))
+    assert all(float(n) == mask.sum() for _, n in got.values())
+    got = {k: float(s) / float(n) for k, (s, n) in got.items()}
     pos = np.linalg.norm(pred[..., :3] - target[..., :3], axis=-1)
     ang = np.degrees(delta.magnitude()).reshape(B, Ta)
     grip = np.abs(np.clip(pred[..., 9], 0, 1) - target[..., 9])
     assert got["pos_err"] == pytest.approx(pos[mask].mean(), rel=1e-5)
     assert got["rot_err_deg"] == pytest.approx(ang[mask].mean(), abs=0.05)
     assert got["grip_err"] == pytest.approx(grip[mask].mean(), rel=1e-5)
+
+
+def test_closed_chunks_and_other_spec_match_numpy():
+    from coil_jax.policy.types import SpecBatch
+
+    rng = np.random.default_rng(5)
+    B, Ta, H, K = 4, 6, 5, 7
+    g = (rng.random((B, Ta)) > 0.2).astype(np.float32)
+    g[0] = 1.0
+    g[1], g[1, -1] = 1.0, 0.0  # opens at the last step, which the mask below hides: closed on its valid steps
+    mask = np.ones((B, Ta), bool)
+    mask[1, -1] = False
+    mask[3] = False  # no valid step: not a chunk
+    target = np.concatenate([rng.normal(size=(B, Ta, 9)), g[..., None]], -1).astype(np.float32)
+    got = np.asarray(validate.closed_chunks(jnp.asarray(target), jnp.asarray(mask)))
+    ref = np.array([np.all(target[b, mask[b], 9] >= 0.5) and mask[b].any() for b in range(B)])
+    np.testing.assert_array_equal(got, ref)
+    assert got[0] and got[1] and not got[3]
+
+    targets = rng.normal(size=(B, H, K, 3)).astype(np.float32)
+    step_mask = rng.random((B, H)) > 0.3
+    step_mask[:, 0] = True
+    kp_mask = rng.random((B, K)) > 0.4
+    kp_mask[:, 0] = True
+    u = rng.normal(size=(B, K, 3)).astype(np.float32)
+    spec = SpecBatch(targets=jnp.asarray(targets), step_mask=jnp.asarray(step_mask), keypoint_mask=jnp.asarray(kp_mask))
+    out = jax.device_get(validate.other_spec(spec, jnp.asarray(u)))
+    for b in range(B):
+        o = (b - 1) % B  # the spec of the previous example in the batch (cyclic roll by one)
+        shift = u[b, kp_mask[b]].mean(0) - targets[o, 0, kp_mask[o]].mean(0)
+        np.testing.assert_allclose(out.targets[b], targets[o] + shift, atol=1e-5)
+        np.testing.assert_array_equal(out.step_mask[b], step_mask[o])
+        np.testing.assert_array_equal(out.keypoint_mask[b], kp_mask[b])  # u's mask stays
+    one = jax.tree.map(lambda a: a[:1], spec)
+    np.testing.assert_allclose(validate.other_spec(one, jnp.asarray(targets[:1, 0])).targets, targets[:1], atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------- augmentation
@@ -550,9 +587,11 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
     _, held_out = validate.split_episodes(8, 0.25, cfg.seed)
     assert split == {"num_episodes": 8, "val_episodes": held_out.tolist()} and len(held_out) == 2
     assert [r["step"] for r in out["val_history"]] == [3, 6]
+    always = [k for k in validate.METRICS if "closed" not in k]  # a tiny batch may hold no closed chunk
     for r in out["val_history"]:
-        assert all(np.isfinite(r[k]) for k in validate.METRICS)
+        assert all(np.isfinite(r[k]) for k in always)
         assert 0 < r["pos_err_hold"] < 1.0 and r["pos_err"] > 0 and 0 <= r["grip_err"] <= 1
+        assert r["pos_err_other_spec"] > 0
     # The held-out validation frames are fixed: the hold-still reference does not depend on the parameters.
     assert out["val_history"][0]["pos_err_hold"] == pytest.approx(out["val_history"][1]["pos_err_hold"], rel=1e-6)
     # The in-sample metrics are over fixed frames of training episodes only: their hold-still reference is
@@ -561,15 +600,23 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
     fit = Sampler.from_dataset(data_dir, batch_size=cfg.per_device_batch_size,
                                action_horizon=cfg.model.action_horizon, episodes=train_ids,
                                seed=cfg.seed + validate.FIT_SEED_OFFSET)
-    errs = []
+    d_all, m_all, closed_all = [], [], []
     for i in range(2):
         assert np.isin(fit.indices(i)[0], train_ids).all()
         b = fit.batch(i)
-        d = np.linalg.norm(b["proprio"][:, None, 8:11] - b["actions"][..., :3], axis=-1)
-        errs.append((d * b["action_mask"]).sum() / b["action_mask"].sum())
+        d_all.append(np.linalg.norm(b["proprio"][:, None, 8:11] - b["actions"][..., :3], axis=-1))
+        m_all.append(b["action_mask"].astype(bool))
+        closed_all.append(np.all((b["actions"][..., 9] >= 0.5) | ~m_all[-1], axis=1) & m_all[-1].any(1))
+    d, m, closed = map(np.concatenate, (d_all, m_all, closed_all))
+    mc = m & closed[:, None]
     for r in out["val_history"]:
-        assert all(np.isfinite(r["fit_" + k]) for k in validate.METRICS)
-        assert r["fit_pos_err_hold"] == pytest.approx(np.mean(errs), rel=1e-5)
+        assert all(np.isfinite(r["fit_" + k]) for k in always)
+        # Pooled over both batches' valid chunk entries (and over the closed chunks' ones).
+        assert r["fit_pos_err_hold"] == pytest.approx(d[m].mean(), rel=1e-5)
+        if mc.any():
+            assert r["fit_pos_err_hold_closed"] == pytest.approx(d[mc].mean(), rel=1e-5)
+        else:
+            assert np.isnan(r["fit_pos_err_hold_closed"])
     # Normalisation statistics come from the training split only.
     arrays = Dataset(data_dir).load_all()
     tr = np.setdiff1d(np.arange(8), held_out)

@@ -52,6 +52,12 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.coord_center = (0.55, 0.0, 0.35)
     c.coord_scale = (0.45, 0.65, 0.35)
     c.coord_num_freqs = 6
+    # Spec offsets: each spec token also encodes c[j, k] - u[k] (where keypoint k must go from where it is
+    # now), through a fourth coordinate MLP (Fourier features of the offset / spec_offset_scale). The paper's
+    # encoders see absolute coordinates only (False, the default); offsets hand the model the motion that a
+    # random primitive's spec asks for instead of leaving it to recover the difference through attention.
+    c.spec_offsets = False
+    c.spec_offset_scale = 0.3  # metres: offsets of this size map to about [-1, 1]
 
     # Ablations (evaluation issue).
     c.spatio_temporal = True  # False: separate temporal / spatial encoders + pooled point encoder, no cross-attn
@@ -144,6 +150,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
             raise ValueError(f"coord_scale: expected 3 positive numbers, got {tuple(c.coord_scale)!r}")
         if not 0 <= int(c.coord_num_freqs) <= 16:
             raise ValueError(f"coord_num_freqs must be in [0, 16], got {c.coord_num_freqs!r}")
+    if c.get("spec_offsets", False) and not float(c.spec_offset_scale) > 0:
+        raise ValueError(f"spec_offset_scale: expected a positive length in metres, got {c.spec_offset_scale!r}")
     impl = c.get("attention_impl", "flax")
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")

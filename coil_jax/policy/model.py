@@ -5,7 +5,7 @@ u [B, 1, K, D] (+ a learned "current" embedding instead of a step position) are 
 into [B, H+1, K, D] (u is slot 0). Each spatio-temporal layer does
     temporal self-attn (per keypoint, over H+1) -> cross-attn to point tokens -> MLP ->
     spatial self-attn (per step, over K) -> cross-attn to point tokens -> MLP,
-all pre-LayerNorm residual blocks. Padded steps / keypoints are masked as keys and excluded from the final
+all pre-LayerNorm residual blocks. With `spec_offsets`, each spec token adds an encoding of c[j, k] - u[k]. Padded steps / keypoints are masked as keys and excluded from the final
 masked mean-pool, so they never change the output. No positional encoding over keypoints, so the model is
 permutation-equivariant over K and the pooled embedding permutation-invariant.
 
@@ -83,6 +83,11 @@ class COILPolicy(nn.Module):
         self.x_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
         self.u_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
         self.c_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
+        if c.get("spec_offsets", False):
+            sc = float(c.spec_offset_scale)
+            self.offset_encoder = layers.CoordEncoder(
+                c.encoder_hidden, D, dt, encoding="fourier", center=(0.0, 0.0, 0.0), scale=(sc, sc, sc),
+                num_freqs=int(c.get("coord_num_freqs", 6)))
         self.step_pe_proj = nn.Dense(D, dtype=dt)
         self.current_embed = self.param("current_embed", nn.initializers.normal(0.02), (D,))
         self.proprio_encoder = layers.Mlp(D, D, dt)
@@ -129,6 +134,8 @@ class COILPolicy(nn.Module):
 
         # 3D encoding: one shared MLP per modality.
         ct = self.c_encoder(spec.targets) + self._step_encoding(step_mask)[:, :, None, :]  # [B, H, K, D]
+        if c.get("spec_offsets", False):
+            ct = ct + self.offset_encoder(spec.targets - obs.keypoints[:, None])  # c[j, k] - u[k]
         ut = self.u_encoder(obs.keypoints)[:, None] + self.current_embed.astype(ct.dtype)  # [B, 1, K, D]
         tok = jnp.concatenate([ut, ct], axis=1)  # [B, H+1, K, D]
         time_mask = jnp.concatenate([jnp.ones((B, 1), bool), step_mask], axis=1)  # [B, H+1]

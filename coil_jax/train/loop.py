@@ -333,7 +333,8 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                         rec.update(m if prefix == "val" else {f"{prefix}_{k}": v for k, v in m.items()})
                         if writer is not None:
                             for k in validate.METRICS:
-                                writer.add_scalar(f"{prefix}/{k}", m[k], done)
+                                if np.isfinite(m[k]):  # NaN: no entry counted (e.g. no closed chunk)
+                                    writer.add_scalar(f"{prefix}/{k}", m[k], done)
                     val_history.append(rec)
                     log.info("step %d validation %s", done, {k: round(v, 5) for k, v in rec.items()})
                 # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.

@@ -12,9 +12,18 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 | `val/rot_err_deg` | degrees: the same for the TCP orientation (angle of R_pred^T R_demo) |
 | `val/grip_err` | mean absolute error of the gripper command g in [0, 1] |
 | `val/pos_err_hold` | reference: `pos_err` of a policy that holds the current TCP position for the whole chunk |
+| `val/pos_err_closed`, | `pos_err` and `pos_err_hold` on the chunks whose demonstrated gripper command is closed |
+| `val/pos_err_hold_closed` | (g >= 0.5) at every valid step: the hand carries something the whole chunk |
+| `val/pos_err_other_spec` | `pos_err` when each example gets another example's spec (the batch's next one, moved |
+|  | so that its first step's keypoint centroid sits on this example's tracked-keypoint centroid), |
+|  | same observation and same noise |
 
 `pos_err` well below `pos_err_hold` means the policy predicts where the demonstration goes, not just where
-the hand is. The same metrics on fixed frames of *training* episodes (`fit/*`, config `fit_batches`) tell
+the hand is. While carrying, the motion is what the spec asks for (random primitives) or what the task
+implies (scripted demos); `pos_err_closed` near `pos_err_hold_closed` is a policy that has not learned it.
+`pos_err_other_spec` near `pos_err` is a policy that does not read its spec: it predicts the motion from
+the scene alone (enough for one stereotyped task, never for random primitives). Each metric is pooled
+over the batches' valid chunk entries (the loss: the mean of the batches' losses). The same metrics on fixed frames of *training* episodes (`fit/*`, config `fit_batches`) tell
 under- from over-fitting: `fit/pos_err` near `pos_err_hold` is a model (or data) that cannot fit what it
 sees; `fit/pos_err` far below `val/pos_err` is one that memorises. These are open-loop imitation errors:
 closed-loop success is `experiments.evaluate`'s job.
@@ -31,7 +40,8 @@ from coil_jax.policy.actions import TCP_POS, actions_from_model
 from coil_jax.train import augment, normalize, sharding
 from coil_jax.train.sampler import Sampler
 
-METRICS = ("loss", "pos_err", "rot_err_deg", "grip_err", "pos_err_hold")
+METRICS = ("loss", "pos_err", "rot_err_deg", "grip_err", "pos_err_hold", "pos_err_closed", "pos_err_hold_closed",
+           "pos_err_other_spec")
 # Offsets of the validation samplers' seeds: their frames must not be the training sampler's draws.
 VAL_SEED_OFFSET = 7_919
 FIT_SEED_OFFSET = 15_401
@@ -48,26 +58,48 @@ def split_episodes(num_episodes: int, fraction: float, seed: int) -> tuple[np.nd
 
 
 def chunk_errors(pred, target, mask):
-    """Per-batch mean errors of action chunks. pred / target: [B, Ta, 10] un-normalised, mask [B, Ta].
+    """Error sums of action chunks. pred / target: [B, Ta, 10] un-normalised, mask [B, Ta].
 
-    Returns {'pos_err' (m), 'rot_err_deg', 'grip_err'} over the valid (b, t) entries.
+    Returns {'pos_err' (m), 'rot_err_deg', 'grip_err'}: each a (sum, count) pair over the valid (b, t)
+    entries, so that batches pool exactly (the mean is sum / count).
     """
     pos = jnp.linalg.norm(pred[..., :3] - target[..., :3], axis=-1)
     r_p, r_t = rot6d_to_matrix(pred[..., 3:9]), rot6d_to_matrix(target[..., 3:9])
     cos = (jnp.trace(jnp.swapaxes(r_p, -1, -2) @ r_t, axis1=-2, axis2=-1) - 1.0) / 2.0
     rot = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
     grip = jnp.abs(jnp.clip(pred[..., 9], 0.0, 1.0) - target[..., 9])
-    return {"pos_err": _masked_mean(pos, mask), "rot_err_deg": _masked_mean(rot, mask),
-            "grip_err": _masked_mean(grip, mask)}
+    return {"pos_err": _masked_sum(pos, mask), "rot_err_deg": _masked_sum(rot, mask),
+            "grip_err": _masked_sum(grip, mask)}
 
 
-def _masked_mean(x, mask):
+def _masked_sum(x, mask):
     m = mask.astype(jnp.float32)
-    return jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
+    return jnp.sum(x * m), jnp.sum(m)
+
+
+def closed_chunks(target, mask):
+    """[B, Ta, 10], [B, Ta] -> [B] bool: the demonstrated gripper is closed (g >= 0.5) at every valid step."""
+    m = mask.astype(bool)
+    return jnp.all((target[..., 9] >= 0.5) | ~m, axis=1) & jnp.any(m, axis=1)
+
+
+def other_spec(spec, keypoints):
+    """Each example's spec replaced by the next example's (cyclically), translated so that its first step's
+    valid-keypoint centroid sits on this example's tracked-keypoint centroid: a spec of another motion at
+    this example's place. spec: SpecBatch [B, H, K, 3]; keypoints [B, K, 3]. B = 1 returns the spec itself."""
+    rolled = jax.tree.map(lambda a: jnp.roll(a, 1, axis=0), spec)
+
+    def centroid(x, kp_mask):
+        w = kp_mask[:, :, None].astype(x.dtype)
+        return jnp.sum(x * w, 1) / jnp.maximum(jnp.sum(w, 1), 1.0)  # [B, 3]
+
+    shift = centroid(keypoints, spec.keypoint_mask) - centroid(rolled.targets[:, 0], rolled.keypoint_mask)
+    # This example's keypoint mask stays (it also masks u); the rolled spec's steps and motion come along.
+    return spec.replace(targets=rolled.targets + shift[:, None, None], step_mask=rolled.step_mask)
 
 
 def make_val_step(config, model, mesh):
-    """jit(fn)(params, batch, norm, key) -> {METRICS: scalar}; batch sharded on 'data', the rest replicated."""
+    """jit(fn)(params, batch, norm, key) -> {METRICS: (sum, count)}; batch sharded on 'data', the rest replicated."""
     aug_config = config.augment
     use_mask = config.mask_padded_actions
     positions = config.model.get("action_positions", "absolute")
@@ -76,14 +108,23 @@ def make_val_step(config, model, mesh):
         k_aug, k_loss, k_noise = jax.random.split(key, 3)
         obs, spec, actions, mask = augment.make_policy_batch(batch, k_aug, norm, aug_config, positions)
         loss, _ = flow.loss(model, params, obs, spec, actions, k_loss, mask if use_mask else None)
-        sampled = flow.sample(model, params, obs, spec, k_noise)
-        pred = actions_from_model(normalize.unnormalize(sampled, norm["action_mean"], norm["action_std"]),
-                                  batch["proprio"], positions)
+
+        def sample(s):
+            out = flow.sample(model, params, obs, s, k_noise)
+            return actions_from_model(normalize.unnormalize(out, norm["action_mean"], norm["action_std"]),
+                                      batch["proprio"], positions)
+
+        pred = sample(spec)
         target = batch["actions"]
         out = chunk_errors(pred, target, mask)
         hold = batch["proprio"][:, None, TCP_POS]  # [B, 1, 3], broadcast over the chunk
-        out["pos_err_hold"] = _masked_mean(jnp.linalg.norm(hold - target[..., :3], axis=-1), mask)
-        out["loss"] = loss
+        hold_err = jnp.linalg.norm(hold - target[..., :3], axis=-1)
+        out["pos_err_hold"] = _masked_sum(hold_err, mask)
+        closed = mask & closed_chunks(target, mask)[:, None]
+        out["pos_err_closed"] = _masked_sum(jnp.linalg.norm(pred[..., :3] - target[..., :3], axis=-1), closed)
+        out["pos_err_hold_closed"] = _masked_sum(hold_err, closed)
+        out["pos_err_other_spec"] = chunk_errors(sample(other_spec(spec, obs.keypoints)), target, mask)["pos_err"]
+        out["loss"] = (loss, jnp.ones((), jnp.float32))
         return out
 
     repl, data = sharding.replicated(mesh), sharding.data_sharded(mesh)
@@ -106,10 +147,11 @@ class Validator:
         self.step_fn = step_fn or make_val_step(config, model, mesh)
 
     def __call__(self, params, norm) -> dict:
-        """Mean of each metric over the held-out batches (floats)."""
-        sums = {k: 0.0 for k in METRICS}
+        """Each metric pooled over the batches (floats; NaN where no entry counts, e.g. no closed chunk)."""
+        sums = {k: [0.0, 0.0] for k in METRICS}
         for i, b in enumerate(self.batches):
             m = jax.device_get(self.step_fn(params, b, norm, jax.random.fold_in(self.key, i)))
             for k in METRICS:
-                sums[k] += float(m[k])
-        return {k: v / len(self.batches) for k, v in sums.items()}
+                sums[k][0] += float(m[k][0])
+                sums[k][1] += float(m[k][1])
+        return {k: s / n if n > 0 else float("nan") for k, (s, n) in sums.items()}
