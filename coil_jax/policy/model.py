@@ -5,8 +5,9 @@ u [B, 1, K, D] (+ a learned "current" embedding instead of a step position) are 
 into [B, H+1, K, D] (u is slot 0). Each spatio-temporal layer does
     temporal self-attn (per keypoint, over H+1) -> cross-attn to point tokens -> MLP ->
     spatial self-attn (per step, over K) -> cross-attn to point tokens -> MLP,
-all pre-LayerNorm residual blocks. With `spec_offsets`, each spec token adds an encoding of c[j, k] - u[k]. Padded steps / keypoints are masked as keys and excluded from the final
-masked mean-pool, so they never change the output. No positional encoding over keypoints, so the model is
+all pre-LayerNorm residual blocks. With `spec_offsets`, each spec token adds an encoding of c[j, k] - u[k].
+Padded steps / keypoints are masked as keys and excluded from the final masked mean-pool, so they never
+change the output. No positional encoding over keypoints, so the model is
 permutation-equivariant over K and the pooled embedding permutation-invariant.
 
 Condition: cond = [mean over valid tokens, mean over the valid u-slice tokens, MLP(proprio)] -> [B, 3D]

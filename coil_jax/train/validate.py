@@ -14,7 +14,7 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 | `val/pos_err_hold` | reference: `pos_err` of a policy that holds the current TCP position for the whole chunk |
 | `val/pos_err_closed`, | `pos_err` and `pos_err_hold` on the chunks whose demonstrated gripper command is closed |
 | `val/pos_err_hold_closed` | (g >= 0.5) at every valid step: the hand carries something the whole chunk |
-| `val/pos_err_other_spec` | `pos_err` when each example gets another example's spec (the batch's next one, moved |
+| `val/pos_err_other_spec` | `pos_err` when each example gets another example's spec (the batch's previous one, moved |
 |  | so that its first step's keypoint centroid sits on this example's tracked-keypoint centroid), |
 |  | same observation and same noise |
 
@@ -22,9 +22,10 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 the hand is. While carrying, the motion is what the spec asks for (random primitives) or what the task
 implies (scripted demos); `pos_err_closed` near `pos_err_hold_closed` is a policy that has not learned it.
 `pos_err_other_spec` near `pos_err` is a policy that does not read its spec: it predicts the motion from
-the scene alone (enough for one stereotyped task, never for random primitives). Each metric is pooled
-over the batches' valid chunk entries (the loss: the mean of the batches' losses). The same metrics on fixed frames of *training* episodes (`fit/*`, config `fit_batches`) tell
-under- from over-fitting: `fit/pos_err` near `pos_err_hold` is a model (or data) that cannot fit what it
+the scene alone (enough for one stereotyped task, never for random primitives); it costs one more
+sampling pass per validation batch. Each metric is pooled over the batches' valid chunk entries (the loss:
+the mean of the batches' losses). The same metrics on fixed frames of *training* episodes (`fit/*`, config
+`fit_batches`) tell under- from over-fitting: `fit/pos_err` near `pos_err_hold` is a model (or data) that cannot fit what it
 sees; `fit/pos_err` far below `val/pos_err` is one that memorises. These are open-loop imitation errors:
 closed-loop success is `experiments.evaluate`'s job.
 """
@@ -63,13 +64,17 @@ def chunk_errors(pred, target, mask):
     Returns {'pos_err' (m), 'rot_err_deg', 'grip_err'}: each a (sum, count) pair over the valid (b, t)
     entries, so that batches pool exactly (the mean is sum / count).
     """
-    pos = jnp.linalg.norm(pred[..., :3] - target[..., :3], axis=-1)
+    pos = _pos_err(pred, target)
     r_p, r_t = rot6d_to_matrix(pred[..., 3:9]), rot6d_to_matrix(target[..., 3:9])
     cos = (jnp.trace(jnp.swapaxes(r_p, -1, -2) @ r_t, axis1=-2, axis2=-1) - 1.0) / 2.0
     rot = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
     grip = jnp.abs(jnp.clip(pred[..., 9], 0.0, 1.0) - target[..., 9])
     return {"pos_err": _masked_sum(pos, mask), "rot_err_deg": _masked_sum(rot, mask),
             "grip_err": _masked_sum(grip, mask)}
+
+
+def _pos_err(pred, target):
+    return jnp.linalg.norm(pred[..., :3] - target[..., :3], axis=-1)
 
 
 def _masked_sum(x, mask):
@@ -84,7 +89,7 @@ def closed_chunks(target, mask):
 
 
 def other_spec(spec, keypoints):
-    """Each example's spec replaced by the next example's (cyclically), translated so that its first step's
+    """Each example's spec replaced by the previous example's (cyclically), translated so that its first step's
     valid-keypoint centroid sits on this example's tracked-keypoint centroid: a spec of another motion at
     this example's place. spec: SpecBatch [B, H, K, 3]; keypoints [B, K, 3]. B = 1 returns the spec itself."""
     rolled = jax.tree.map(lambda a: jnp.roll(a, 1, axis=0), spec)
@@ -121,9 +126,9 @@ def make_val_step(config, model, mesh):
         hold_err = jnp.linalg.norm(hold - target[..., :3], axis=-1)
         out["pos_err_hold"] = _masked_sum(hold_err, mask)
         closed = mask & closed_chunks(target, mask)[:, None]
-        out["pos_err_closed"] = _masked_sum(jnp.linalg.norm(pred[..., :3] - target[..., :3], axis=-1), closed)
+        out["pos_err_closed"] = _masked_sum(_pos_err(pred, target), closed)
         out["pos_err_hold_closed"] = _masked_sum(hold_err, closed)
-        out["pos_err_other_spec"] = chunk_errors(sample(other_spec(spec, obs.keypoints)), target, mask)["pos_err"]
+        out["pos_err_other_spec"] = _masked_sum(_pos_err(sample(other_spec(spec, obs.keypoints)), target), mask)
         out["loss"] = (loss, jnp.ones((), jnp.float32))
         return out
 
