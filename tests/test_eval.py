@@ -219,6 +219,18 @@ def test_compare_table_format():
                                     cell=compare._progress)
 
 
+def test_evaluate_table_reports_the_lifted_rate():
+    from experiments.evaluate import format_table
+
+    row = {"task": "pick_place", "granularity": "medium", "success_rate": 0.2, "ci95": (0.1, 0.3),
+           "tracking_error": 0.031, "progress": 0.5, "progress_hold": 0.0, "n": 10,
+           "parts_mean": {"object_lifted": 0.7, "object_inside": 0.2}}
+    cols = format_table([row]).splitlines()[2].split()
+    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-2:] == ["70%", "10"]
+    # results written before the diagnostic existed have no object_lifted: a dash, not a crash
+    assert format_table([{**row, "parts_mean": {}}]).splitlines()[2].split()[-2] == "-"
+
+
 def test_kabsch_matches_an_independent_numpy_fit():
     from scipy.spatial.transform import Rotation
 
@@ -397,9 +409,16 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
     out = ev.run_oracle(batch)
     assert out["keypoints"].shape == (3, ev.length, 48, 3)
     assert out["success"].sum() >= 2, (task, out["success"], out["parts"])
-    # the success check is not trivially true: the initial scene is not a success
+    # the diagnostic object_lift is the task object's highest rise, here from the recorded free-joint qpos
+    # (frames before their action, as the monitor sees them; xpos lags qpos by one physics substep)
     from coil_jax.eval import tasks
     td = tasks.get_task(task)
+    z = out["qpos"][:, :, ev.env.layout.slot_qpos_adr[td.obj] + 2]
+    np.testing.assert_allclose(out["parts"]["object_lift"], (z - z[:, :1]).max(1), atol=3e-3)
+    np.testing.assert_array_equal(out["parts"]["object_lifted"], out["parts"]["object_lift"] > 0.03)
+    if task != "sweeping":  # the oracle carries the carrot; sweeping pushes it along the table
+        assert out["parts"]["object_lifted"][out["success"]].all(), out["parts"]["object_lift"]
+    # the success check is not trivially true: the initial scene is not a success
     ok0, _ = jax.vmap(lambda st, lb, g: ev_success_now(ev, td, st, lb, g))(batch.state, batch.lab,
                                                                           batch.info["goal"])
     assert not np.asarray(ok0).any()

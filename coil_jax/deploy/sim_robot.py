@@ -111,7 +111,7 @@ class SimRobot:
         ev, st = self.ev, self.state
         slot_pos, slot_rot, _, _ = ev._poses(st.data)
         s0, _, _, _ = ev._poses(jax.tree_util.tree_map(lambda x: x[0], self.batch.state).data)
-        mon = {"tool_lift": jnp.asarray(1.0), "tool_dist": jnp.asarray(0.0)}
+        mon = {**tasks.init_monitor(), "tool_lift": jnp.asarray(1.0), "tool_dist": jnp.asarray(0.0)}
         lab = jax.tree_util.tree_map(lambda x: x[0], self.batch.lab)
         ok, _ = tasks.success(ev.task, slot_pos, slot_rot, s0, mon, lab, self.batch.info["goal"][0], st.nan)
         return bool(ok)

@@ -509,7 +509,8 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
     the tracker and `parts_mean`: each success term's mean over the counted episodes), per-episode arrays
-    (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms) and, with
+    (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms and the
+    object_lift diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """

@@ -21,7 +21,9 @@ dustpan, bin), so no evaluated object kind was seen in training. Scenes are writ
                 keys are the task-independent batch seeds), so no scene can succeed at both: the pair
                 measures whether a policy reads its spec.
 
-Displacements are horizontal (xy) distances of the slot body origin from its settled start. Success is a
+Displacements are horizontal (xy) distances of the slot body origin from its settled start. Every task also
+reports the task object's highest rise over the episode (`object_lift`, body origin) and `object_lifted`
+(> 3 cm): a diagnostic that tells a failed grasp from a failed placement, not a success term. Success is a
 pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
 """
 from __future__ import annotations
@@ -70,6 +72,7 @@ TASK_DEFS = {
 
 # success thresholds (m)
 TOOL_LIFT = 0.03
+OBJECT_LIFT = 0.03  # the diagnostic part object_lifted (not a success term)
 TOOL_BESIDE = 0.06
 PLACE_TOL = 0.04
 PLACE_MAX_Z = 0.05
@@ -197,12 +200,14 @@ def labels_from_params(params) -> dict:
 
 
 def init_monitor() -> dict:
-    """Running per-env quantities over an episode (one env): tool lift (max) and tool-object distance (min)."""
-    return {"tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
+    """Running per-env quantities over an episode (one env): the task object's lift (max rise of its bounds'
+    centre), tool lift (max) and tool-object distance (min)."""
+    return {"object_lift": jnp.zeros(()), "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
 def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab) -> dict:
-    """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start."""
+    """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins)."""
+    mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2])}
     if td.tool < 0:
         return mon
     lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
@@ -210,7 +215,7 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab) -
     obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
     radius = 0.5 * jnp.min(lab["bounds"][td.obj, 1, 1:] - lab["bounds"][td.obj, 0, 1:])  # capsule radius
     dist = jnp.linalg.norm(fp[:2] - obj_c[:2]) - radius
-    return {"tool_lift": jnp.maximum(mon["tool_lift"], lift), "tool_dist": jnp.minimum(mon["tool_dist"], dist)}
+    return {**mon, "tool_lift": jnp.maximum(mon["tool_lift"], lift), "tool_dist": jnp.minimum(mon["tool_dist"], dist)}
 
 
 def _inside_container(points_w, cont_pos, cont_rot, lab, cont, margin=0.0):
@@ -227,7 +232,9 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
     cont_moved = jnp.linalg.norm(slot_pos[td.cont, :2] - start_pos[td.cont, :2])
     cont_ok = cont_moved < td.container_tol
     obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
-    parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan}
+    # object_lifted is a diagnostic, not a success term: it tells a failed grasp from a failed placement.
+    parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan, "object_lift": mon["object_lift"],
+             "object_lifted": mon["object_lift"] > OBJECT_LIFT}
     if td.goal == "sweep":
         pts = slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
