@@ -200,8 +200,8 @@ def labels_from_params(params) -> dict:
 
 
 def init_monitor() -> dict:
-    """Running per-env quantities over an episode (one env): the task object's lift (max rise of its bounds'
-    centre), tool lift (max) and tool-object distance (min)."""
+    """Running per-env quantities over an episode (one env): the task object's lift and the tool's lift (max
+    rise of the body origin) and tool-object distance (min)."""
     return {"object_lift": jnp.zeros(()), "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
