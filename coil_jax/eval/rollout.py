@@ -508,7 +508,7 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
 
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
-    the tracker and `parts_mean`: each success term's mean over the counted episodes), per-episode arrays
+    the tracker and `parts_mean`: each part's mean over the counted episodes), per-episode arrays
     (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms and the
     object_lift diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
@@ -533,7 +533,7 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     succ, te, prog, hold, oracle_ok = (np.concatenate(x)[:episodes] for x in (succ, te, prog, hold, oracle_ok))
     parts = {k: np.concatenate([p[k] for p in parts])[:episodes] for k in parts[0]}
     summary = metrics.summarize(succ[oracle_ok], te[oracle_ok], prog[oracle_ok], hold[oracle_ok])
-    # why episodes fail: each success term's mean over the counted episodes (rates for the boolean ones)
+    # why episodes fail: each part's mean (success terms and diagnostics) over the counted episodes (rates for the boolean ones)
     summary["parts_mean"] = {k: float(np.mean(v[oracle_ok])) if oracle_ok.any() else None for k, v in parts.items()}
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
