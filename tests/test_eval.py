@@ -219,16 +219,18 @@ def test_compare_table_format():
                                     cell=compare._progress)
 
 
-def test_evaluate_table_reports_the_lifted_rate():
+def test_evaluate_table_reports_the_reached_and_lifted_rates():
     from experiments.evaluate import format_table
 
     row = {"task": "pick_place", "granularity": "medium", "success_rate": 0.2, "ci95": (0.1, 0.3),
            "tracking_error": 0.031, "progress": 0.5, "progress_hold": 0.0, "n": 10,
-           "parts_mean": {"object_lifted": 0.7, "object_inside": 0.2}}
+           "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7, "object_inside": 0.2}}
     cols = format_table([row]).splitlines()[2].split()
-    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-2:] == ["70%", "10"]
-    # results written before the diagnostic existed have no object_lifted: a dash, not a crash
-    assert format_table([{**row, "parts_mean": {}}]).splitlines()[2].split()[-2] == "-"
+    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-3:] == ["90%", "70%", "10"]
+    # results written before a diagnostic existed lack it: a dash, not a crash
+    assert format_table([{**row, "parts_mean": {}}]).splitlines()[2].split()[-3:-1] == ["-", "-"]
+    assert format_table([{**row, "parts_mean": {"object_lifted": 0.7}}]).splitlines()[2].split()[-3:-1] == \
+        ["-", "70%"]
 
 
 def test_kabsch_matches_an_independent_numpy_fit():
@@ -418,6 +420,27 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
     np.testing.assert_array_equal(out["parts"]["object_lifted"], out["parts"]["object_lift"] > 0.03)
     if task != "sweeping":  # the oracle carries the carrot; sweeping pushes it along the table
         assert out["parts"]["object_lifted"][out["success"]].all(), out["parts"]["object_lift"]
+        # ... after its TCP reached the carrot (sweeping's TCP holds the brush, away from it)
+        assert out["parts"]["object_reached"][out["success"]].all(), out["parts"]["object_reach"]
+    # object_reach: the TCP's closest approach to the object's surface points, recomputed in numpy from the
+    # recorded TCP (base frame) and the object's free-joint qpos (world frame) through the fixed base's pose
+    import mujoco
+    from scipy.spatial.transform import Rotation
+    mj = ev.env.mj_model
+    d = mujoco.MjData(mj)
+    mujoco.mj_forward(mj, d)
+    b_pos, b_rot = d.xpos[ev.base_body], d.xmat[ev.base_body].reshape(3, 3)
+    adr = ev.env.layout.slot_qpos_adr[td.obj]
+    pos, quat = out["qpos"][..., adr:adr + 3], out["qpos"][..., adr + 3:adr + 7]  # [E, T, 3], [E, T, 4]
+    surf = np.asarray(batch.lab["surface_points"])[:, td.obj]  # [E, P, 3] body frame
+    reach = np.empty(len(pos))
+    for e in range(len(pos)):
+        rot = Rotation.from_quat(quat[e][:, [1, 2, 3, 0]]).as_matrix()  # MuJoCo's (w, x, y, z); [T, 3, 3]
+        pts_w = pos[e][:, None] + np.einsum("tij,pj->tpi", rot, surf[e])
+        tcp_w = out["tcp"][e] @ b_rot.T + b_pos  # base -> world
+        reach[e] = np.linalg.norm(pts_w - tcp_w[:, None], axis=-1).min()
+    np.testing.assert_allclose(out["parts"]["object_reach"], reach, atol=3e-3)
+    np.testing.assert_array_equal(out["parts"]["object_reached"], out["parts"]["object_reach"] < 0.025)
     # the success check is not trivially true: the initial scene is not a success
     ok0, _ = jax.vmap(lambda st, lb, g: ev_success_now(ev, td, st, lb, g))(batch.state, batch.lab,
                                                                           batch.info["goal"])

@@ -230,7 +230,7 @@ class Evaluator:
                 kp = self._keypoints(st.data, inf["kp_slot"], inf["kp_local"])
                 tcp_quat = tr.mat_to_quat(tcp_rot)
                 act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tcp_quat, slot_pos, slot_rot, lb)
-                mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb)
+                mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos)
                 obs = {}
                 if observe:  # joint positions and the opening are qpos's (recorded either way)
                     obs = {"tcp_pose": jnp.concatenate([tcp_pos, tcp_quat]), "visibility": self._visibility(st, kp)}
@@ -343,7 +343,7 @@ class Evaluator:
 
                 def mon_one(st, mn, lb, s0):
                     slot_pos, slot_rot, tcp_pos, _ = self._poses(st.data)
-                    return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb), tcp_pos
+                    return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos), tcp_pos
 
                 mon, tcp = jax.vmap(mon_one)(state, mon, lab, start)
                 state = self._control(state, act)
@@ -510,7 +510,7 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
     the tracker and `parts_mean`: each part's mean over the counted episodes), per-episode arrays
     (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms and the
-    object_lift diagnostics of `tasks.success`) and, with
+    object_lift and object_reach diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """

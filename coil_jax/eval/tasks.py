@@ -22,8 +22,10 @@ dustpan, bin), so no evaluated object kind was seen in training. Scenes are writ
                 measures whether a policy reads its spec.
 
 Displacements are horizontal (xy) distances of the slot body origin from its settled start. Every task also
-reports the task object's highest rise over the episode (`object_lift`, body origin) and `object_lifted`
-(> 3 cm): a diagnostic that tells a failed grasp from a failed placement, not a success term. Success is a
+reports two diagnostics, not success terms: the task object's highest rise over the episode (`object_lift`,
+body origin; `object_lifted` > 3 cm), which tells a failed grasp from a failed placement, and the TCP's
+closest approach to the object's surface (`object_reach`, to the nearest of its surface points;
+`object_reached` < 2.5 cm), which tells a hand that never came to the object from a grasp that missed or slipped. Success is a
 pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
 """
 from __future__ import annotations
@@ -73,6 +75,9 @@ TASK_DEFS = {
 # success thresholds (m)
 TOOL_LIFT = 0.03
 OBJECT_LIFT = 0.03  # the diagnostic part object_lifted (not a success term)
+# the diagnostic part object_reached (not a success term): a TCP between the pads of a grasp of the carrot
+# (radius 13-17 mm, surface points ~6 mm apart) is 13-20 mm from its nearest surface point
+OBJECT_REACH = 0.025
 TOOL_BESIDE = 0.06
 PLACE_TOL = 0.04
 PLACE_MAX_Z = 0.05
@@ -200,14 +205,19 @@ def labels_from_params(params) -> dict:
 
 
 def init_monitor() -> dict:
-    """Running per-env quantities over an episode (one env): the task object's lift and the tool's lift (max
-    rise of the body origin) and tool-object distance (min)."""
-    return {"object_lift": jnp.zeros(()), "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
+    """Running per-env quantities over an episode (one env): the task object's lift (max rise of the body
+    origin) and the TCP's distance to its surface (min), the tool's lift and tool-object distance (min)."""
+    return {"object_lift": jnp.zeros(()), "object_reach": jnp.full((), jnp.inf), "tool_lift": jnp.zeros(()),
+            "tool_dist": jnp.full((), jnp.inf)}
 
 
-def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab) -> dict:
-    """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins)."""
-    mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2])}
+def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos) -> dict:
+    """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins);
+    tcp_pos [3] now (the same frame)."""
+    surface = slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T  # [P, 3]
+    reach = jnp.min(jnp.linalg.norm(surface - tcp_pos, axis=-1))
+    mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2]),
+           "object_reach": jnp.minimum(mon["object_reach"], reach)}
     if td.tool < 0:
         return mon
     lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
@@ -232,9 +242,10 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
     cont_moved = jnp.linalg.norm(slot_pos[td.cont, :2] - start_pos[td.cont, :2])
     cont_ok = cont_moved < td.container_tol
     obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
-    # object_lifted is a diagnostic, not a success term: it tells a failed grasp from a failed placement.
+    # object_lifted and object_reached are diagnostics, not success terms: they tell where a failure happened.
     parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan, "object_lift": mon["object_lift"],
-             "object_lifted": mon["object_lift"] > OBJECT_LIFT}
+             "object_lifted": mon["object_lift"] > OBJECT_LIFT, "object_reach": mon["object_reach"],
+             "object_reached": mon["object_reach"] < OBJECT_REACH}
     if td.goal == "sweep":
         pts = slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
