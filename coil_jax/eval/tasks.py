@@ -204,6 +204,11 @@ def labels_from_params(params) -> dict:
     return {k: jnp.asarray(getattr(params, k)) for k in LABEL_KEYS}
 
 
+def _object_surface(td: TaskDef, slot_pos, slot_rot, lab):
+    """The task object's surface points [P, 3] in the frame of slot_pos / slot_rot (one env)."""
+    return slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
+
+
 def init_monitor() -> dict:
     """Running per-env quantities over an episode (one env): the task object's lift (max rise of the body
     origin) and the TCP's distance to its surface (min), the tool's lift and tool-object distance (min)."""
@@ -214,8 +219,7 @@ def init_monitor() -> dict:
 def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos) -> dict:
     """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins);
     tcp_pos [3] now (the same frame)."""
-    surface = slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T  # [P, 3]
-    reach = jnp.min(jnp.linalg.norm(surface - tcp_pos, axis=-1))
+    reach = jnp.min(jnp.linalg.norm(_object_surface(td, slot_pos, slot_rot, lab) - tcp_pos, axis=-1))
     mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2]),
            "object_reach": jnp.minimum(mon["object_reach"], reach)}
     if td.tool < 0:
@@ -247,7 +251,7 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
              "object_lifted": mon["object_lift"] > OBJECT_LIFT, "object_reach": mon["object_reach"],
              "object_reached": mon["object_reach"] < OBJECT_REACH}
     if td.goal == "sweep":
-        pts = slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
+        pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
         lifted = mon["tool_lift"] > TOOL_LIFT
         beside = mon["tool_dist"] < TOOL_BESIDE
