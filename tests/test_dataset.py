@@ -140,8 +140,27 @@ def test_resume_refuses_other_config(tmp_path):
     ds.write_shards(root, meta(seed=1), 1, fake_shard)
     with pytest.raises(ds.DatasetError, match=r"field 'seed': differs"):
         ds.ShardWriter(root, meta(seed=2))
-    with pytest.raises(ds.DatasetError, match=r"field 'config': differs"):
+    with pytest.raises(ds.DatasetError, match=r"field 'config\.x': differs"):
         ds.ShardWriter(root, meta(seed=1, x=3))
+    with pytest.raises(ds.DatasetError, match=r"field 'config\.y': differs"):
+        ds.ShardWriter(root, meta(seed=1, y=0))   # a setting the old run did not have
+
+
+def test_dataset_grows_with_more_shards(tmp_path):
+    """Asking a finished dataset for more shards (or resuming it from a new path) keeps its shards and
+    appends the new ones; the grown dataset equals one collected with the larger count from the start."""
+    shards = [fake_shard(i, num=2) for i in range(3)]
+    grown, direct = str(tmp_path / "g"), str(tmp_path / "d")
+    ds.write_shards(grown, meta(num_shards=2, out_dir="a"), 2, lambda i: shards[i])
+    made = []
+    ds.write_shards(grown, meta(num_shards=3, out_dir="b"), 3, lambda i: (made.append(i), shards[i])[1])
+    assert made == [2]
+    ds.write_shards(direct, meta(num_shards=3, out_dir="b"), 3, lambda i: shards[i])
+    a, b = ds.Dataset(grown).load_all(), ds.Dataset(direct).load_all()
+    assert ds.Dataset(grown).num_episodes == 6 and a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert ds.Dataset(grown).metadata["config"]["num_shards"] == 3
 
 
 class Crash(Exception):

@@ -454,6 +454,23 @@ def make_metadata(dims: Mapping[str, int], *, cameras: Mapping, config: Mapping,
 
 # Keys whose mismatch makes a resume produce different data than an uninterrupted run.
 _RESUME_KEYS = ("schema_version", "dims", "config", "seed")
+# Collection settings that do not change any shard's content (a shard is a function of the seed, its index
+# and the rest of the config): a dataset may be grown with more shards, or resumed after it was moved.
+_GROWABLE_CONFIG_KEYS = ("num_shards", "out_dir")
+
+
+def _resume_mismatch(old: Mapping, new: Mapping) -> str | None:
+    """The first field (dotted, e.g. 'config.num_envs') whose mismatch forbids resuming, or None."""
+    for key in _RESUME_KEYS:
+        if key != "config":
+            if old[key] != new[key]:
+                return key
+            continue
+        a, b = old[key], new[key]
+        for k in sorted(set(a) | set(b)):
+            if k not in _GROWABLE_CONFIG_KEYS and a.get(k) != b.get(k):
+                return f"config.{k}"
+    return None
 
 
 # The collection settings that define what the policy observes; a policy is evaluated and deployed with the
@@ -478,7 +495,8 @@ class ShardWriter:
     """Writes shards atomically into `root` and keeps metadata.json's list of complete shards.
 
     Resuming: opening an existing directory checks that dims/config/seed match (else DatasetError
-    naming the field) and re-registers completed shard files; `done(i)` says which to skip.
+    naming the field; `num_shards` and `out_dir` may differ, so a dataset can be grown with more shards)
+    and re-registers completed shard files; `done(i)` says which to skip.
     """
 
     def __init__(self, root: str, metadata: Mapping):
@@ -488,10 +506,10 @@ class ShardWriter:
         meta = json.loads(json.dumps(metadata))
         if os.path.exists(self.meta_path):
             old = load_metadata(root)
-            for key in _RESUME_KEYS:
-                if old[key] != meta[key]:
-                    raise DatasetError(f"{self.meta_path}: field '{key}': differs from this run's; "
-                                       "resuming would mix datasets (use another output directory)")
+            key = _resume_mismatch(old, meta)
+            if key is not None:
+                raise DatasetError(f"{self.meta_path}: field '{key}': differs from this run's; "
+                                   "resuming would mix datasets (use another output directory)")
             # a listed shard whose file is gone (deleted, or lost with the disk) must be regenerated
             meta["shards"] = [s for s in old["shards"] if os.path.exists(os.path.join(root, s["file"]))]
         self.meta = meta
