@@ -152,9 +152,10 @@ def test_dataset_grows_with_more_shards(tmp_path):
     shards = [fake_shard(i, num=2) for i in range(3)]
     grown, direct = str(tmp_path / "g"), str(tmp_path / "d")
     ds.write_shards(grown, meta(num_shards=2, out_dir="a"), 2, lambda i: shards[i])
-    made = []
-    ds.write_shards(grown, meta(num_shards=3, out_dir="b"), 3, lambda i: (made.append(i), shards[i])[1])
-    assert made == [2]
+    made, todo = [], []
+    ds.write_shards(grown, meta(num_shards=3, out_dir="b"), 3, lambda i: (made.append(i), shards[i])[1],
+                    on_start=todo.extend)
+    assert made == todo == [2]
     ds.write_shards(direct, meta(num_shards=3, out_dir="b"), 3, lambda i: shards[i])
     a, b = ds.Dataset(grown).load_all(), ds.Dataset(direct).load_all()
     assert ds.Dataset(grown).num_episodes == 6 and a.keys() == b.keys()

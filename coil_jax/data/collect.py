@@ -509,6 +509,9 @@ def collect(cfg: ml_collections.ConfigDict, progress: bool = True) -> ds.ShardWr
     totals = {"random_6dof": [0, 0], "tool_use": [0, 0]}
     bar = tqdm(total=int(cfg.num_shards) * int(cfg.num_envs), unit="ep", disable=not progress,
                desc="collect (attempts)", smoothing=0.0)
+
+    def on_start(todo):  # a resumed run counts only the shards it still has to make
+        bar.reset(total=len(todo) * int(cfg.num_envs))
     t0 = time.perf_counter()
     kept = [0]
 
@@ -522,6 +525,6 @@ def collect(cfg: ml_collections.ConfigDict, progress: bool = True) -> ds.ShardWr
         post["kept/s"] = f"{kept[0] / (time.perf_counter() - t0):.2f}"
         bar.set_postfix(post)
 
-    writer = ds.write_shards(cfg.out_dir, meta, int(cfg.num_shards), collector.make_shard, on_shard)
+    writer = ds.write_shards(cfg.out_dir, meta, int(cfg.num_shards), collector.make_shard, on_shard, on_start)
     bar.close()
     return writer

@@ -554,16 +554,19 @@ class ShardWriter:
 
 def write_shards(root: str, metadata: Mapping, num_shards: int,
                  make_shard: Callable[[int], tuple[Mapping[str, np.ndarray], Mapping | None]],
-                 on_shard: Callable[[int, Mapping], None] | None = None) -> ShardWriter:
+                 on_shard: Callable[[int, Mapping], None] | None = None,
+                 on_start: Callable[[list[int]], None] | None = None) -> ShardWriter:
     """Resumable loop: for each shard index not yet complete, `make_shard(i) -> (arrays, info)` and write.
 
     `make_shard` must be a deterministic function of the shard index (and the seed it closes over) so that
-    a resumed run equals an uninterrupted one.
+    a resumed run equals an uninterrupted one. `on_start(todo)` gets the indices still to make (a progress
+    bar's total on resume).
     """
     writer = ShardWriter(root, metadata)
-    for i in range(num_shards):
-        if writer.done(i):
-            continue
+    todo = [i for i in range(num_shards) if not writer.done(i)]
+    if on_start is not None:
+        on_start(todo)
+    for i in todo:
         arrays, info = make_shard(i)
         writer.write(i, arrays, info)
         if on_shard is not None:

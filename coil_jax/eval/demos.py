@@ -162,12 +162,15 @@ def collect_demos(cfg: ml_collections.ConfigDict, progress: bool = True) -> ds.S
                desc=f"demos {'+'.join(dc.tasks)} (attempts)", smoothing=0.0)
     kept = [0, 0]
 
+    def on_start(todo):  # a resumed run counts only the shards it still has to make
+        bar.reset(total=len(todo) * int(cfg.num_envs))
+
     def on_shard(_, info):
         kept[0] += sum(info["success"].values())
         kept[1] += sum(info["attempts"].values())
         bar.update(sum(info["attempts"].values()))
         bar.set_postfix(kept=f"{kept[0]}/{kept[1]} ({100 * kept[0] / max(kept[1], 1):.0f}%)")
 
-    writer = ds.write_shards(cfg.out_dir, dc.metadata(), int(cfg.num_shards), dc.make_shard, on_shard)
+    writer = ds.write_shards(cfg.out_dir, dc.metadata(), int(cfg.num_shards), dc.make_shard, on_shard, on_start)
     bar.close()
     return writer
