@@ -462,15 +462,12 @@ _GROWABLE_CONFIG_KEYS = ("num_shards", "out_dir")
 def _resume_mismatch(old: Mapping, new: Mapping) -> str | None:
     """The first field (dotted, e.g. 'config.num_envs') whose mismatch forbids resuming, or None."""
     for key in _RESUME_KEYS:
-        if key != "config":
-            if old[key] != new[key]:
-                return key
-            continue
-        a, b = old[key], new[key]
-        for k in sorted(set(a) | set(b)):
-            if k not in _GROWABLE_CONFIG_KEYS and a.get(k) != b.get(k):
-                return f"config.{k}"
-    return None
+        if key != "config" and old[key] != new[key]:
+            return key
+    a, b = old["config"], new["config"]
+    changed = [k for k in sorted(set(a) | set(b)) if k not in _GROWABLE_CONFIG_KEYS
+               and (k not in a or k not in b or a[k] != b[k])]  # a key only one side has differs too
+    return f"config.{changed[0]}" if changed else None
 
 
 # The collection settings that define what the policy observes; a policy is evaluated and deployed with the
