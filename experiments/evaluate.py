@@ -50,21 +50,23 @@ def load(checkpoint: str, seed: int = 0):
 
 def format_table(rows: list[dict], title: str = "") -> str:
     head = (f"{'task':<13} {'granularity':<12} {'success':>9} {'95% CI':>15} {'track err (m)':>14} "
-            f"{'progress':>9} {'(hold)':>7} {'reached':>8} {'lifted':>7} {'n':>4}")
+            f"{'progress':>9} {'(hold)':>7} {'reached':>8} {'gripped':>8} {'lifted':>7} {'n':>4}")
     lines = ([title] if title else []) + [head, "-" * len(head)]
     pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"
     for r in rows:
         te = "-" if r["tracking_error"] is None else f"{r['tracking_error']:.3f}"
         lo, hi = r["ci95"]
         parts = r.get("parts_mean") or {}  # results written before a diagnostic existed lack it: a dash
-        reached, lifted = parts.get("object_reached"), parts.get("object_lifted")
+        reached, gripped, lifted = (parts.get(k) for k in ("object_reached", "object_gripped", "object_lifted"))
         lines.append(f"{r['task']:<13} {r['granularity']:<12} {100 * r['success_rate']:>8.1f}% "
                      f"[{100 * lo:>5.1f}, {100 * hi:>5.1f}]% {te:>14} {pct(r.get('progress')):>9} "
-                     f"{pct(r.get('progress_hold')):>7} {pct(reached):>8} {pct(lifted):>7} {r['n']:>4}")
+                     f"{pct(r.get('progress_hold')):>7} {pct(reached):>8} {pct(gripped):>8} {pct(lifted):>7} {r['n']:>4}")
     lines.append("track err: over successful episodes; progress: share of the moving keypoints' targets reached "
                  "in order within 3 cm, over all episodes (hold: the same for holding still); reached: episodes "
-                 "whose TCP came within 2.5 cm of the task object's surface; lifted: episodes whose task object "
-                 "rose > 3 cm (reached, not lifted: a missed or slipped grasp; lifted, failed: a failed placement)")
+                 "whose TCP came within 2.5 cm of the task object's surface; gripped: episodes whose fingers, commanded "
+                 "closed there, stalled on something for >= 3 frames; lifted: episodes whose task object rose > 3 cm "
+                 "(reached, not gripped: never closed there or closed on nothing; gripped, not lifted: lost or never "
+                 "raised; lifted, failed: a failed placement)")
     return "\n".join(lines)
 
 

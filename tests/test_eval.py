@@ -219,18 +219,18 @@ def test_compare_table_format():
                                     cell=compare._progress)
 
 
-def test_evaluate_table_reports_the_reached_and_lifted_rates():
+def test_evaluate_table_reports_the_reached_gripped_and_lifted_rates():
     from experiments.evaluate import format_table
 
     row = {"task": "pick_place", "granularity": "medium", "success_rate": 0.2, "ci95": (0.1, 0.3),
            "tracking_error": 0.031, "progress": 0.5, "progress_hold": 0.0, "n": 10,
-           "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7, "object_inside": 0.2}}
+           "parts_mean": {"object_reached": 0.9, "object_gripped": 0.8, "object_lifted": 0.7, "object_inside": 0.2}}
     cols = format_table([row]).splitlines()[2].split()
-    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-3:] == ["90%", "70%", "10"]
+    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-4:] == ["90%", "80%", "70%", "10"]
     # results written before a diagnostic existed lack it: a dash, not a crash
-    assert format_table([{**row, "parts_mean": {}}]).splitlines()[2].split()[-3:-1] == ["-", "-"]
-    assert format_table([{**row, "parts_mean": {"object_lifted": 0.7}}]).splitlines()[2].split()[-3:-1] == \
-        ["-", "70%"]
+    assert format_table([{**row, "parts_mean": {}}]).splitlines()[2].split()[-4:-1] == ["-", "-", "-"]
+    assert format_table([{**row, "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7}}]).splitlines()[2].split()[
+        -4:-1] == ["90%", "-", "70%"]
 
 
 def test_kabsch_matches_an_independent_numpy_fit():
@@ -433,14 +433,30 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
     adr = ev.env.layout.slot_qpos_adr[td.obj]
     pos, quat = out["qpos"][..., adr:adr + 3], out["qpos"][..., adr + 3:adr + 7]  # [E, T, 3], [E, T, 4]
     surf = np.asarray(batch.lab["surface_points"])[:, td.obj]  # [E, P, 3] body frame
-    reach = np.empty(len(pos))
+    reach_t = np.empty(pos.shape[:2])  # [E, T]
     for e in range(len(pos)):
         rot = Rotation.from_quat(quat[e][:, [1, 2, 3, 0]]).as_matrix()  # MuJoCo's (w, x, y, z); [T, 3, 3]
         pts_w = pos[e][:, None] + np.einsum("tij,pj->tpi", rot, surf[e])
         tcp_w = out["tcp"][e] @ b_rot.T + b_pos  # base -> world
-        reach[e] = np.linalg.norm(pts_w - tcp_w[:, None], axis=-1).min()
-    np.testing.assert_allclose(out["parts"]["object_reach"], reach, atol=3e-3)
+        reach_t[e] = np.linalg.norm(pts_w - tcp_w[:, None], axis=-1).min(-1)
+    np.testing.assert_allclose(out["parts"]["object_reach"], reach_t.min(1), atol=3e-3)
     np.testing.assert_array_equal(out["parts"]["object_reached"], out["parts"]["object_reach"] < 0.025)
+    # close_near / grip_frames: frames commanded closed (g > 0.5) within 2.5 cm of the object, and those of them
+    # whose fingers stalled (moved < 1 mm since the previous frame) wider than 5 mm; from the recorded actions,
+    # openings and per-frame reach
+    near_closed = (out["actions"][..., 9] > 0.5) & (reach_t < 0.025)
+    opening = out["gripper"]
+    stalled = (opening > 0.005) & (np.abs(np.diff(opening, axis=1, prepend=np.inf)) < 0.001)
+    close_near, grip = near_closed.sum(1), (near_closed & stalled).sum(1)
+    # reach agrees to ~3 mm (xpos lags qpos by a substep): frames at the 2.5 cm boundary may flip
+    boundary = (np.abs(reach_t - 0.025) < 3e-3).sum(1)
+    assert (np.abs(out["parts"]["close_near"] - close_near) <= boundary).all(), (out["parts"]["close_near"], close_near)
+    assert (np.abs(out["parts"]["grip_frames"] - grip) <= boundary).all(), (out["parts"]["grip_frames"], grip)
+    np.testing.assert_array_equal(out["parts"]["object_gripped"], out["parts"]["grip_frames"] >= 3)
+    if task != "sweeping":  # the oracle closes on the carrot and holds it: many stalled frames, not a few
+        assert (out["parts"]["grip_frames"][out["success"]] >= 10).all(), out["parts"]["grip_frames"]
+    else:  # its hand holds the brush, away from the carrot
+        assert not out["parts"]["object_gripped"].any(), out["parts"]["grip_frames"]
     # the success check is not trivially true: the initial scene is not a success
     ok0, _ = jax.vmap(lambda st, lb, g: ev_success_now(ev, td, st, lb, g))(batch.state, batch.lab,
                                                                           batch.info["goal"])

@@ -177,7 +177,7 @@ class Evaluator:
 
     def _proprio(self, d, tcp_pos, tcp_rot):
         q = d.qpos
-        return jnp.concatenate([q[:7], (q[7] + q[8])[None], tcp_pos, tcp_rot[:, 0], tcp_rot[:, 1]])
+        return jnp.concatenate([q[:7], _opening(d)[None], tcp_pos, tcp_rot[:, 0], tcp_rot[:, 1]])
 
     def _visibility(self, st, kp):
         """One env: kp [M, 3] -> [M, C] bool, per camera inside the image and not occluded."""
@@ -230,7 +230,7 @@ class Evaluator:
                 kp = self._keypoints(st.data, inf["kp_slot"], inf["kp_local"])
                 tcp_quat = tr.mat_to_quat(tcp_rot)
                 act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tcp_quat, slot_pos, slot_rot, lb)
-                mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos)
+                mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, _opening(st.data), act[9])
                 obs = {}
                 if observe:  # joint positions and the opening are qpos's (recorded either way)
                     obs = {"tcp_pose": jnp.concatenate([tcp_pos, tcp_quat]), "visibility": self._visibility(st, kp)}
@@ -341,11 +341,12 @@ class Evaluator:
                     trk, jax.random.split(jax.random.fold_in(kc, 2 + i), E), kp, vis)
                 act = actions[:, i]
 
-                def mon_one(st, mn, lb, s0):
+                def mon_one(st, mn, lb, s0, a):
                     slot_pos, slot_rot, tcp_pos, _ = self._poses(st.data)
-                    return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos), tcp_pos
+                    return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, _opening(st.data),
+                                                    a[9]), tcp_pos
 
-                mon, tcp = jax.vmap(mon_one)(state, mon, lab, start)
+                mon, tcp = jax.vmap(mon_one)(state, mon, lab, start, act)
                 state = self._control(state, act)
                 return (state, trk, trk_pts, mon), {"keypoints": kp, "tracked": trk_pts, "visible": visible,
                                                      "camera": cam, "tcp": tcp, "actions": act,
@@ -428,6 +429,11 @@ class Evaluator:
         out["spec_keypoint_mask"] = np.asarray(spec_batch.keypoint_mask)
         out["time_s"] = time.perf_counter() - t0
         return out
+
+
+def _opening(d):
+    """The gripper opening (m): the two finger joints' sum (proprio[7])."""
+    return d.qpos[7] + d.qpos[8]
 
 
 def _align_qpos(rec: dict, batch: Batch) -> dict:

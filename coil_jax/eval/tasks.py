@@ -25,8 +25,13 @@ Displacements are horizontal (xy) distances of the slot body origin from its set
 reports two diagnostics, not success terms: the task object's highest rise over the episode (`object_lift`,
 body origin; `object_lifted` > 3 cm), which tells a failed grasp from a failed placement, and the TCP's
 closest approach to the object's surface (`object_reach`, to the nearest of its surface points;
-`object_reached` < 2.5 cm), which tells a hand that never came to the object from a grasp that missed or slipped. Success is a
-pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
+`object_reached` < 2.5 cm), which tells a hand that never came to the object from a grasp that missed or slipped,
+and two that split the grasp itself: `closed_near` (the gripper was commanded closed while the TCP was within
+2.5 cm of the object: the policy decided to grasp there) and `object_gripped` (for at least GRIP_FRAMES such
+frames the fingers had stalled wider than 5 mm: something was between them), so that a hand that reached the
+object and did not lift it is one that never closed there, closed on nothing, or held it and lost it or never
+lifted. Success is a pure function of (task info, settled start poses, the running monitors, final poses); see
+`success`.
 """
 from __future__ import annotations
 
@@ -78,6 +83,13 @@ OBJECT_LIFT = 0.03  # the diagnostic part object_lifted (not a success term)
 # the diagnostic part object_reached (not a success term): a TCP between the pads of a grasp of the carrot
 # (radius 13-17 mm, surface points ~6 mm apart) is 13-20 mm from its nearest surface point
 OBJECT_REACH = 0.025
+# the diagnostic object_gripped: fingers commanded closed (action g > 0.5) that moved less than GRIP_STALL in a
+# control step (closing in free air they move up to robot.GRIPPER_SPEED * ctrl_dt, 7.5 mm at 20 Hz) at an
+# opening above GRIP_MIN_OPENING (shut on nothing they meet at ~0) hold something; GRIP_FRAMES such frames near
+# the object count as a grip
+GRIP_MIN_OPENING = 0.005
+GRIP_STALL = 0.001
+GRIP_FRAMES = 3
 TOOL_BESIDE = 0.06
 PLACE_TOL = 0.04
 PLACE_MAX_Z = 0.05
@@ -211,17 +223,25 @@ def _object_surface(td: TaskDef, slot_pos, slot_rot, lab):
 
 def init_monitor() -> dict:
     """Running per-env quantities over an episode (one env): the task object's lift (max rise of the body
-    origin) and the TCP's distance to its surface (min), the tool's lift and tool-object distance (min)."""
-    return {"object_lift": jnp.zeros(()), "object_reach": jnp.full((), jnp.inf), "tool_lift": jnp.zeros(()),
-            "tool_dist": jnp.full((), jnp.inf)}
+    origin) and the TCP's distance to its surface (min), the frames commanded closed near it and those of them
+    with stalled fingers (counts; the previous frame's opening), the tool's lift and tool-object distance
+    (min)."""
+    return {"object_lift": jnp.zeros(()), "object_reach": jnp.full((), jnp.inf), "close_near": jnp.zeros((), jnp.int32),
+            "grip_frames": jnp.zeros((), jnp.int32), "prev_opening": jnp.full((), jnp.inf),
+            "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
-def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos) -> dict:
+def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos, opening, grip_cmd) -> dict:
     """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins);
-    tcp_pos [3] now (the same frame)."""
+    tcp_pos [3], the finger opening [] (m) now (the same frame); grip_cmd [] the frame's action g (1 = closed)."""
     reach = jnp.min(jnp.linalg.norm(_object_surface(td, slot_pos, slot_rot, lab) - tcp_pos, axis=-1))
+    close_near = (grip_cmd > 0.5) & (reach < OBJECT_REACH)
+    stalled = (opening > GRIP_MIN_OPENING) & (jnp.abs(opening - mon["prev_opening"]) < GRIP_STALL)
     mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2]),
-           "object_reach": jnp.minimum(mon["object_reach"], reach)}
+           "object_reach": jnp.minimum(mon["object_reach"], reach),
+           "close_near": mon["close_near"] + close_near.astype(jnp.int32),
+           "grip_frames": mon["grip_frames"] + (close_near & stalled).astype(jnp.int32),
+           "prev_opening": jnp.asarray(opening, jnp.float32)}
     if td.tool < 0:
         return mon
     lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
@@ -249,7 +269,9 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
     # object_lifted and object_reached are diagnostics, not success terms: they tell where a failure happened.
     parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan, "object_lift": mon["object_lift"],
              "object_lifted": mon["object_lift"] > OBJECT_LIFT, "object_reach": mon["object_reach"],
-             "object_reached": mon["object_reach"] < OBJECT_REACH}
+             "object_reached": mon["object_reach"] < OBJECT_REACH, "close_near": mon["close_near"],
+             "closed_near": mon["close_near"] > 0, "grip_frames": mon["grip_frames"],
+             "object_gripped": mon["grip_frames"] >= GRIP_FRAMES}
     if td.goal == "sweep":
         pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
