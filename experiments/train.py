@@ -46,7 +46,8 @@ def main(argv):
                       f"{1e3 * v[p + 'pos_err']:.1f} mm (holding still: {1e3 * v[p + 'pos_err_hold']:.1f} mm), "
                       f"rotation {v[p + 'rot_err_deg']:.1f} deg, gripper {v[p + 'grip_err']:.3f}; "
                       f"carrying {1e3 * v[p + 'pos_err_closed']:.1f} mm (holding still: "
-                      f"{1e3 * v[p + 'pos_err_hold_closed']:.1f} mm), with another example's spec "
+                      f"{1e3 * v[p + 'pos_err_hold_closed']:.1f} mm), turning {v[p + 'rot_err_turning']:.1f} deg "
+                      f"(holding still: {v[p + 'rot_err_hold_turning']:.1f} deg), with another example's spec "
                       f"{1e3 * v[p + 'pos_err_other_spec']:.1f} mm")
 
 

@@ -453,8 +453,22 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
     assert (np.abs(out["parts"]["close_near"] - close_near) <= boundary).all(), (out["parts"]["close_near"], close_near)
     assert (np.abs(out["parts"]["grip_frames"] - grip) <= boundary).all(), (out["parts"]["grip_frames"], grip)
     np.testing.assert_array_equal(out["parts"]["object_gripped"], out["parts"]["grip_frames"] >= 3)
+    # grasp_tilt: at the first of those frames, the angle between the TCP's closing axis (y; MuJoCo's forward
+    # kinematics of the recorded qpos) and the plane normal to the object's grasp axis (from its free-joint quat)
+    tilt = out["parts"]["grasp_tilt"]
+    np.testing.assert_array_equal(np.isnan(tilt), out["parts"]["close_near"] == 0)
+    axis_b = np.asarray(batch.lab["grasp_axis"])[:, td.obj]
+    for e in np.flatnonzero(near_closed.any(1) & (out["parts"]["close_near"] > 0)):
+        t = int(np.argmax(near_closed[e]))
+        d.qpos[:] = out["qpos"][e, t]
+        mujoco.mj_kinematics(mj, d)
+        y = d.site_xmat[ev.tcp_site].reshape(3, 3)[:, 1]
+        a = Rotation.from_quat(quat[e, t][[1, 2, 3, 0]]).as_matrix() @ axis_b[e]
+        # the hand is still while it closes: a frame's shift at the 2.5 cm boundary moves the angle little
+        assert abs(tilt[e] - np.degrees(np.arcsin(min(abs(y @ a), 1.0)))) < 2.0, (e, t, tilt[e])
     if task != "sweeping":  # the oracle closes on the carrot and holds it: many stalled frames, not a few
         assert (out["parts"]["grip_frames"][out["success"]] >= 10).all(), out["parts"]["grip_frames"]
+        assert (tilt[out["success"]] < 5.0).all(), tilt  # an antipodal grasp across the grasp axis
     else:  # its hand holds the brush, away from the carrot
         assert not out["parts"]["object_gripped"].any(), out["parts"]["grip_frames"]
     # the success check is not trivially true: the initial scene is not a success

@@ -230,7 +230,8 @@ class Evaluator:
                 kp = self._keypoints(st.data, inf["kp_slot"], inf["kp_local"])
                 tcp_quat = tr.mat_to_quat(tcp_rot)
                 act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tcp_quat, slot_pos, slot_rot, lb)
-                mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, _opening(st.data), act[9])
+                mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, tcp_rot, _opening(st.data),
+                                              act[9])
                 obs = {}
                 if observe:  # joint positions and the opening are qpos's (recorded either way)
                     obs = {"tcp_pose": jnp.concatenate([tcp_pos, tcp_quat]), "visibility": self._visibility(st, kp)}
@@ -342,9 +343,9 @@ class Evaluator:
                 act = actions[:, i]
 
                 def mon_one(st, mn, lb, s0, a):
-                    slot_pos, slot_rot, tcp_pos, _ = self._poses(st.data)
-                    return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, _opening(st.data),
-                                                    a[9]), tcp_pos
+                    slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
+                    return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, tcp_rot,
+                                                    _opening(st.data), a[9]), tcp_pos
 
                 mon, tcp = jax.vmap(mon_one)(state, mon, lab, start, act)
                 state = self._control(state, act)
@@ -429,6 +430,13 @@ class Evaluator:
         out["spec_keypoint_mask"] = np.asarray(spec_batch.keypoint_mask)
         out["time_s"] = time.perf_counter() - t0
         return out
+
+
+def _mean_defined(v: np.ndarray) -> float | None:
+    """Mean over the entries that are not NaN (None if there are none)."""
+    v = np.asarray(v, np.float64)
+    v = v[~np.isnan(v)]
+    return float(v.mean()) if v.size else None
 
 
 def _opening(d):
@@ -540,7 +548,9 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     parts = {k: np.concatenate([p[k] for p in parts])[:episodes] for k in parts[0]}
     summary = metrics.summarize(succ[oracle_ok], te[oracle_ok], prog[oracle_ok], hold[oracle_ok])
     # why episodes fail: each part's mean (success terms and diagnostics) over the counted episodes (rates for the boolean ones)
-    summary["parts_mean"] = {k: float(np.mean(v[oracle_ok])) if oracle_ok.any() else None for k, v in parts.items()}
+    # (a part that is NaN where it is undefined, e.g. grasp_tilt where the gripper never closed near the object:
+    # the mean over the episodes that define it)
+    summary["parts_mean"] = {k: _mean_defined(v[oracle_ok]) for k, v in parts.items()}
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,

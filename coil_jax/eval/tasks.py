@@ -30,7 +30,9 @@ and two that split the grasp itself: `closed_near` (the gripper was commanded cl
 2.5 cm of the object: the policy decided to grasp there) and `object_gripped` (for at least GRIP_FRAMES such
 frames the fingers had stalled wider than 5 mm: something was between them), so that a hand that reached the
 object and did not lift it is one that never closed there, closed on nothing, or held it and lost it or never
-lifted. Success is a pure function of (task info, settled start poses, the running monitors, final poses); see
+lifted; `grasp_tilt`, at the first such closing frame, the angle (deg) between the TCP's closing axis and the
+plane normal to the object's annotated grasp axis (0 = an antipodal grasp across it; 90 = closing along it;
+NaN if the gripper never closed near it), tells a crossed grasp from an offset one. Success is a pure function of (task info, settled start poses, the running monitors, final poses); see
 `success`.
 """
 from __future__ import annotations
@@ -228,20 +230,26 @@ def init_monitor() -> dict:
     (min)."""
     return {"object_lift": jnp.zeros(()), "object_reach": jnp.full((), jnp.inf), "close_near": jnp.zeros((), jnp.int32),
             "grip_frames": jnp.zeros((), jnp.int32), "prev_opening": jnp.full((), jnp.inf),
+            "grasp_tilt": jnp.full((), jnp.nan),
             "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
-def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos, opening, grip_cmd) -> dict:
+def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos, tcp_rot, opening,
+                   grip_cmd) -> dict:
     """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins);
-    tcp_pos [3], the finger opening [] (m) now (the same frame); grip_cmd [] the frame's action g (1 = closed)."""
+    tcp_pos [3], tcp_rot [3, 3] (columns: the TCP axes; y = closing), the finger opening [] (m) now (the same
+    frame); grip_cmd [] the frame's action g (1 = closed)."""
     reach = jnp.min(jnp.linalg.norm(_object_surface(td, slot_pos, slot_rot, lab) - tcp_pos, axis=-1))
     close_near = (grip_cmd > 0.5) & (reach < OBJECT_REACH)
     stalled = (opening > GRIP_MIN_OPENING) & (jnp.abs(opening - mon["prev_opening"]) < GRIP_STALL)
+    axis = slot_rot[td.obj] @ lab["grasp_axis"][td.obj]
+    tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(tcp_rot[:, 1] @ axis), 0.0, 1.0)))
     mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2]),
            "object_reach": jnp.minimum(mon["object_reach"], reach),
            "close_near": mon["close_near"] + close_near.astype(jnp.int32),
            "grip_frames": mon["grip_frames"] + (close_near & stalled).astype(jnp.int32),
-           "prev_opening": jnp.asarray(opening, jnp.float32)}
+           "prev_opening": jnp.asarray(opening, jnp.float32),
+           "grasp_tilt": jnp.where(close_near & jnp.isnan(mon["grasp_tilt"]), tilt, mon["grasp_tilt"])}
     if td.tool < 0:
         return mon
     lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
@@ -271,7 +279,7 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
              "object_lifted": mon["object_lift"] > OBJECT_LIFT, "object_reach": mon["object_reach"],
              "object_reached": mon["object_reach"] < OBJECT_REACH, "close_near": mon["close_near"],
              "closed_near": mon["close_near"] > 0, "grip_frames": mon["grip_frames"],
-             "object_gripped": mon["grip_frames"] >= GRIP_FRAMES}
+             "object_gripped": mon["grip_frames"] >= GRIP_FRAMES, "grasp_tilt": mon["grasp_tilt"]}
     if td.goal == "sweep":
         pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))

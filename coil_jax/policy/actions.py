@@ -11,6 +11,7 @@ import numpy as np
 
 ACTION_POSITIONS = ("absolute", "relative")
 TCP_POS = slice(8, 11)  # the TCP position inside proprio = [joints 7, gripper 1, tcp position 3, rot6d 6]
+TCP_ROT = slice(11, 17)  # its orientation (rot6d: the first two rotation-matrix columns, as in the actions)
 
 
 def check_action_positions(mode) -> None:

@@ -14,6 +14,9 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 | `val/pos_err_hold` | reference: `pos_err` of a policy that holds the current TCP position for the whole chunk |
 | `val/pos_err_closed`, | `pos_err` and `pos_err_hold` on the chunks whose demonstrated gripper command is closed |
 | `val/pos_err_hold_closed` | (g >= 0.5) at every valid step: the hand carries something the whole chunk |
+| `val/rot_err_turning`, | `rot_err_deg`, and that of holding the current TCP orientation, on the chunks whose |
+| `val/rot_err_hold_turning` | demonstrated orientation turns > TURN_DEG between their first and last valid steps: |
+|  | mostly the turn to the grasp orientation after home, where the policy chooses the grasp's yaw |
 | `val/pos_err_other_spec` | `pos_err` when each example gets another example's spec (the batch's previous one, moved |
 |  | so that its first step's keypoint centroid sits on this example's tracked-keypoint centroid), |
 |  | same observation and same noise |
@@ -21,7 +24,9 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 `pos_err` well below `pos_err_hold` means the policy predicts where the demonstration goes, not just where
 the hand is. While carrying, the motion is what the spec asks for (random primitives) or what the task
 implies (scripted demos); `pos_err_closed` near `pos_err_hold_closed` is a policy that has not learned it.
-`pos_err_other_spec` near `pos_err` is a policy that does not read its spec: it predicts the motion from
+`rot_err_turning` near (or above) `rot_err_hold_turning` is a policy that does not choose the orientation it turns
+to (the grasp's yaw): the pooled `rot_err_deg` hides it, since most chunks hold their orientation and copying
+the current one scores ~1 degree there. `pos_err_other_spec` near `pos_err` is a policy that does not read its spec: it predicts the motion from
 the scene alone (enough for one stereotyped task, never for random primitives); it costs one more
 sampling pass per validation batch. Each metric is pooled over the batches' valid chunk entries (the loss:
 the mean of the batches' losses). The same metrics on fixed frames of *training* episodes (`fit/*`, config
@@ -37,12 +42,13 @@ import numpy as np
 
 from coil_jax.control.ik import rot6d_to_matrix
 from coil_jax.policy import flow
-from coil_jax.policy.actions import TCP_POS, actions_from_model
+from coil_jax.policy.actions import TCP_POS, TCP_ROT, actions_from_model
 from coil_jax.train import augment, normalize, sharding
 from coil_jax.train.sampler import Sampler
 
 METRICS = ("loss", "pos_err", "rot_err_deg", "grip_err", "pos_err_hold", "pos_err_closed", "pos_err_hold_closed",
-           "pos_err_other_spec")
+           "rot_err_turning", "rot_err_hold_turning", "pos_err_other_spec")
+TURN_DEG = 15.0  # a chunk whose demonstrated orientation turns more than this is a 'turning' chunk
 # Offsets of the validation samplers' seeds: their frames must not be the training sampler's draws.
 VAL_SEED_OFFSET = 7_919
 FIT_SEED_OFFSET = 15_401
@@ -65,12 +71,17 @@ def chunk_errors(pred, target, mask):
     entries, so that batches pool exactly (the mean is sum / count).
     """
     pos = _pos_err(pred, target)
-    r_p, r_t = rot6d_to_matrix(pred[..., 3:9]), rot6d_to_matrix(target[..., 3:9])
-    cos = (jnp.trace(jnp.swapaxes(r_p, -1, -2) @ r_t, axis1=-2, axis2=-1) - 1.0) / 2.0
-    rot = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
+    rot = _rot_err_deg(pred[..., 3:9], target[..., 3:9])
     grip = jnp.abs(jnp.clip(pred[..., 9], 0.0, 1.0) - target[..., 9])
     return {"pos_err": _masked_sum(pos, mask), "rot_err_deg": _masked_sum(rot, mask),
             "grip_err": _masked_sum(grip, mask)}
+
+
+def _rot_err_deg(r6_a, r6_b):
+    """[..., 6] rot6d pairs -> [...] the angle (deg) of R_a^T R_b."""
+    r_a, r_b = rot6d_to_matrix(r6_a), rot6d_to_matrix(r6_b)
+    cos = (jnp.trace(jnp.swapaxes(r_a, -1, -2) @ r_b, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
 
 
 def _pos_err(pred, target):
@@ -86,6 +97,14 @@ def closed_chunks(target, mask):
     """[B, Ta, 10], [B, Ta] -> [B] bool: the demonstrated gripper is closed (g >= 0.5) at every valid step."""
     m = mask.astype(bool)
     return jnp.all((target[..., 9] >= 0.5) | ~m, axis=1) & jnp.any(m, axis=1)
+
+
+def turning_chunks(target, mask, min_deg: float = TURN_DEG):
+    """[B, Ta, 10], [B, Ta] -> [B] bool: the demonstrated TCP orientation turns more than `min_deg` between the
+    chunk's first and last valid steps (the first step is always valid: a frame is inside its episode)."""
+    last = jnp.maximum(jnp.sum(mask.astype(jnp.int32), axis=1) - 1, 0)
+    r_last = jnp.take_along_axis(target[..., 3:9], last[:, None, None], axis=1)[:, 0]
+    return (_rot_err_deg(target[:, 0, 3:9], r_last) > min_deg) & jnp.any(mask, axis=1)
 
 
 def other_spec(spec, keypoints):
@@ -128,6 +147,10 @@ def make_val_step(config, model, mesh):
         closed = mask & closed_chunks(target, mask)[:, None]
         out["pos_err_closed"] = _masked_sum(_pos_err(pred, target), closed)
         out["pos_err_hold_closed"] = _masked_sum(hold_err, closed)
+        turning = mask & turning_chunks(target, mask)[:, None]
+        out["rot_err_turning"] = _masked_sum(_rot_err_deg(pred[..., 3:9], target[..., 3:9]), turning)
+        hold_rot = jnp.broadcast_to(batch["proprio"][:, None, TCP_ROT], target[..., 3:9].shape)
+        out["rot_err_hold_turning"] = _masked_sum(_rot_err_deg(hold_rot, target[..., 3:9]), turning)
         out["pos_err_other_spec"] = _masked_sum(_pos_err(sample(other_spec(spec, obs.keypoints)), target), mask)
         out["loss"] = (loss, jnp.ones((), jnp.float32))
         return out
