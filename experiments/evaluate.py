@@ -60,13 +60,14 @@ def format_table(rows: list[dict], title: str = "") -> str:
         reached, gripped, lifted = (parts.get(k) for k in ("object_reached", "object_gripped", "object_lifted"))
         lines.append(f"{r['task']:<13} {r['granularity']:<12} {100 * r['success_rate']:>8.1f}% "
                      f"[{100 * lo:>5.1f}, {100 * hi:>5.1f}]% {te:>14} {pct(r.get('progress')):>9} "
-                     f"{pct(r.get('progress_hold')):>7} {pct(reached):>8} {pct(gripped):>8} {pct(lifted):>7} {r['n']:>4}")
+                     f"{pct(r.get('progress_hold')):>7} {pct(reached):>8} {pct(gripped):>8} {pct(lifted):>7} "
+                     f"{r['n']:>4}")
     lines.append("track err: over successful episodes; progress: share of the moving keypoints' targets reached "
                  "in order within 3 cm, over all episodes (hold: the same for holding still); reached: episodes "
-                 "whose TCP came within 2.5 cm of the task object's surface; gripped: episodes whose fingers, commanded "
-                 "closed there, stalled on something for >= 3 frames; lifted: episodes whose task object rose > 3 cm "
-                 "(reached, not gripped: never closed there or closed on nothing; gripped, not lifted: lost or never "
-                 "raised; lifted, failed: a failed placement)")
+                 "whose TCP came within 2.5 cm of the task object's surface; gripped: episodes whose fingers, "
+                 "commanded closed there, stalled > 5 mm wider than commanded for >= 3 frames; lifted: episodes "
+                 "whose task object rose > 3 cm (reached, not gripped: never closed there or closed on nothing; "
+                 "gripped, not lifted: lost or never raised; lifted, failed: a failed placement)")
     return "\n".join(lines)
 
 

@@ -46,9 +46,12 @@ def main(argv):
                       f"{1e3 * v[p + 'pos_err']:.1f} mm (holding still: {1e3 * v[p + 'pos_err_hold']:.1f} mm), "
                       f"rotation {v[p + 'rot_err_deg']:.1f} deg, gripper {v[p + 'grip_err']:.3f}; "
                       f"carrying {1e3 * v[p + 'pos_err_closed']:.1f} mm (holding still: "
-                      f"{1e3 * v[p + 'pos_err_hold_closed']:.1f} mm), turning {v[p + 'rot_err_turning']:.1f} deg "
-                      f"(holding still: {v[p + 'rot_err_hold_turning']:.1f} deg), with another example's spec "
+                      f"{1e3 * v[p + 'pos_err_hold_closed']:.1f} mm), with another example's spec "
                       f"{1e3 * v[p + 'pos_err_other_spec']:.1f} mm")
+        if "start_loss" in v:
+            print(f"first frames step {v['step']}: TCP position error {1e3 * v['start_pos_err']:.1f} mm (holding "
+                  f"still: {1e3 * v['start_pos_err_hold']:.1f} mm), rotation {v['start_rot_err_deg']:.1f} deg "
+                  f"(holding still: {v['start_rot_err_hold']:.1f} deg)")
 
 
 if __name__ == "__main__":

@@ -441,12 +441,14 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
         reach_t[e] = np.linalg.norm(pts_w - tcp_w[:, None], axis=-1).min(-1)
     np.testing.assert_allclose(out["parts"]["object_reach"], reach_t.min(1), atol=3e-3)
     np.testing.assert_array_equal(out["parts"]["object_reached"], out["parts"]["object_reach"] < 0.025)
-    # close_near / grip_frames: frames commanded closed (g > 0.5) within 2.5 cm of the object, and those of them
-    # whose fingers stalled (moved < 1 mm since the previous frame) wider than 5 mm; from the recorded actions,
-    # openings and per-frame reach
-    near_closed = (out["actions"][..., 9] > 0.5) & (reach_t < 0.025)
+    # close_near / grip_frames: frames commanded closed (g >= 0.9) within 2.5 cm of the object, and those of them
+    # whose fingers stalled (moved < 1 mm since the previous frame) more than 5 mm wider than the commanded opening
+    # (85 mm x (1 - g)); from the recorded actions, openings and per-frame reach
+    g = out["actions"][..., 9]
+    near_closed = (g >= 0.9) & (reach_t < 0.025)
     opening = out["gripper"]
-    stalled = (opening > 0.005) & (np.abs(np.diff(opening, axis=1, prepend=np.inf)) < 0.001)
+    stalled = (opening > 0.085 * (1 - np.clip(g, 0, 1)) + 0.005) & \
+        (np.abs(np.diff(opening, axis=1, prepend=np.inf)) < 0.001)
     close_near, grip = near_closed.sum(1), (near_closed & stalled).sum(1)
     # reach agrees to ~3 mm (xpos lags qpos by a substep): frames at the 2.5 cm boundary may flip
     boundary = (np.abs(reach_t - 0.025) < 3e-3).sum(1)

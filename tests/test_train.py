@@ -295,30 +295,6 @@ def test_closed_chunks_and_other_spec_match_numpy():
     np.testing.assert_allclose(validate.other_spec(one, jnp.asarray(targets[:1, 0])).targets, targets[:1], atol=1e-6)
 
 
-def test_turning_chunks_match_scipy():
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(11)
-    B, Ta = 6, 8
-    # each chunk turns about a random axis by a different total angle, spread over its steps
-    total = np.array([5.0, 14.0, 16.0, 40.0, 90.0, 30.0])
-    axes = rng.normal(size=(B, 3))
-    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
-    r0 = Rotation.random(B, random_state=3)
-    mats = np.stack([(Rotation.from_rotvec(np.radians(total[b]) * np.linspace(0, 1, Ta)[:, None] * axes[b])
-                      * r0[b]).as_matrix() for b in range(B)])  # [B, Ta, 3, 3]; world-frame turn after r0
-    r6 = np.concatenate([mats[..., :, 0], mats[..., :, 1]], -1)
-    target = np.concatenate([rng.normal(size=(B, Ta, 3)), r6, rng.random((B, Ta, 1))], -1).astype(np.float32)
-    mask = np.ones((B, Ta), bool)
-    mask[5, 3:] = False  # past the episode end: 30 deg over the chunk, 30 * 2/7 ~ 8.6 deg over its valid steps
-    got = np.asarray(validate.turning_chunks(jnp.asarray(target), jnp.asarray(mask)))
-    last = mask.sum(1) - 1
-    ref = np.array([np.degrees((Rotation.from_matrix(mats[b, 0]).inv() * Rotation.from_matrix(mats[b, last[b]]))
-                               .magnitude()) > validate.TURN_DEG for b in range(B)])
-    np.testing.assert_array_equal(got, ref)
-    np.testing.assert_array_equal(got, [False, False, True, True, True, False])
-
-
 # ----------------------------------------------------------------------------------------- augmentation
 
 @pytest.fixture(scope="module")
@@ -604,15 +580,15 @@ def test_two_devices_match_one(data_dir, tmp_path):
 
 def test_validation_on_held_out_episodes(data_dir, tmp_path):
     workdir = str(tmp_path / "val")
-    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6, fit_batches=2)
+    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6, fit_batches=2,
+                      start_batches=1)
     out = loop.train(cfg, workdir)
     with open(os.path.join(workdir, "checkpoints", "split.json")) as f:
         split = json.load(f)
     _, held_out = validate.split_episodes(8, 0.25, cfg.seed)
     assert split == {"num_episodes": 8, "val_episodes": held_out.tolist()} and len(held_out) == 2
     assert [r["step"] for r in out["val_history"]] == [3, 6]
-    # a tiny batch may hold no closed or turning chunk
-    always = [k for k in validate.METRICS if "closed" not in k and "turning" not in k]
+    always = [k for k in validate.METRICS if "closed" not in k]  # a tiny batch may hold no closed chunk
     for r in out["val_history"]:
         assert all(np.isfinite(r[k]) for k in always)
         assert 0 < r["pos_err_hold"] < 1.0 and r["pos_err"] > 0 and 0 <= r["grip_err"] <= 1
@@ -627,32 +603,45 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
                                seed=cfg.seed + validate.FIT_SEED_OFFSET)
     from scipy.spatial.transform import Rotation
 
-    def mat(r6):  # rot6d [..., 6] -> [..., 3, 3] by Gram-Schmidt (numpy)
-        a1, a2 = r6[..., :3], r6[..., 3:]
-        b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
-        a2 = a2 - (b1 * a2).sum(-1, keepdims=True) * b1
-        b2 = a2 / np.linalg.norm(a2, axis=-1, keepdims=True)
-        return np.stack([b1, b2, np.cross(b1, b2)], -1)
+    def hold_errors(b):
+        """(position [B, Ta] m, rotation [B, Ta] deg) of holding the current TCP pose against the chunk (scipy)."""
+        def mat(r6):  # rot6d [..., 6] -> [..., 3, 3] by Gram-Schmidt
+            a1, a2 = r6[..., :3], r6[..., 3:]
+            b1 = a1 / np.linalg.norm(a1, axis=-1, keepdims=True)
+            a2 = a2 - (b1 * a2).sum(-1, keepdims=True) * b1
+            b2 = a2 / np.linalg.norm(a2, axis=-1, keepdims=True)
+            return np.stack([b1, b2, np.cross(b1, b2)], -1)
 
-    d_all, m_all, closed_all, turn_all, dr_all = [], [], [], [], []
+        now = mat(b["proprio"][:, 11:17].astype(np.float64))[:, None]
+        demo = mat(b["actions"][..., 3:9].astype(np.float64))
+        rel = Rotation.from_matrix(np.broadcast_to(now, demo.shape).reshape(-1, 3, 3)).inv() * \
+            Rotation.from_matrix(demo.reshape(-1, 3, 3))
+        return (np.linalg.norm(b["proprio"][:, None, 8:11] - b["actions"][..., :3], axis=-1),
+                np.degrees(rel.magnitude()).reshape(demo.shape[:2]))
+
+    d_all, r_all, m_all, closed_all = [], [], [], []
     for i in range(2):
         assert np.isin(fit.indices(i)[0], train_ids).all()
         b = fit.batch(i)
-        d_all.append(np.linalg.norm(b["proprio"][:, None, 8:11] - b["actions"][..., :3], axis=-1))
+        d, r = hold_errors(b)
+        d_all.append(d)
+        r_all.append(r)
         m_all.append(b["action_mask"].astype(bool))
         closed_all.append(np.all((b["actions"][..., 9] >= 0.5) | ~m_all[-1], axis=1) & m_all[-1].any(1))
-        # holding the current orientation (proprio[11:17]) against the demonstration's, per chunk step (scipy)
-        now = mat(b["proprio"][:, 11:17].astype(np.float64))[:, None]
-        demo = mat(b["actions"][..., 3:9].astype(np.float64))
-        B, Ta = demo.shape[:2]
-        dr_all.append(np.degrees((Rotation.from_matrix(np.broadcast_to(now, demo.shape).reshape(-1, 3, 3)).inv()
-                                  * Rotation.from_matrix(demo.reshape(-1, 3, 3))).magnitude()).reshape(B, Ta))
-        last = m_all[-1].sum(1) - 1
-        turn_all.append(np.array([np.degrees((Rotation.from_matrix(demo[j, 0]).inv() * Rotation.from_matrix(
-            demo[j, last[j]])).magnitude()) > validate.TURN_DEG for j in range(B)]))
-    d, m, closed, turning, dr = map(np.concatenate, (d_all, m_all, closed_all, turn_all, dr_all))
+    d, dr, m, closed = map(np.concatenate, (d_all, r_all, m_all, closed_all))
     mc = m & closed[:, None]
-    mt = m & turning[:, None]
+    # The first-frame metrics are over t = 0 of held-out episodes, drawn with replacement (numpy reference).
+    start = Sampler.from_dataset(data_dir, batch_size=cfg.per_device_batch_size,
+                                 action_horizon=cfg.model.action_horizon, episodes=train_ids, seed=0).view(
+        held_out, seed=cfg.seed + validate.START_SEED_OFFSET, first_frames=True)
+    ep, t = start.indices(0)
+    assert np.isin(ep, held_out).all() and (t == 0).all()
+    ds, rs = hold_errors(start.batch(0))
+    ms = start.batch(0)["action_mask"].astype(bool)
+    for r in out["val_history"]:
+        assert r["start_pos_err_hold"] == pytest.approx(ds[ms].mean(), rel=1e-5)
+        assert r["start_rot_err_hold"] == pytest.approx(rs[ms].mean(), abs=0.05)  # float32 arccos near 0 deg
+        assert np.isfinite(r["start_pos_err"]) and np.isfinite(r["start_rot_err_deg"])
     for r in out["val_history"]:
         assert all(np.isfinite(r["fit_" + k]) for k in always)
         # Pooled over both batches' valid chunk entries (and over the closed chunks' ones).
@@ -661,10 +650,7 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
             assert r["fit_pos_err_hold_closed"] == pytest.approx(d[mc].mean(), rel=1e-5)
         else:
             assert np.isnan(r["fit_pos_err_hold_closed"])
-        if mt.any():  # float32 arccos near 0 deg is coarse: degrees, not relative
-            assert r["fit_rot_err_hold_turning"] == pytest.approx(dr[mt].mean(), abs=0.05)
-        else:
-            assert np.isnan(r["fit_rot_err_hold_turning"])
+        assert r["fit_rot_err_hold"] == pytest.approx(dr[m].mean(), abs=0.05)  # float32 arccos near 0 deg
     # Normalisation statistics come from the training split only.
     arrays = Dataset(data_dir).load_all()
     tr = np.setdiff1d(np.arange(8), held_out)

@@ -26,9 +26,10 @@ reports two diagnostics, not success terms: the task object's highest rise over 
 body origin; `object_lifted` > 3 cm), which tells a failed grasp from a failed placement, and the TCP's
 closest approach to the object's surface (`object_reach`, to the nearest of its surface points;
 `object_reached` < 2.5 cm), which tells a hand that never came to the object from a grasp that missed or slipped,
-and two that split the grasp itself: `closed_near` (the gripper was commanded closed while the TCP was within
-2.5 cm of the object: the policy decided to grasp there) and `object_gripped` (for at least GRIP_FRAMES such
-frames the fingers had stalled wider than 5 mm: something was between them), so that a hand that reached the
+and two that split the grasp itself: `closed_near` (the gripper was commanded closed, g >= GRIP_CLOSED, while the
+TCP was within 2.5 cm of the object: the policy decided to grasp there) and `object_gripped` (for at least
+GRIP_FRAMES such frames the fingers had stalled more than 5 mm wider than commanded: something was between
+them), so that a hand that reached the
 object and did not lift it is one that never closed there, closed on nothing, or held it and lost it or never
 lifted; `grasp_tilt`, at the first such closing frame, the angle (deg) between the TCP's closing axis and the
 plane normal to the object's annotated grasp axis (0 = an antipodal grasp across it; 90 = closing along it;
@@ -44,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from franka_scene import assets as A
+from franka_scene import robot as robot_lib
 from franka_scene import scene as scene_lib
 
 TASKS = ("sweeping", "pick_place", "place_beside", "place_front")
@@ -85,11 +87,13 @@ OBJECT_LIFT = 0.03  # the diagnostic part object_lifted (not a success term)
 # the diagnostic part object_reached (not a success term): a TCP between the pads of a grasp of the carrot
 # (radius 13-17 mm, surface points ~6 mm apart) is 13-20 mm from its nearest surface point
 OBJECT_REACH = 0.025
-# the diagnostic object_gripped: fingers commanded closed (action g > 0.5) that moved less than GRIP_STALL in a
-# control step (closing in free air they move up to robot.GRIPPER_SPEED * ctrl_dt, 7.5 mm at 20 Hz) at an
-# opening above GRIP_MIN_OPENING (shut on nothing they meet at ~0) hold something; GRIP_FRAMES such frames near
-# the object count as a grip
-GRIP_MIN_OPENING = 0.005
+# the diagnostics closed_near / object_gripped: the close command is g >= GRIP_CLOSED (the data's approach
+# pre-shapes stay below 0.7, its close command is 1); fingers commanded closed that moved less than GRIP_STALL in a
+# control step (closing in free air they move up to robot.GRIPPER_SPEED * ctrl_dt, 7.5 mm at 20 Hz) more than
+# GRIP_GAP wider than the commanded opening (in free air they settle at it) hold something; GRIP_FRAMES such
+# frames near the object count as a grip
+GRIP_CLOSED = 0.9
+GRIP_GAP = 0.005
 GRIP_STALL = 0.001
 GRIP_FRAMES = 3
 TOOL_BESIDE = 0.06
@@ -238,10 +242,11 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, t
                    grip_cmd) -> dict:
     """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins);
     tcp_pos [3], tcp_rot [3, 3] (columns: the TCP axes; y = closing), the finger opening [] (m) now (the same
-    frame); grip_cmd [] the frame's action g (1 = closed)."""
+    frame); grip_cmd [] the frame's action g (1 = closed; coil_jax.control.ik.action_to_pose's opening map)."""
     reach = jnp.min(jnp.linalg.norm(_object_surface(td, slot_pos, slot_rot, lab) - tcp_pos, axis=-1))
-    close_near = (grip_cmd > 0.5) & (reach < OBJECT_REACH)
-    stalled = (opening > GRIP_MIN_OPENING) & (jnp.abs(opening - mon["prev_opening"]) < GRIP_STALL)
+    close_near = (grip_cmd >= GRIP_CLOSED) & (reach < OBJECT_REACH)
+    commanded = robot_lib.GRIPPER_MAX_OPENING * (1.0 - jnp.clip(grip_cmd, 0.0, 1.0))
+    stalled = (opening > commanded + GRIP_GAP) & (jnp.abs(opening - mon["prev_opening"]) < GRIP_STALL)
     axis = slot_rot[td.obj] @ lab["grasp_axis"][td.obj]
     tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(tcp_rot[:, 1] @ axis), 0.0, 1.0)))
     mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2]),

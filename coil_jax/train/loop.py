@@ -204,7 +204,8 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
     val_history: per validation step {'step', validate.METRICS...} of the held-out episodes (absent when no
       episode is held out: config.val_fraction * episodes < 1), plus 'fit_<metric>' of fixed frames of
-      training episodes when config.fit_batches > 0; empty when neither.
+      training episodes when config.fit_batches > 0 and 'start_<metric>' of held-out first frames when
+      config.start_batches > 0; empty when neither.
     """
     workdir = workdir or config.workdir
     ckpt_dir = os.path.join(workdir, "checkpoints")
@@ -231,6 +232,10 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         shared = validators["val"].step_fn if validators else None
         validators["fit"] = validate.Validator(sampler, train_ids, config, model, mesh, config.fit_batches,
                                                validate.FIT_SEED_OFFSET, shared)
+    if val_ids.size and config.get("start_batches", 0) > 0:  # the held-out episodes' first frames
+        validators["start"] = validate.Validator(sampler, val_ids, config, model, mesh, config.start_batches,
+                                                 validate.START_SEED_OFFSET, validators["val"].step_fn,
+                                                 first_frames=True)
 
     tx = make_optimizer(config)
     ckpt = checkpoints.Checkpointer(ckpt_dir, max_to_keep=config.max_to_keep,
@@ -329,7 +334,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                     rec = {"step": done}
                     for prefix, validator in validators.items():
                         m = validator(state["ema_params"], norm)
-                        # Held-out metrics keep their plain names; in-sample ones are 'fit_<metric>'.
+                        # Held-out metrics keep their plain names; the others are 'fit_<metric>', 'start_<metric>'.
                         rec.update(m if prefix == "val" else {f"{prefix}_{k}": v for k, v in m.items()})
                         if writer is not None:
                             for k in validate.METRICS:

@@ -60,6 +60,7 @@ class Sampler:
         self.actions = np.asarray(arrays["actions"], np.float32)
         self.proprio = proprio_features(arrays["joint_pos"], arrays["gripper"], arrays["tcp_pose"])
         self.num_frames = int(self.keypoints.shape[1])
+        self.first_frames = False
         self._choose(episodes)
 
     def _choose(self, episodes) -> None:
@@ -72,10 +73,12 @@ class Sampler:
         self.ends = np.cumsum(self.length[self.episodes].astype(np.int64))
         self.total_frames = int(self.ends[-1])
 
-    def view(self, episodes, seed: int) -> "Sampler":
-        """A sampler over other episodes of the same in-memory arrays (shared, not copied), with its own seed."""
+    def view(self, episodes, seed: int, first_frames: bool = False) -> "Sampler":
+        """A sampler over other episodes of the same in-memory arrays (shared, not copied), with its own seed.
+        first_frames: draw episodes uniformly (with replacement), each at its first frame t = 0."""
         other = copy.copy(self)
         other.seed = int(seed)
+        other.first_frames = bool(first_frames)
         other._choose(episodes)
         return other
 
@@ -86,6 +89,9 @@ class Sampler:
     def indices(self, step: int):
         """(episode [B], t [B]) of step `step` on this host; deterministic in (seed, step, process)."""
         rng = np.random.default_rng([self.seed, int(step), self.process_index])
+        if self.first_frames:
+            ep = self.episodes[rng.integers(0, self.episodes.size, size=self.batch_size)]
+            return ep.astype(np.int64), np.zeros(self.batch_size, np.int64)
         f = rng.integers(0, self.total_frames, size=self.batch_size)
         j = np.searchsorted(self.ends, f, side="right")
         ep = self.episodes[j]

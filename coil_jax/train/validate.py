@@ -14,9 +14,7 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 | `val/pos_err_hold` | reference: `pos_err` of a policy that holds the current TCP position for the whole chunk |
 | `val/pos_err_closed`, | `pos_err` and `pos_err_hold` on the chunks whose demonstrated gripper command is closed |
 | `val/pos_err_hold_closed` | (g >= 0.5) at every valid step: the hand carries something the whole chunk |
-| `val/rot_err_turning`, | `rot_err_deg`, and that of holding the current TCP orientation, on the chunks whose |
-| `val/rot_err_hold_turning` | demonstrated orientation turns > TURN_DEG between their first and last valid steps: |
-|  | mostly the turn to the grasp orientation after home, where the policy chooses the grasp's yaw |
+| `val/rot_err_hold` | reference: `rot_err_deg` of holding the current TCP orientation for the whole chunk |
 | `val/pos_err_other_spec` | `pos_err` when each example gets another example's spec (the batch's previous one, moved |
 |  | so that its first step's keypoint centroid sits on this example's tracked-keypoint centroid), |
 |  | same observation and same noise |
@@ -24,14 +22,18 @@ every `config.val_every` steps, runs one jitted program on them with the EMA par
 `pos_err` well below `pos_err_hold` means the policy predicts where the demonstration goes, not just where
 the hand is. While carrying, the motion is what the spec asks for (random primitives) or what the task
 implies (scripted demos); `pos_err_closed` near `pos_err_hold_closed` is a policy that has not learned it.
-`rot_err_turning` near (or above) `rot_err_hold_turning` is a policy that does not choose the orientation it turns
-to (the grasp's yaw): the pooled `rot_err_deg` hides it, since most chunks hold their orientation and copying
-the current one scores ~1 degree there. `pos_err_other_spec` near `pos_err` is a policy that does not read its spec: it predicts the motion from
+`pos_err_other_spec` near `pos_err` is a policy that does not read its spec: it predicts the motion from
 the scene alone (enough for one stereotyped task, never for random primitives); it costs one more
 sampling pass per validation batch. Each metric is pooled over the batches' valid chunk entries (the loss:
 the mean of the batches' losses). The same metrics on fixed frames of *training* episodes (`fit/*`, config
 `fit_batches`) tell under- from over-fitting: `fit/pos_err` near `pos_err_hold` is a model (or data) that cannot fit what it
-sees; `fit/pos_err` far below `val/pos_err` is one that memorises. These are open-loop imitation errors:
+sees; `fit/pos_err` far below `val/pos_err` is one that memorises. The same metrics on the *first* frame of held-out
+episodes (`start/*`, config `start_batches`: episodes drawn with replacement, each at t = 0) isolate the
+decisions a policy makes at home, where nothing has moved yet: where to reach (`start/pos_err` against
+`start/pos_err_hold`) and how to turn the hand for the grasp (`start/rot_err_deg` against
+`start/rot_err_hold`: the grasp's yaw must come from the object, not from the proprioception). Pooled over all
+frames, a policy that copies the current orientation, and continues a turn once begun, scores a small
+`rot_err_deg` whatever yaw it starts turning to. These are open-loop imitation errors:
 closed-loop success is `experiments.evaluate`'s job.
 """
 from __future__ import annotations
@@ -47,11 +49,11 @@ from coil_jax.train import augment, normalize, sharding
 from coil_jax.train.sampler import Sampler
 
 METRICS = ("loss", "pos_err", "rot_err_deg", "grip_err", "pos_err_hold", "pos_err_closed", "pos_err_hold_closed",
-           "rot_err_turning", "rot_err_hold_turning", "pos_err_other_spec")
-TURN_DEG = 15.0  # a chunk whose demonstrated orientation turns more than this is a 'turning' chunk
+           "rot_err_hold", "pos_err_other_spec")
 # Offsets of the validation samplers' seeds: their frames must not be the training sampler's draws.
 VAL_SEED_OFFSET = 7_919
 FIT_SEED_OFFSET = 15_401
+START_SEED_OFFSET = 23_173
 
 
 def split_episodes(num_episodes: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -99,14 +101,6 @@ def closed_chunks(target, mask):
     return jnp.all((target[..., 9] >= 0.5) | ~m, axis=1) & jnp.any(m, axis=1)
 
 
-def turning_chunks(target, mask, min_deg: float = TURN_DEG):
-    """[B, Ta, 10], [B, Ta] -> [B] bool: the demonstrated TCP orientation turns more than `min_deg` between the
-    chunk's first and last valid steps (the first step is always valid: a frame is inside its episode)."""
-    last = jnp.maximum(jnp.sum(mask.astype(jnp.int32), axis=1) - 1, 0)
-    r_last = jnp.take_along_axis(target[..., 3:9], last[:, None, None], axis=1)[:, 0]
-    return (_rot_err_deg(target[:, 0, 3:9], r_last) > min_deg) & jnp.any(mask, axis=1)
-
-
 def other_spec(spec, keypoints):
     """Each example's spec replaced by the previous example's (cyclically), translated so that its first step's
     valid-keypoint centroid sits on this example's tracked-keypoint centroid: a spec of another motion at
@@ -147,10 +141,8 @@ def make_val_step(config, model, mesh):
         closed = mask & closed_chunks(target, mask)[:, None]
         out["pos_err_closed"] = _masked_sum(_pos_err(pred, target), closed)
         out["pos_err_hold_closed"] = _masked_sum(hold_err, closed)
-        turning = mask & turning_chunks(target, mask)[:, None]
-        out["rot_err_turning"] = _masked_sum(_rot_err_deg(pred[..., 3:9], target[..., 3:9]), turning)
         hold_rot = jnp.broadcast_to(batch["proprio"][:, None, TCP_ROT], target[..., 3:9].shape)
-        out["rot_err_hold_turning"] = _masked_sum(_rot_err_deg(hold_rot, target[..., 3:9]), turning)
+        out["rot_err_hold"] = _masked_sum(_rot_err_deg(hold_rot, target[..., 3:9]), mask)
         out["pos_err_other_spec"] = _masked_sum(_pos_err(sample(other_spec(spec, obs.keypoints)), target), mask)
         out["loss"] = (loss, jnp.ones((), jnp.float32))
         return out
@@ -164,12 +156,13 @@ class Validator:
 
     sampler: the training sampler; its arrays are shared, not copied (a view over `episodes`).
     seed_offset: VAL_SEED_OFFSET for held-out episodes, FIT_SEED_OFFSET for training ones (fixed frames
-      that the training sampler may also draw); step_fn: a `make_val_step` program to share.
+      that the training sampler may also draw), START_SEED_OFFSET for first frames; step_fn: a
+      `make_val_step` program to share; first_frames: every frame is an episode's first (Sampler.view).
     """
 
     def __init__(self, sampler: Sampler, episodes, config, model, mesh, num_batches: int,
-                 seed_offset: int = VAL_SEED_OFFSET, step_fn=None):
-        view = sampler.view(episodes, seed=config.seed + seed_offset)
+                 seed_offset: int = VAL_SEED_OFFSET, step_fn=None, first_frames: bool = False):
+        view = sampler.view(episodes, seed=config.seed + seed_offset, first_frames=first_frames)
         self.batches = [sharding.shard_batch(view.batch(i), mesh) for i in range(int(num_batches))]
         self.key = jax.random.PRNGKey(config.seed + seed_offset)
         self.step_fn = step_fn or make_val_step(config, model, mesh)

@@ -35,6 +35,9 @@ def get_config() -> ml_collections.ConfigDict:
     # The same metrics on fixed frames of training episodes ('fit/*'): fit near hold-still = underfitting,
     # fit far below val = memorising. 0 = off.
     c.fit_batches = 2
+    # The same metrics at the first frame of held-out episodes ('start/*'): where the policy reaches and how it
+    # turns the hand from home, before anything moved. 0 = off.
+    c.start_batches = 1
 
     c.ema_decay = 0.995
     c.mask_padded_actions = True  # no loss on the chunk past the episode end (padded with the last action)
