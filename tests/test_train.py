@@ -636,8 +636,9 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path):
         held_out, seed=cfg.seed + validate.START_SEED_OFFSET, first_frames=True)
     ep, t = start.indices(0)
     assert np.isin(ep, held_out).all() and (t == 0).all()
-    ds, rs = hold_errors(start.batch(0))
-    ms = start.batch(0)["action_mask"].astype(bool)
+    first = start.batch(0)
+    ds, rs = hold_errors(first)
+    ms = first["action_mask"].astype(bool)
     for r in out["val_history"]:
         assert r["start_pos_err_hold"] == pytest.approx(ds[ms].mean(), rel=1e-5)
         assert r["start_rot_err_hold"] == pytest.approx(rs[ms].mean(), abs=0.05)  # float32 arccos near 0 deg

@@ -25,16 +25,15 @@ Displacements are horizontal (xy) distances of the slot body origin from its set
 reports two diagnostics, not success terms: the task object's highest rise over the episode (`object_lift`,
 body origin; `object_lifted` > 3 cm), which tells a failed grasp from a failed placement, and the TCP's
 closest approach to the object's surface (`object_reach`, to the nearest of its surface points;
-`object_reached` < 2.5 cm), which tells a hand that never came to the object from a grasp that missed or slipped,
-and two that split the grasp itself: `closed_near` (the gripper was commanded closed, g >= GRIP_CLOSED, while the
-TCP was within 2.5 cm of the object: the policy decided to grasp there) and `object_gripped` (for at least
-GRIP_FRAMES such frames the fingers had stalled more than 5 mm wider than commanded: something was between
-them), so that a hand that reached the
-object and did not lift it is one that never closed there, closed on nothing, or held it and lost it or never
-lifted; `grasp_tilt`, at the first such closing frame, the angle (deg) between the TCP's closing axis and the
-plane normal to the object's annotated grasp axis (0 = an antipodal grasp across it; 90 = closing along it;
-NaN if the gripper never closed near it), tells a crossed grasp from an offset one. Success is a pure function of (task info, settled start poses, the running monitors, final poses); see
-`success`.
+`object_reached` < 2.5 cm), which tells a hand that never came to the object from a grasp that missed or slipped.
+Three more split the grasp itself: `closed_near` (the close command, g >= GRIP_CLOSED, given while the TCP was
+within 2.5 cm of the object: the policy decided to grasp there), `object_gripped` (for at least GRIP_FRAMES such
+frames the fingers had stalled more than GRIP_GAP wider than commanded: something was between them), so that a
+hand that reached the object and did not lift it is one that never closed there, closed on nothing, or held it
+and lost it or never lifted; and `grasp_tilt`, at the first such closing frame, the angle (deg) between the TCP's
+closing axis and the plane normal to the object's annotated grasp axis (0 = an antipodal grasp across it; 90 =
+closing along it; NaN if the gripper never closed near it), which tells a crossed grasp from an offset one.
+Success is a pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
 """
 from __future__ import annotations
 
