@@ -58,6 +58,7 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
     print(f"batch {E}: first shard {t_first:.1f} s (compile included), kept {int(first['success'].sum())}/{E} "
           f"({per})", flush=True)
     rollout, reset, kept, attempts = [], [], 0, 0
+    scenes_wait, scenes_sample = [], []  # s this shard waited for its scenes; s sampling them took
     per_prim = {name: [0, 0] for name in ("random_6dof", "tool_use")}  # kept, attempted
     failures = {}  # success check -> attempts that failed it
     valid = []     # per frame: share of the N cloud points that are valid (fewer rays can starve the cloud)
@@ -66,6 +67,8 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
         valid.append(np.asarray(out["points_mask"]).mean(-1).reshape(-1))
         rollout.append(out["_time"]["rollout"])
         reset.append(out["_time"]["reset"])
+        scenes_wait.append(out["_time"]["scenes_wait"])
+        scenes_sample.append(out["_time"]["scenes_sample"])
         kept += int(out["success"].sum())
         attempts += E
         for p_id, name in enumerate(per_prim):
@@ -107,6 +110,8 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
     return {"batch": E, "device": jax.devices()[0].device_kind, "num_devices": n_dev, "T": int(col.T),
             "repeats": repeats, "compile_collect_s": compile_collect,
             "compile_physics_s": max(0.0, t_phys_first - t_phys), "reset_s": t_reset, "rollout_s": t_roll,
+            "scenes_wait_s": sum(scenes_wait) / repeats, "scenes_sample_s": sum(scenes_sample) / repeats,
+            "scene_workers": int(cfg.get("scene_workers", 0)),
             "episodes_per_s": kept / repeats / t_roll, "attempts_per_s": E / t_roll,
             "end_to_end_episodes_per_s": kept / repeats / (t_roll + t_reset),
             "ctrl_steps_per_s": steps / t_roll, "physics_ctrl_steps_per_s": steps / t_phys,
@@ -152,17 +157,21 @@ def main():
                     json.dump(rows, f, indent=1)
     print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
     print(f"{'variant':>12} {'batch':>6} {'kept ep/s':>10} {'+reset':>8} {'att ep/s':>9} {'ctrl st/s':>10} "
-          f"{'phys st/s':>10} {'outside':>8} {'success':>8} {'valid pts':>9} {'short':>6} {'compile s':>10}")
+          f"{'phys st/s':>10} {'outside':>8} {'success':>8} {'valid pts':>9} {'short':>6} {'compile s':>10} "
+          f"{'scenes s':>9} {'wait s':>7}")
     for r in rows:
         print(f"{r['variant']:>12} {r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['end_to_end_episodes_per_s']:>8.2f} "
               f"{r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
               f"{r['physics_ctrl_steps_per_s']:>10.0f} {100 * r['outside_physics']:>7.1f}% "
               f"{100 * r['success_rate']:>7.0f}% {100 * r['valid_point_fraction']:>8.1f}% "
-              f"{100 * r['frames_short_of_points']:>5.1f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f}")
+              f"{100 * r['frames_short_of_points']:>5.1f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f} "
+              f"{r['scenes_sample_s']:>9.1f} {r['scenes_wait_s']:>7.1f}")
     print("ctrl st/s = env control steps per second (x ctrl_dt/sim_dt physics steps each); compile excluded; "
           "+reset = kept ep/s including the shard's scene sampling and reset (the next shard's scenes are "
           "sampled on a host thread while the device rolls out); valid pts = share of the N cloud points that are "
-          "valid, short = share of frames with fewer than N valid points")
+          "valid, short = share of frames with fewer than N valid points; scenes s = host time sampling a shard's "
+          "scenes (config scene_workers processes), wait s = the part of it the shard waited for (not hidden "
+          "behind the previous shard's rollout)")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

@@ -809,12 +809,37 @@ def check_distribution(config: SceneConfig) -> None:
         raise ValueError(f"config.p_in_container must be in [0, 1], got {config.p_in_container}")
 
 
+SURFACE_BLOCK = 32  # envs whose surface points are sampled in one batch (sample_scenes_from_seeds)
+
+
+def env_seeds(rng: np.random.Generator, num_envs: int) -> np.ndarray:
+    """[num_envs] int64: the per-env seeds `sample_scenes` draws from `rng` (env e's scene is a function of
+    seeds[e] alone, so any split of the seeds samples the same scenes)."""
+    if num_envs <= 0:
+        raise ValueError(f"num_envs must be positive, got {num_envs}")
+    return np.array([int(rng.integers(2 ** 62)) for _ in range(num_envs)], np.int64)
+
+
 def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
                   config: SceneConfig = SceneConfig()) -> SceneParams:
     """Sample `num_envs` random scenes. model_or_layout: the compiled scene MjModel (or its SceneLayout,
     in which case the model is rebuilt from `config` to compute the mass-dependent constants)."""
-    if num_envs <= 0:
-        raise ValueError(f"num_envs must be positive, got {num_envs}")
+    return sample_scenes_from_seeds(model_or_layout, env_seeds(rng, num_envs), config)
+
+
+def concat_scenes(parts: list) -> SceneParams:
+    """SceneParams batches joined along the env axis (e.g. those of `sample_scenes_from_seeds` on the chunks
+    of one seed array, in order: the same as sampling the whole array)."""
+    return SceneParams(**{f.name: np.concatenate([getattr(q, f.name) for q in parts])
+                          for f in fields(SceneParams)})
+
+
+def sample_scenes_from_seeds(model_or_layout, seeds: np.ndarray, config: SceneConfig = SceneConfig()) -> SceneParams:
+    """The scenes of per-env seeds [E] (`env_seeds`); see `sample_scenes`."""
+    seeds = np.asarray(seeds, np.int64)
+    if seeds.ndim != 1 or seeds.size == 0:
+        raise ValueError(f"seeds must be a non-empty 1-D array of per-env seeds, got shape {seeds.shape}")
+    num_envs = seeds.size
     check_distribution(config)
     if isinstance(model_or_layout, mujoco.MjModel):
         model = model_or_layout
@@ -838,7 +863,7 @@ def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
     p["body_gravcomp"][:] = _park_gravcomp(config.parking)  # active slots get 0 below
     surf = []  # (env, slot, asset, env rng): surface points are sampled for the whole batch at once
     for e in range(num_envs):
-        seed = int(rng.integers(2 ** 62))
+        seed = int(seeds[e])
         env_rng = np.random.default_rng(seed)
         p["seed"][e] = seed
         conts, objs = _sample_env(env_rng, config)
@@ -854,12 +879,60 @@ def sample_scenes(model_or_layout, num_envs: int, rng: np.random.Generator,
             p["support"][e, s] = q.support
             p["rest_index"][e, s] = q.rest
     p["geom_rbound"], p["geom_aabb"] = _slot_geom_bounds(p["geom_size"])
-    pts, nrm = A.sample_surface_batch([a for _, _, a, _ in surf], P, [r for _, _, _, r in surf])
-    es, ss = np.array([e for e, _, _, _ in surf]), np.array([s for _, s, _, _ in surf])
-    p["surface_points"][es, ss], p["surface_normals"][es, ss] = pts, nrm
+    # In blocks of SURFACE_BLOCK envs: the batched rejection test's rounding depends on which assets share a
+    # batch (a point on a face two primitives share may flip), so fixed blocks keep env e's points the same
+    # in any split of the seeds that cuts at block boundaries (SceneSamplerPool).
+    for b0 in range(0, num_envs, SURFACE_BLOCK):
+        block = [x for x in surf if b0 <= x[0] < b0 + SURFACE_BLOCK]
+        pts, nrm = A.sample_surface_batch([a for _, _, a, _ in block], P, [r for _, _, _, r in block])
+        es, ss = np.array([e for e, _, _, _ in block]), np.array([s for _, s, _, _ in block])
+        p["surface_points"][es, ss], p["surface_normals"][es, ss] = pts, nrm
     params = SceneParams(**p)
     _fill_invweight(model, layout, params)
     return params
+
+
+_WORKER: dict = {}  # a SceneSamplerPool worker's model and config (built once per process)
+
+
+def _worker_init(config: SceneConfig) -> None:
+    _WORKER["model"], _WORKER["config"] = build_scene_model(config), config
+
+
+def _worker_sample(seeds: np.ndarray) -> SceneParams:
+    return sample_scenes_from_seeds(_WORKER["model"], seeds, _WORKER["config"])
+
+
+class SceneSamplerPool:
+    """`sample_scenes` over worker processes: the per-env seeds are drawn here, in order, and split into
+    one contiguous run of SURFACE_BLOCK-env blocks per worker, so the scenes equal
+    `sample_scenes(model, num_envs, rng, config)`'s exactly.
+
+    Scene sampling is Python (~3-6 ms an env): at thousands of envs a shard it takes longer than the device's
+    rollout unless it runs on several cores. Workers are spawned (not forked: the parent runs JAX's threads)
+    and each builds the scene model once; as with any spawned pool, a script that starts one needs the
+    `if __name__ == "__main__":` guard.
+    """
+
+    def __init__(self, config: SceneConfig, workers: int):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        if workers < 1:
+            raise ValueError(f"SceneSamplerPool: workers must be >= 1, got {workers}")
+        self.workers = int(workers)
+        self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_worker_init, initargs=(config,))
+
+    def sample(self, num_envs: int, rng: np.random.Generator) -> SceneParams:
+        seeds = env_seeds(rng, num_envs)
+        starts = np.arange(0, num_envs, SURFACE_BLOCK)  # block boundaries, shared out in contiguous runs
+        runs = [r for r in np.array_split(starts, self.workers) if r.size]
+        chunks = [seeds[r[0]:(runs[i + 1][0] if i + 1 < len(runs) else num_envs)] for i, r in enumerate(runs)]
+        return concat_scenes(list(self._pool.map(_worker_sample, chunks)))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 # ----------------------------------------------------------------------------------------------

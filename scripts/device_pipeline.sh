@@ -14,13 +14,13 @@
 # checkpoint (same STEPS: the LR schedule's length) and evaluates it.
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
-TC=${TC:-150}            # s of collection
+TC=${TC:-240}            # s of collection (the first 2,048-env shard compiles for ~110 s)
 NE=${NE:-2048}           # envs per collection shard
 NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
 STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)
 WU=${WU:-200}            # warm-up steps
-VE=${VE:-500}            # validation every
-CE=${CE:-500}            # checkpoint every
+VE=${VE:-1000}           # validation every (the first compiles its programs for over a minute)
+CE=${CE:-250}            # checkpoint every
 T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped
 TOT=${TOT:-585}          # s since start by which everything ends
 EP=${EP:-100}            # evaluation episodes per granularity
@@ -45,7 +45,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu
 cat "$OUT/gpu.txt"
 if has collect; then
 echo "[$(($(date +%s)-t0))s] collect"
-timeout "$TC" python3 -m experiments.collect --config=experiments/configs/collect_gpu.py \
+timeout -k 10 "$TC" python3 -m experiments.collect --config=experiments/configs/collect_gpu.py \
   --config.num_envs="$NE" --config.num_shards="$NS" --config.out_dir="$W/data" 2>&1 \
   | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/collect.log"
 tail -n 8 "$OUT/collect.log"
@@ -54,10 +54,10 @@ fi
 if has train; then
 echo "[$(($(date +%s)-t0))s] train"
 # shellcheck disable=SC2086
-timeout "$(left "$T_TRAIN_END")" python3 -m experiments.train --config=experiments/configs/train_gpu.py \
+timeout -k 10 "$(left "$T_TRAIN_END")" python3 -m experiments.train --config=experiments/configs/train_gpu.py \
   --config.data_dir="$W/data" --config.workdir="$W/run" --config.num_steps="$STEPS" \
   --config.optim.warmup_steps="$WU" --config.val_every="$VE" --config.checkpoint_every="$CE" \
-  --config.progress_bar=False $EXTRA 2>&1 | tail -n 60 > "$OUT/train.log"
+  --config.progress_bar=False $EXTRA > "$OUT/train.log" 2>&1
 tail -n 25 "$OUT/train.log"
 ls "$W/run/checkpoints" 2>&1 | tee -a "$OUT/train.log"
 # the TensorBoard scalars (loss, learning rate, gradient norm, throughput), newest file only
@@ -65,7 +65,7 @@ ev=$(ls -t "$W"/run/tb/events.* 2>/dev/null | head -n 1); [ -n "$ev" ] && cp "$e
 fi
 has eval && for task in ${TASKS//,/ }; do
   echo "[$(($(date +%s)-t0))s] evaluate $task"
-  timeout "$(left "$TOT")" python3 -m experiments.evaluate --checkpoint="$W/run/checkpoints" --task="$task" \
+  timeout -k 10 "$(left "$TOT")" python3 -m experiments.evaluate --checkpoint="$W/run/checkpoints" --task="$task" \
     --granularity="$GR" --episodes="$EP" --num_envs="$NENV" --out="$W/eval_$task" 2>&1 \
     | tr '\r' '\n' | grep -v '^\s*$' | tail -n 30 > "$OUT/eval_$task.log"
   tail -n 12 "$OUT/eval_$task.log"

@@ -5,6 +5,7 @@ uninterrupted run (real shards, plus the fake generator for the skip/tmp-file lo
 
 One Collector (one compile) is shared by the whole module; its shards are computed once and memoised.
 """
+import dataclasses
 import os
 
 import numpy as np
@@ -118,7 +119,7 @@ def test_shard_is_deterministic(col, shard0):
 def test_prefetched_scenes_equal_sampling_on_demand(col):
     """run_shard samples the next shard's scenes on a host thread: the same scenes as sampling them later."""
     col._prefetch_scenes(7)
-    params, scene = col._take_scenes(7)
+    params, scene, _ = col._take_scenes(7)
     again = col.sample(7)
     for name in ("qpos", "asset_kind", "seed"):
         np.testing.assert_array_equal(np.asarray(getattr(params, name)), np.asarray(getattr(again, name)))
@@ -126,6 +127,28 @@ def test_prefetched_scenes_equal_sampling_on_demand(col):
     for k, v in scene.fields.items():
         np.testing.assert_array_equal(np.asarray(v), np.asarray(ref.fields[k]), err_msg=k)
     assert "_pending" not in col.__dict__  # consumed, not reused for another index
+
+
+def test_scene_workers_sample_the_same_scenes(col):
+    """cfg.scene_workers > 0 samples a shard's scenes in spawned processes (franka_scene's SceneSamplerPool):
+    every SceneParams field equals the in-process sampler's, so the setting does not change the data and a
+    dataset may resume with another worker count."""
+    from franka_scene import scene as S
+    ref = col.sample(3)
+    old = col.cfg.scene_workers
+    col.cfg.scene_workers = 3  # 8 envs are one block: one worker samples them (test_scene splits blocks)
+    try:
+        got = col.sample(3)
+        assert col._scene_pool.workers == 3
+    finally:
+        col.cfg.scene_workers = old
+        col.close()
+    assert "_scene_pool" not in col.__dict__
+    for f in dataclasses.fields(S.SceneParams):
+        np.testing.assert_array_equal(getattr(got, f.name), getattr(ref, f.name), err_msg=f.name)
+    meta = {"schema_version": 1, "dims": {}, "seed": 0, "config": {"num_envs": 8, "scene_workers": 0}}
+    assert ds._resume_mismatch(meta, {**meta, "config": {"num_envs": 8, "scene_workers": 8}}) is None
+    assert ds._resume_mismatch(meta, {**meta, "config": {"num_envs": 16, "scene_workers": 0}}) == "config.num_envs"
 
 
 def test_scene_distribution_comes_from_the_config():

@@ -171,6 +171,26 @@ def test_sampling_statistics(model):
 
 
 @pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
+def test_sampler_pool_equals_sampling_in_process(model):
+    """SceneSamplerPool (spawned workers, contiguous runs of SURFACE_BLOCK-env blocks) gives every field of
+    sample_scenes' SceneParams exactly; 2.5 blocks over 2 workers gives chunks of 2 blocks and half a block."""
+    E = 5 * S.SURFACE_BLOCK // 2
+    ref = S.sample_scenes(model, E, np.random.default_rng(11))
+    pool = S.SceneSamplerPool(S.SceneConfig(), 2)
+    try:
+        got = pool.sample(E, np.random.default_rng(11))
+    finally:
+        pool.close()
+    assert got.seed.shape == (E,) and len(set(got.seed.tolist())) == E
+    for f in S.fields(S.SceneParams):
+        np.testing.assert_array_equal(getattr(got, f.name), getattr(ref, f.name), err_msg=f.name)
+    # and the scenes are each env's own: the last block alone, from its seeds, gives the same rows
+    tail = S.sample_scenes_from_seeds(model, ref.seed[2 * S.SURFACE_BLOCK:])
+    np.testing.assert_array_equal(tail.surface_points, ref.surface_points[2 * S.SURFACE_BLOCK:])
+    with pytest.raises(ValueError, match="seeds must be a non-empty 1-D"):
+        S.sample_scenes_from_seeds(model, np.zeros((2, 2), np.int64))
+
+
 def test_apply_scene_writes_fields_consistently(model, layout, scenes):
     m = S.build_scene_model()
     d = mujoco.MjData(m)

@@ -6,6 +6,7 @@ CLI subprocess gets the same program from the persistent compilation cache.
 """
 import glob
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -578,11 +579,21 @@ def test_two_devices_match_one(data_dir, tmp_path):
     assert _max_diff(init, a["params"]) > 1e-4  # the step moved the parameters
 
 
-def test_validation_on_held_out_episodes(data_dir, tmp_path):
+def test_validation_on_held_out_episodes(data_dir, tmp_path, caplog):
     workdir = str(tmp_path / "val")
     cfg = tiny_config(data_dir, val_fraction=0.25, val_every=3, val_batches=2, num_steps=6, fit_batches=2,
                       start_batches=1)
+    caplog.set_level(logging.INFO, logger="coil_jax")
     out = loop.train(cfg, workdir)
+    # Without a progress bar the log shows the start-up phases, every logged step and each validation pass.
+    t = out["timings"]
+    assert all(t[k] > 0 for k in ("load", "sampler", "state", "first_step")) and len(t["validation"]) == 2
+    lines = [r.getMessage() for r in caplog.records if r.name == "coil_jax.train.loop"]
+    assert [m.split(" took")[0] for m in lines if m.startswith("start-up")] == [
+        f"start-up: {k}" for k in ("load", "sampler", "state", "first_step")]
+    assert [m.split(" loss")[0] for m in lines if m.startswith("step") and " loss " in m] == [
+        f"step {i}/6" for i in range(1, 7)]
+    assert sum(" validation (" in m for m in lines) == 2
     with open(os.path.join(workdir, "checkpoints", "split.json")) as f:
         split = json.load(f)
     _, held_out = validate.split_episodes(8, 0.25, cfg.seed)

@@ -54,6 +54,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.camera_width, c.camera_height = 64, 36   # 16:9 (franka_scene.cameras); low res keeps ray casting cheap
     c.menagerie_dir = ""        # a MuJoCo Menagerie checkout: the arm takes franka_fr3's inertials and meshes
     c.points_every = 1          # ray-cast the point cloud every k-th frame (held in between)
+    # Processes sampling each shard's scenes (numpy, franka_scene.scene.SceneSamplerPool); 0 = the prefetch
+    # thread alone. The scenes are the same for any value: a setting that does not change the data.
+    c.scene_workers = 0
     # The scene distribution: SceneConfig's fields and defaults (the paper's appendix): num_containers and
     # num_objects (inclusive ranges, tools included), p_in_container. Narrower ranges give a curriculum a
     # small model can fit, e.g. --config.scene.num_objects="(1, 2)".
@@ -404,9 +407,24 @@ class Collector:
 
     # ------------------------------------------------------------------ host side
     def sample(self, shard_index: int):
-        """Scenes of one shard (numpy, deterministic in (seed, shard))."""
+        """Scenes of one shard (numpy, deterministic in (seed, shard); the same with any cfg.scene_workers)."""
         rng = np.random.default_rng([int(self.cfg.seed), int(shard_index)])
+        workers = int(self.cfg.get("scene_workers", 0))
+        if workers > 0:
+            if "_scene_pool" not in self.__dict__:
+                self._scene_pool = self.scene_lib.SceneSamplerPool(self.env.scene_config, workers)
+            return self._scene_pool.sample(int(self.cfg.num_envs), rng)
         return self.scene_lib.sample_scenes(self.env.mj_model, int(self.cfg.num_envs), rng, self.env.scene_config)
+
+    def close(self) -> None:
+        """Stops the host threads and scene-sampling processes (a later shard starts them again)."""
+        self.__dict__.pop("_pending", None)
+        thread = self.__dict__.pop("_pool", None)
+        if thread is not None:
+            thread.shutdown(wait=True, cancel_futures=True)
+        scene_pool = self.__dict__.pop("_scene_pool", None)
+        if scene_pool is not None:
+            scene_pool.close()
 
     def _shard_batch(self, tree):
         if len(self.devices) <= 1:
@@ -417,9 +435,11 @@ class Collector:
         return jax.device_put(tree, sh)
 
     def _host_scenes(self, shard_index: int):
-        """(SceneParams, Scene) of one shard: the host-side part of a shard (numpy sampling, ~3 ms per env)."""
+        """(SceneParams, Scene, seconds) of one shard: the host-side part of a shard (numpy sampling, ~3-6 ms
+        an env on one core)."""
+        t = time.perf_counter()
         params = self.sample(shard_index)
-        return params, self.env.scene_from_params(params)
+        return params, self.env.scene_from_params(params), time.perf_counter() - t
 
     def _take_scenes(self, shard_index: int):
         pending = self.__dict__.pop("_pending", None)
@@ -435,10 +455,12 @@ class Collector:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="coil-scenes")
         self._pending = (shard_index, self._pool.submit(self._host_scenes, shard_index))
 
-    def rollout_inputs(self, shard_index: int):
+    def rollout_inputs(self, shard_index: int, scenes: tuple | None = None):
         """(SceneParams, scene fields (numpy), reset state, labels, rollout key) of one shard: the arguments of
-        the compiled rollout `self._rollout(state, lab, key)`, deterministic in (seed, shard)."""
-        params, scene = self._take_scenes(shard_index)
+        the compiled rollout `self._rollout(state, lab, key)`, deterministic in (seed, shard).
+
+        scenes: the shard's (SceneParams, Scene) if already taken (`_take_scenes`)."""
+        params, scene = scenes if scenes is not None else self._take_scenes(shard_index)[:2]
         scene_fields = {k: np.asarray(v, np.float32) for k, v in scene.fields.items()}
         key = jax.random.fold_in(jax.random.key(int(self.cfg.seed)), int(shard_index))
         k_reset, k_roll = jax.random.split(key)
@@ -453,7 +475,9 @@ class Collector:
         prefetch_next: sample shard_index + 1's scenes on a host thread while this shard runs on the device.
         """
         t0 = time.perf_counter()
-        params, scene_fields, state, lab, k_roll = self.rollout_inputs(shard_index)
+        params, scene, t_sample = self._take_scenes(shard_index)
+        t_wait = time.perf_counter() - t0
+        params, scene_fields, state, lab, k_roll = self.rollout_inputs(shard_index, (params, scene))
         t1 = time.perf_counter()
         out = self._rollout(state, lab, k_roll)  # dispatched asynchronously
         if prefetch_next:
@@ -463,7 +487,9 @@ class Collector:
         out["asset_kind"] = np.asarray(params.asset_kind, np.int32)
         out["seed"] = np.asarray(params.seed, np.int64)
         out["scene_fields"] = scene_fields
-        out["_time"] = {"reset": t1 - t0, "rollout": t2 - t1}
+        # reset: everything before the rollout's dispatch, of which scenes_wait waited for the scenes (sampled
+        # in scenes_sample s, on the prefetch thread unless it is the first shard)
+        out["_time"] = {"reset": t1 - t0, "rollout": t2 - t1, "scenes_wait": t_wait, "scenes_sample": t_sample}
         return out
 
     def make_shard(self, shard_index: int) -> tuple[dict, dict]:
@@ -525,6 +551,9 @@ def collect(cfg: ml_collections.ConfigDict, progress: bool = True) -> ds.ShardWr
         post["kept/s"] = f"{kept[0] / (time.perf_counter() - t0):.2f}"
         bar.set_postfix(post)
 
-    writer = ds.write_shards(cfg.out_dir, meta, int(cfg.num_shards), collector.make_shard, on_shard, on_start)
-    bar.close()
+    try:
+        writer = ds.write_shards(cfg.out_dir, meta, int(cfg.num_shards), collector.make_shard, on_shard, on_start)
+    finally:
+        bar.close()
+        collector.close()
     return writer

@@ -455,8 +455,9 @@ def make_metadata(dims: Mapping[str, int], *, cameras: Mapping, config: Mapping,
 # Keys whose mismatch makes a resume produce different data than an uninterrupted run.
 _RESUME_KEYS = ("schema_version", "dims", "config", "seed")
 # Collection settings that do not change any shard's content (a shard is a function of the seed, its index
-# and the rest of the config): a dataset may be grown with more shards, or resumed after it was moved.
-_GROWABLE_CONFIG_KEYS = ("num_shards", "out_dir")
+# and the rest of the config): a dataset may be grown with more shards, resumed after it was moved, or
+# resumed with another number of scene-sampling processes.
+_GROWABLE_CONFIG_KEYS = ("num_shards", "out_dir", "scene_workers")
 
 
 def _resume_mismatch(old: Mapping, new: Mapping) -> str | None:

@@ -202,6 +202,10 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     A SIGTERM or Ctrl-C also stops it: the step in flight finishes and is checkpointed
     (`coil_jax.train.preemption`); 'stopped_at' in the result is that step (None otherwise).
     history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
+    timings: seconds of the start-up phases ('load': dataset, config and split; 'sampler': the sampler and
+      validators; 'state': statistics and initialisation, or the restore; 'first_step': the first step,
+      compilation included) and 'validation' (every validation pass, the first one compiling). Logged at
+      INFO ('coil_jax' logger), with one line per logged step when the progress bar is off.
     val_history: per validation step {'step', validate.METRICS...} of the held-out episodes (absent when no
       episode is held out: config.val_fraction * episodes < 1), plus 'fit_<metric>' of fixed frames of
       training episodes when config.fit_batches > 0 and 'start_<metric>' of held-out first frames when
@@ -214,6 +218,14 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     local_bs = sharding.local_batch_size(config.per_device_batch_size)
     global_bs = sharding.global_batch_size(config.per_device_batch_size)
 
+    timings, t_phase = {"validation": []}, time.perf_counter()
+
+    def phase(name):
+        nonlocal t_phase
+        now = time.perf_counter()
+        timings[name], t_phase = now - t_phase, now
+        log.info("start-up: %s took %.1f s", name, timings[name])
+
     dataset = Dataset(config.data_dir)
     arrays = dataset.load_all(FIELDS, mmap=MMAP_FIELDS)
     config = resolve_config(config, arrays, observation_settings(dataset.metadata))
@@ -222,6 +234,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     sampler = Sampler(arrays, batch_size=local_bs, action_horizon=config.model.action_horizon,
                       seed=config.seed, process_index=jax.process_index(), episodes=train_ids)
     del arrays
+    phase("load")
     model = COILPolicy(config.model)
     # {prefix: Validator}: held-out episodes ('val') and, as the in-sample reference, training ones ('fit').
     validators = {}
@@ -237,6 +250,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                                                  validate.START_SEED_OFFSET, validators["val"].step_fn,
                                                  first_frames=True)
 
+    phase("sampler")
     tx = make_optimizer(config)
     ckpt = checkpoints.Checkpointer(ckpt_dir, max_to_keep=config.max_to_keep,
                                     async_save=config.async_checkpoint)
@@ -260,6 +274,8 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
             action_horizon=config.model.action_horizon)
         state = create_train_state(config, config.model, tx, mesh)
         start = 0
+    jax.block_until_ready(state)
+    phase("state")
     if is_main:
         checkpoints.check_or_write_split(ckpt_dir, sampler.length.shape[0], val_ids, resuming=latest is not None)
         # Rewritten on resume too (e.g. a longer num_steps), with the run's original norm stats.
@@ -309,6 +325,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                 if step == start:
                     # Leave the first step (compilation) out of the throughput.
                     jax.block_until_ready(metrics)
+                    phase("first_step")
                     t_log, n_log = time.perf_counter(), -1
                 n_log += 1
                 done = step + 1
@@ -326,12 +343,15 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                                 writer.add_scalar(f"train/{k}", rec[k], done)
                     if bar is not None:
                         bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rec['samples_per_s']:.1f}")
+                    elif is_main:  # a log file (no progress bar) still shows the run advancing
+                        log.info("step %d/%d loss %.5f grad_norm %.3f lr %.2e %.1f samples/s", done,
+                                 config.num_steps, rec["loss"], rec["grad_norm"], rec["lr"], rec["samples_per_s"])
                     t_log, n_log = time.perf_counter(), 0
                 if bar is not None:
                     bar.update(1)
                 if validators and (done % config.get("val_every", config.checkpoint_every) == 0 or done == end):
                     _check_finite(*pending)
-                    rec = {"step": done}
+                    rec, t_val = {"step": done}, time.perf_counter()
                     for prefix, validator in validators.items():
                         m = validator(state["ema_params"], norm)
                         # Held-out metrics keep their plain names; the others are 'fit_<metric>', 'start_<metric>'.
@@ -341,7 +361,10 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                                 if np.isfinite(m[k]):  # NaN: no entry counted (e.g. no closed chunk)
                                     writer.add_scalar(f"{prefix}/{k}", m[k], done)
                     val_history.append(rec)
-                    log.info("step %d validation %s", done, {k: round(v, 5) for k, v in rec.items()})
+                    timings["validation"].append(time.perf_counter() - t_val)
+                    t_log += timings["validation"][-1]  # validation time is not training throughput
+                    log.info("step %d validation (%.1f s) %s", done, timings["validation"][-1],
+                             {k: round(v, 5) for k, v in rec.items()})
                 # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.
                 stopping = stop.requested or ckpt.reached_preemption(done)
                 if stopping or done % config.checkpoint_every == 0 or done == end:
@@ -361,5 +384,5 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         if bar is not None:
             bar.close()
     return {"state": state, "history": history, "val_history": val_history, "norm_stats": norm_stats,
-            "config": config, "stopped_at": stopped_at}
+            "config": config, "stopped_at": stopped_at, "timings": timings}
 
