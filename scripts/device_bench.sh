@@ -2,10 +2,11 @@
 # The collection and training benchmarks on a GPU in one call, results as JSON in $OUT
 # (wheels from .whl/ as in scripts/device_pipeline.sh).
 #
-#   OUT=/tmp/out TCB=200 TT=250 bash scripts/device_bench.sh      # TT=0 skips the training benchmark
+#   OUT=/tmp/out TCB=360 TT=250 bash scripts/device_bench.sh      # TT=0 skips the training benchmark
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
-TCB=${TCB:-200}   # s for bench_collect (2048 envs, collect_gpu.py)
+TCB=${TCB:-360}   # s for bench_collect (2048 envs, collect_gpu.py; ~300 s on an H100 with LOOP=3)
+LOOP=${LOOP:-3}   # shards timed through the collection loop (one shard ahead, writing included); 0 skips
 TT=${TT:-250}     # s for bench_train (the gpu preset; default row against lax convolutions + cuDNN attention)
 # bench_train's rows; e.g. TRAIN_ARGS="--no-default --skip-infer --variant 'padded:augment.h_buckets=();...'"
 TRAIN_ARGS=${TRAIN_ARGS:-"--variant 'lax_cudnn:model.unet_conv_impl=lax;model.attention_impl=cudnn'"}
@@ -19,7 +20,7 @@ fi
 export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-/tmp/coil_xla}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1; cat "$OUT/gpu.txt"
 timeout "$TCB" python3 -m benchmarks.bench_collect --batch-sizes=2048 --config=experiments/configs/collect_gpu.py \
-  --out="$OUT/bench_collect.json" 2>&1 | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/bench_collect.log"
+  --loop-shards="$LOOP" --out="$OUT/bench_collect.json" 2>&1 | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/bench_collect.log"
 tail -n 20 "$OUT/bench_collect.log"
 if [ "$TT" -gt 0 ]; then
   eval timeout "$TT" python3 -m benchmarks.bench_train --preset=gpu "$TRAIN_ARGS" \

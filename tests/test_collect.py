@@ -234,16 +234,36 @@ def test_resume_real_generator_equals_uninterrupted(col, made, tmp_path):
         calls.append(i)
         return col.make_shard(i)
 
-    ds.write_shards(b_dir, col.metadata(), 2, fresh)
+    ds.write_shards(b_dir, col.metadata(), 2, fresh, prepare=col.prepare_shard)  # as `collect` runs it
     assert calls == [1]
     assert not any(f.endswith(".tmp") for f in os.listdir(b_dir))
+    _assert_same_shards(a_dir, b_dir, 2)
+
+
+def _assert_same_shards(a_dir, b_dir, n):
     da, db = ds.Dataset(a_dir), ds.Dataset(b_dir)
     assert da.num_episodes == db.num_episodes
-    for i in range(2):
+    for i in range(n):
         sa, sb = da.load_shard(i), db.load_shard(i)
         assert sa.keys() == sb.keys()
         for k in sa:
             np.testing.assert_array_equal(sa[k], sb[k], err_msg=f"shard {i} field {k}")
+
+
+def test_collection_one_shard_ahead_writes_the_same_shards(col, made, tmp_path):
+    """`collect`'s loop dispatches shard i + 1's rollout before it copies and writes shard i: shard 1 is in
+    flight when shard 0 is made, and the shards equal those made one at a time."""
+    a_dir, b_dir = str(tmp_path / "a"), str(tmp_path / "b")
+    ds.write_shards(a_dir, col.metadata(), 2, lambda i: made[i])
+    in_flight = []
+
+    def make(i):
+        in_flight.append(sorted(col.__dict__.get("_started", {})))
+        return col.make_shard(i)
+
+    ds.write_shards(b_dir, col.metadata(), 2, make, prepare=col.prepare_shard)
+    assert in_flight == [[0, 1], [1]] and not col.__dict__.get("_started")
+    _assert_same_shards(a_dir, b_dir, 2)
 
 
 def test_resume_fake_generator_skips_done_shards(col, tmp_path):

@@ -135,6 +135,19 @@ def test_metadata_validation(tmp_path):
         ds.Dataset(str(tmp_path / "nowhere"))
 
 
+def test_prepare_runs_one_shard_ahead(tmp_path):
+    """write_shards(prepare=...) prepares shard i and the next one to make before making shard i; a resume
+    starts at the first missing shard."""
+    root, calls = str(tmp_path / "d"), []
+    make = lambda i: (calls.append(("make", i)), fake_shard(i))[1]
+    prepare = lambda i: calls.append(("prepare", i))
+    ds.write_shards(root, meta(num_shards=1), 1, make, prepare=prepare)
+    calls.clear()
+    ds.write_shards(root, meta(num_shards=3), 3, make, prepare=prepare)
+    assert calls == [("prepare", 1), ("prepare", 2), ("make", 1), ("prepare", 2), ("make", 2)]
+    assert ds.Dataset(root).num_episodes == 3 * fake_shard(0)[0]["length"].shape[0]
+
+
 def test_resume_refuses_other_config(tmp_path):
     root = str(tmp_path)
     ds.write_shards(root, meta(seed=1), 1, fake_shard)

@@ -419,6 +419,7 @@ class Collector:
     def close(self) -> None:
         """Stops the host threads and scene-sampling processes (a later shard starts them again)."""
         self.__dict__.pop("_pending", None)
+        self.__dict__.pop("_started", None)
         thread = self.__dict__.pop("_pool", None)
         if thread is not None:
             thread.shutdown(wait=True, cancel_futures=True)
@@ -469,8 +470,8 @@ class Collector:
         state = self.env.reset(jax.random.split(k_reset, int(self.cfg.num_envs)), scene)
         return params, scene_fields, state, lab, k_roll
 
-    def run_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
-        """Rolls out one shard's attempts; returns host numpy outputs (all attempts) and timing.
+    def start_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
+        """Resets one shard's envs and dispatches its rollout (asynchronously); `finish_shard` collects it.
 
         prefetch_next: sample shard_index + 1's scenes on a host thread while this shard runs on the device.
         """
@@ -482,19 +483,38 @@ class Collector:
         out = self._rollout(state, lab, k_roll)  # dispatched asynchronously
         if prefetch_next:
             self._prefetch_scenes(shard_index + 1)
-        out = jax.tree_util.tree_map(np.asarray, out)
-        t2 = time.perf_counter()
-        out["asset_kind"] = np.asarray(params.asset_kind, np.int32)
-        out["seed"] = np.asarray(params.seed, np.int64)
-        out["scene_fields"] = scene_fields
         # reset: everything before the rollout's dispatch, of which scenes_wait waited for the scenes (sampled
         # in scenes_sample s, on the prefetch thread unless it is the first shard)
-        out["_time"] = {"reset": t1 - t0, "rollout": t2 - t1, "scenes_wait": t_wait, "scenes_sample": t_sample}
+        return {"out": out, "params": params, "scene_fields": scene_fields, "t1": t1,
+                "time": {"reset": t1 - t0, "scenes_wait": t_wait, "scenes_sample": t_sample}}
+
+    def finish_shard(self, started: dict) -> dict:
+        """Host numpy outputs (all attempts) and timing of a `start_shard`; 'rollout' is the time from the
+        dispatch until the outputs are on the host (behind a shard dispatched before it, if any)."""
+        out = jax.tree_util.tree_map(np.asarray, started["out"])
+        params = started["params"]
+        out["asset_kind"] = np.asarray(params.asset_kind, np.int32)
+        out["seed"] = np.asarray(params.seed, np.int64)
+        out["scene_fields"] = started["scene_fields"]
+        out["_time"] = {**started["time"], "rollout": time.perf_counter() - started["t1"]}
         return out
+
+    def run_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
+        """Rolls out one shard's attempts; returns host numpy outputs (all attempts) and timing."""
+        return self.finish_shard(self.start_shard(shard_index, prefetch_next))
+
+    def prepare_shard(self, shard_index: int) -> None:
+        """Dispatches shard_index's rollout now unless it is in flight; its `make_shard` collects it. The
+        collection loop prepares the next shard before it copies and writes the current one, so the device
+        rolls out while the host works (the shard's content does not depend on when it is dispatched)."""
+        started = self.__dict__.setdefault("_started", {})
+        if shard_index not in started:
+            started[shard_index] = self.start_shard(shard_index)
 
     def make_shard(self, shard_index: int) -> tuple[dict, dict]:
         """(arrays of the successful episodes in the dataset schema, info with success counts per primitive)."""
-        out = self.run_shard(shard_index)
+        started = self.__dict__.get("_started", {}).pop(shard_index, None)
+        out = self.finish_shard(started if started is not None else self.start_shard(shard_index))
         ok = out["success"]
         keep = np.nonzero(ok)[0]
         arrays = {
@@ -552,7 +572,8 @@ def collect(cfg: ml_collections.ConfigDict, progress: bool = True) -> ds.ShardWr
         bar.set_postfix(post)
 
     try:
-        writer = ds.write_shards(cfg.out_dir, meta, int(cfg.num_shards), collector.make_shard, on_shard, on_start)
+        writer = ds.write_shards(cfg.out_dir, meta, int(cfg.num_shards), collector.make_shard, on_shard, on_start,
+                                 prepare=collector.prepare_shard)
     finally:
         bar.close()
         collector.close()

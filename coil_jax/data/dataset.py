@@ -553,18 +553,25 @@ class ShardWriter:
 def write_shards(root: str, metadata: Mapping, num_shards: int,
                  make_shard: Callable[[int], tuple[Mapping[str, np.ndarray], Mapping | None]],
                  on_shard: Callable[[int, Mapping], None] | None = None,
-                 on_start: Callable[[list[int]], None] | None = None) -> ShardWriter:
+                 on_start: Callable[[list[int]], None] | None = None,
+                 prepare: Callable[[int], None] | None = None) -> ShardWriter:
     """Resumable loop: for each shard index not yet complete, `make_shard(i) -> (arrays, info)` and write.
 
     `make_shard` must be a deterministic function of the shard index (and the seed it closes over) so that
     a resumed run equals an uninterrupted one. `on_start(todo)` gets the indices still to make (a progress
-    bar's total on resume).
+    bar's total on resume). `prepare(i)`, if given, is called for shard i and then for the next index still
+    to make before `make_shard(i)`: a generator starts the next shard's work while this one is finished and
+    written (a crash loses that work, never a written shard). It may be called more than once per index.
     """
     writer = ShardWriter(root, metadata)
     todo = [i for i in range(num_shards) if not writer.done(i)]
     if on_start is not None:
         on_start(todo)
-    for i in todo:
+    for j, i in enumerate(todo):
+        if prepare is not None:
+            prepare(i)
+            if j + 1 < len(todo):
+                prepare(todo[j + 1])
         arrays, info = make_shard(i)
         writer.write(i, arrays, info)
         if on_shard is not None:
