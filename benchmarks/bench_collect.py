@@ -11,7 +11,8 @@ shape). Timed runs use other shard indices (fresh scenes, same shapes: no recomp
 over --repeats. "outside" = 1 - physics-only time / collection rollout time for the same number of control
 steps: controller (IK), primitives, ray casting, labels and device->host transfer of the outputs.
 --loop-shards=n also times n shards through the collection loop itself (`dataset.write_shards` into a
-temporary folder, one shard ahead, scene sampling, copying and writing included): "loop ep/s".
+temporary folder, scene sampling, copying and writing included), one shard ahead as `experiments.collect`
+runs it ("loop ep/s") and, side by side, one shard at a time ("serial").
 """
 import argparse
 import json
@@ -114,11 +115,13 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
 
         from coil_jax.data import dataset as ds
 
-        with tempfile.TemporaryDirectory() as tmp:
-            t = time.perf_counter()
-            ds.write_shards(tmp, col.metadata(), loop_shards, col.make_shard, prepare=col.prepare_shard)
-            t_loop = time.perf_counter() - t
-            loop = {"shards": loop_shards, "s": t_loop, "episodes_per_s": ds.Dataset(tmp).num_episodes / t_loop}
+        loop = {"shards": loop_shards}
+        for name, prepare in (("serial", None), ("ahead", col.prepare_shard)):  # side by side, same shards
+            with tempfile.TemporaryDirectory() as tmp:
+                t = time.perf_counter()
+                ds.write_shards(tmp, col.metadata(), loop_shards, col.make_shard, prepare=prepare)
+                t_loop = time.perf_counter() - t
+                loop[name] = {"s": t_loop, "episodes_per_s": ds.Dataset(tmp).num_episodes / t_loop}
     steps = E * col.T
     return {"batch": E, "device": jax.devices()[0].device_kind, "num_devices": n_dev, "T": int(col.T),
             "repeats": repeats, "compile_collect_s": compile_collect,
@@ -152,8 +155,8 @@ def main():
                     help="device time of the rollout per named scope (on the GPU, with "
                          "XLA_FLAGS=--xla_gpu_enable_command_buffer= so that kernels keep their HLO names)")
     ap.add_argument("--loop-shards", type=int, default=0,
-                    help="also time this many shards through the collection loop (one shard ahead, writing "
-                         "included; the first of them without a shard ahead of it)")
+                    help="also time this many shards through the collection loop, one shard ahead and one at a "
+                         "time (writing included)")
     args = ap.parse_args()
     if not args.profile:
         # a persistent cache entry keeps the op metadata (named scopes) of the run that wrote it, so a
@@ -175,7 +178,7 @@ def main():
     print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
     print(f"{'variant':>12} {'batch':>6} {'kept ep/s':>10} {'+reset':>8} {'att ep/s':>9} {'ctrl st/s':>10} "
           f"{'phys st/s':>10} {'outside':>8} {'success':>8} {'valid pts':>9} {'short':>6} {'compile s':>10} "
-          f"{'scenes s':>9} {'wait s':>7} {'loop ep/s':>10}")
+          f"{'scenes s':>9} {'wait s':>7} {'loop ep/s':>10} {'serial':>7}")
     for r in rows:
         print(f"{r['variant']:>12} {r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['end_to_end_episodes_per_s']:>8.2f} "
               f"{r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
@@ -183,14 +186,15 @@ def main():
               f"{100 * r['success_rate']:>7.0f}% {100 * r['valid_point_fraction']:>8.1f}% "
               f"{100 * r['frames_short_of_points']:>5.1f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f} "
               f"{r['scenes_sample_s']:>9.1f} {r['scenes_wait_s']:>7.1f} "
-              f"{r['loop']['episodes_per_s'] if 'loop' in r else float('nan'):>10.2f}")
+              f"{r['loop']['ahead']['episodes_per_s'] if 'loop' in r else float('nan'):>10.2f} "
+              f"{r['loop']['serial']['episodes_per_s'] if 'loop' in r else float('nan'):>7.2f}")
     print("ctrl st/s = env control steps per second (x ctrl_dt/sim_dt physics steps each); compile excluded; "
           "+reset = kept ep/s including the shard's scene sampling and reset (the next shard's scenes are "
           "sampled on a host thread while the device rolls out); valid pts = share of the N cloud points that are "
           "valid, short = share of frames with fewer than N valid points; scenes s = host time sampling a shard's "
           "scenes (config scene_workers processes), wait s = the part of it the shard waited for (not hidden "
           "behind the previous shard's rollout); loop ep/s = kept ep/s of --loop-shards shards through the collection "
-          "loop (one shard ahead, writing included)")
+          "loop (one shard ahead, writing included), serial = the same one shard at a time")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

@@ -2,11 +2,11 @@
 # The collection and training benchmarks on a GPU in one call, results as JSON in $OUT
 # (wheels from .whl/ as in scripts/device_pipeline.sh).
 #
-#   OUT=/tmp/out TCB=360 TT=250 bash scripts/device_bench.sh      # TT=0 skips the training benchmark
+#   OUT=/tmp/out TCB=400 TT=250 bash scripts/device_bench.sh      # TT=0 skips the training benchmark
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
-TCB=${TCB:-360}   # s for bench_collect (2048 envs, collect_gpu.py; ~300 s on an H100 with LOOP=3)
-LOOP=${LOOP:-3}   # shards timed through the collection loop (one shard ahead, writing included); 0 skips
+TCB=${TCB:-400}   # s for bench_collect (2048 envs, collect_gpu.py; ~230 s on an H100 with LOOP=0)
+LOOP=${LOOP:-2}   # shards timed through the collection loop, one ahead and one at a time (writing included); 0 skips
 TT=${TT:-250}     # s for bench_train (the gpu preset; default row against lax convolutions + cuDNN attention)
 # bench_train's rows; e.g. TRAIN_ARGS="--no-default --skip-infer --variant 'padded:augment.h_buckets=();...'"
 TRAIN_ARGS=${TRAIN_ARGS:-"--variant 'lax_cudnn:model.unet_conv_impl=lax;model.attention_impl=cudnn'"}
