@@ -861,7 +861,8 @@ def sample_scenes_from_seeds(model_or_layout, seeds: np.ndarray, config: SceneCo
     for s in range(N_SLOT):
         p["qpos"][:, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = _park_pose(s, config.parking)
     p["body_gravcomp"][:] = _park_gravcomp(config.parking)  # active slots get 0 below
-    surf = []  # (env, slot, asset, env rng): surface points are sampled for the whole batch at once
+    # (env, slot, asset, env rng) per block of SURFACE_BLOCK envs: each block's surface points in one batch
+    surf = [[] for _ in range(-(-num_envs // SURFACE_BLOCK))]
     for e in range(num_envs):
         seed = int(seeds[e])
         env_rng = np.random.default_rng(seed)
@@ -870,7 +871,7 @@ def sample_scenes_from_seeds(model_or_layout, seeds: np.ndarray, config: SceneCo
         slots = [(i, q) for i, q in enumerate(objs)] + [(N_OBJ + j, q) for j, q in enumerate(conts)]
         for s, q in slots:
             _write_asset(p, e, s, q.asset, P, None, bounds=False)
-            surf.append((e, s, q.asset, env_rng))
+            surf[e // SURFACE_BLOCK].append((e, s, q.asset, env_rng))
             quat = A.quat_mul(A.axis_angle_quat([0, 0, 1], q.yaw), q.asset.rest_quats[q.rest])
             p["qpos"][e, layout.slot_qpos_adr[s]:layout.slot_qpos_adr[s] + 7] = np.concatenate([q.pos, quat])
             p["active"][e, s] = True
@@ -879,11 +880,10 @@ def sample_scenes_from_seeds(model_or_layout, seeds: np.ndarray, config: SceneCo
             p["support"][e, s] = q.support
             p["rest_index"][e, s] = q.rest
     p["geom_rbound"], p["geom_aabb"] = _slot_geom_bounds(p["geom_size"])
-    # In blocks of SURFACE_BLOCK envs: the batched rejection test's rounding depends on which assets share a
-    # batch (a point on a face two primitives share may flip), so fixed blocks keep env e's points the same
-    # in any split of the seeds that cuts at block boundaries (SceneSamplerPool).
-    for b0 in range(0, num_envs, SURFACE_BLOCK):
-        block = [x for x in surf if b0 <= x[0] < b0 + SURFACE_BLOCK]
+    # In blocks: the batched rejection test's rounding depends on which assets share a batch (a point on a face
+    # two primitives share may flip), so fixed blocks keep env e's points the same in any split of the seeds
+    # that cuts at block boundaries (SceneSamplerPool).
+    for block in surf:
         pts, nrm = A.sample_surface_batch([a for _, _, a, _ in block], P, [r for _, _, _, r in block])
         es, ss = np.array([e for e, _, _, _ in block]), np.array([s for _, s, _, _ in block])
         p["surface_points"][es, ss], p["surface_normals"][es, ss] = pts, nrm
@@ -926,9 +926,9 @@ class SceneSamplerPool:
 
     def sample(self, num_envs: int, rng: np.random.Generator) -> SceneParams:
         seeds = env_seeds(rng, num_envs)
-        starts = np.arange(0, num_envs, SURFACE_BLOCK)  # block boundaries, shared out in contiguous runs
-        runs = [r for r in np.array_split(starts, self.workers) if r.size]
-        chunks = [seeds[r[0]:(runs[i + 1][0] if i + 1 < len(runs) else num_envs)] for i, r in enumerate(runs)]
+        # the block starts, shared out in contiguous runs: each run after the first cuts the seeds at its start
+        runs = np.array_split(np.arange(0, num_envs, SURFACE_BLOCK), self.workers)
+        chunks = np.split(seeds, [int(r[0]) for r in runs[1:] if r.size])
         return concat_scenes(list(self._pool.map(_worker_sample, chunks)))
 
     def close(self) -> None:

@@ -5,7 +5,7 @@
 #   OUT=/tmp/out TCB=400 TT=250 bash scripts/device_bench.sh      # TT=0 skips the training benchmark
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
-TCB=${TCB:-400}   # s for bench_collect (2048 envs, collect_gpu.py; ~230 s on an H100 with LOOP=0)
+TCB=${TCB:-400}   # s for bench_collect (2048 envs, collect_gpu.py; the s32 H100 call took 272 s with LOOP=0)
 LOOP=${LOOP:-2}   # shards timed through the collection loop, one ahead and one at a time (writing included); 0 skips
 TT=${TT:-250}     # s for bench_train (the gpu preset; default row against lax convolutions + cuDNN attention)
 # bench_train's rows; e.g. TRAIN_ARGS="--no-default --skip-infer --variant 'padded:augment.h_buckets=();...'"

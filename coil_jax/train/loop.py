@@ -231,10 +231,10 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     config = resolve_config(config, arrays, observation_settings(dataset.metadata))
     train_ids, val_ids = validate.split_episodes(len(arrays["length"]), config.get("val_fraction", 0.0),
                                                  config.seed)
+    phase("load")
     sampler = Sampler(arrays, batch_size=local_bs, action_horizon=config.model.action_horizon,
                       seed=config.seed, process_index=jax.process_index(), episodes=train_ids)
     del arrays
-    phase("load")
     model = COILPolicy(config.model)
     # {prefix: Validator}: held-out episodes ('val') and, as the in-sample reference, training ones ('fit').
     validators = {}
