@@ -17,7 +17,7 @@ help:
 	@echo "make collect      collect a small dataset on the embedded default (CPU)"
 	@echo "make train        train the policy on it"
 	@echo "make test         run the test suite"
-	@echo "make bench        all benchmarks (bench-sim, bench-collect, bench-train)"
+	@echo "make bench        all benchmarks (bench-sim, bench-collect, bench-train, bench-startup)"
 
 $(STAMP): pyproject.toml
 	@test -n "$(PYTHON)" || { echo "no Python >= 3.11 found; set PYTHON=/path/to/python3.12"; exit 1; }
@@ -47,9 +47,12 @@ bench-collect: install
 bench-train: install
 	$(PY) -m benchmarks.bench_train $(ARGS)
 
-bench: bench-sim bench-collect bench-train
+bench-startup: install
+	$(PY) -m benchmarks.bench_startup $(ARGS)
+
+bench: bench-sim bench-collect bench-train bench-startup
 
 clean:
 	rm -rf $(VENV) .jax_cache .pytest_cache build *.egg-info
 
-.PHONY: help install collect train test bench bench-sim bench-collect bench-train clean
+.PHONY: help install collect train test bench bench-sim bench-collect bench-train bench-startup clean

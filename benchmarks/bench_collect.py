@@ -62,6 +62,7 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
           f"({per})", flush=True)
     rollout, reset, kept, attempts = [], [], 0, 0
     scenes_wait, scenes_sample = [], []  # s this shard waited for its scenes; s sampling them took
+    dispatch = []  # s the rollout's call took to return (the rest of 'rollout' is waiting for the outputs)
     per_prim = {name: [0, 0] for name in ("random_6dof", "tool_use")}  # kept, attempted
     failures = {}  # success check -> attempts that failed it
     valid = []     # per frame: share of the N cloud points that are valid (fewer rays can starve the cloud)
@@ -72,6 +73,7 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
         reset.append(out["_time"]["reset"])
         scenes_wait.append(out["_time"]["scenes_wait"])
         scenes_sample.append(out["_time"]["scenes_sample"])
+        dispatch.append(out["_time"]["dispatch"])
         kept += int(out["success"].sum())
         attempts += E
         for p_id, name in enumerate(per_prim):
@@ -127,6 +129,7 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
             "repeats": repeats, "compile_collect_s": compile_collect,
             "compile_physics_s": max(0.0, t_phys_first - t_phys), "reset_s": t_reset, "rollout_s": t_roll,
             "scenes_wait_s": sum(scenes_wait) / repeats, "scenes_sample_s": sum(scenes_sample) / repeats,
+            "dispatch_s": sum(dispatch) / repeats,
             "scene_workers": int(cfg.get("scene_workers", 0)),
             "episodes_per_s": kept / repeats / t_roll, "attempts_per_s": E / t_roll,
             "end_to_end_episodes_per_s": kept / repeats / (t_roll + t_reset),
@@ -178,14 +181,14 @@ def main():
     print(f"\ndevice: {rows[0]['device']} x{rows[0]['num_devices']}, T = {rows[0]['T']} control steps/episode")
     print(f"{'variant':>12} {'batch':>6} {'kept ep/s':>10} {'+reset':>8} {'att ep/s':>9} {'ctrl st/s':>10} "
           f"{'phys st/s':>10} {'outside':>8} {'success':>8} {'valid pts':>9} {'short':>6} {'compile s':>10} "
-          f"{'scenes s':>9} {'wait s':>7} {'loop ep/s':>10} {'serial':>7}")
+          f"{'scenes s':>9} {'wait s':>7} {'dispatch':>9} {'loop ep/s':>10} {'serial':>7}")
     for r in rows:
         print(f"{r['variant']:>12} {r['batch']:>6} {r['episodes_per_s']:>10.2f} {r['end_to_end_episodes_per_s']:>8.2f} "
               f"{r['attempts_per_s']:>9.2f} {r['ctrl_steps_per_s']:>10.0f} "
               f"{r['physics_ctrl_steps_per_s']:>10.0f} {100 * r['outside_physics']:>7.1f}% "
               f"{100 * r['success_rate']:>7.0f}% {100 * r['valid_point_fraction']:>8.1f}% "
               f"{100 * r['frames_short_of_points']:>5.1f}% {r['compile_collect_s'] + r['compile_physics_s']:>10.1f} "
-              f"{r['scenes_sample_s']:>9.1f} {r['scenes_wait_s']:>7.1f} "
+              f"{r['scenes_sample_s']:>9.1f} {r['scenes_wait_s']:>7.1f} {r['rollout_s'] and r['dispatch_s'] / r['rollout_s']:>8.0%} "
               f"{r['loop']['ahead']['episodes_per_s'] if 'loop' in r else float('nan'):>10.2f} "
               f"{r['loop']['serial']['episodes_per_s'] if 'loop' in r else float('nan'):>7.2f}")
     print("ctrl st/s = env control steps per second (x ctrl_dt/sim_dt physics steps each); compile excluded; "
@@ -193,7 +196,8 @@ def main():
           "sampled on a host thread while the device rolls out); valid pts = share of the N cloud points that are "
           "valid, short = share of frames with fewer than N valid points; scenes s = host time sampling a shard's "
           "scenes (config scene_workers processes), wait s = the part of it the shard waited for (not hidden "
-          "behind the previous shard's rollout); loop ep/s = kept ep/s of --loop-shards shards through the collection "
+          "behind the previous shard's rollout); dispatch = share of the rollout's time its call took to return "
+          "(the device thread's, coil_jax.data.collect.Collector.start_shard); loop ep/s = kept ep/s of --loop-shards shards through the collection "
           "loop (one shard ahead, writing included), serial = the same one shard at a time")
     if args.out:
         with open(args.out, "w") as f:

@@ -14,7 +14,7 @@
 # checkpoint (same STEPS: the LR schedule's length) and evaluates it.
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
-TC=${TC:-240}            # s of collection (the first 2,048-env shard compiles for ~110 s)
+TC=${TC:-240}            # s of collection (the first 2,048-env shard compiles for 130 s on an H100, over 150 s on an H200)
 NE=${NE:-2048}           # envs per collection shard
 NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
 STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)
@@ -40,7 +40,9 @@ if ls .whl/*.whl >/dev/null 2>&1; then
 else
   export PYTHONPATH=$PWD
 fi
-export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=$W/xla
+# One compilation cache with scripts/device_bench.sh: on a warm machine the bench call's collection program
+# (the same 2,048-env shape) serves the pipeline's first shard, ~100-150 s of compiling otherwise.
+export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-/tmp/coil_xla}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
 if has collect; then

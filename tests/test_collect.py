@@ -7,6 +7,7 @@ One Collector (one compile) is shared by the whole module; its shards are comput
 """
 import dataclasses
 import os
+import threading
 
 import numpy as np
 import pytest
@@ -264,6 +265,27 @@ def test_collection_one_shard_ahead_writes_the_same_shards(col, made, tmp_path):
     ds.write_shards(b_dir, col.metadata(), 2, make, prepare=col.prepare_shard)
     assert in_flight == [[0, 1], [1]] and not col.__dict__.get("_started")
     _assert_same_shards(a_dir, b_dir, 2)
+
+
+def test_the_rollout_is_called_from_the_device_thread(col, shard0, monkeypatch):
+    """start_shard returns while the rollout's call has not (on the GPU that call returns only near the
+    program's end): the loop copies and writes the previous shard meanwhile. The shard is unchanged."""
+    release, seen = threading.Event(), {}
+    real = col._rollout
+
+    def rollout(*args):
+        seen["thread"] = threading.current_thread().name
+        seen["released"] = release.wait(timeout=120)  # False if start_shard waited for this call
+        return real(*args)
+
+    monkeypatch.setattr(col, "_rollout", rollout)
+    started = col.start_shard(0, prefetch_next=False)
+    release.set()
+    out = col.finish_shard(started)
+    assert seen == {"thread": seen["thread"], "released": True} and seen["thread"].startswith("coil-device")
+    assert 0.0 <= out["_time"]["dispatch"] <= out["_time"]["rollout"]
+    for k in ("success", "points", "keypoints", "actions"):
+        np.testing.assert_array_equal(out[k], shard0[k], err_msg=k)
 
 
 def test_resume_fake_generator_skips_done_shards(col, tmp_path):

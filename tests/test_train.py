@@ -386,8 +386,30 @@ def test_training_with_size_buckets_resumes_exactly(data_dir, tmp_path):
     ref = loop.train(tiny_config(data_dir, **extra), str(tmp_path / "a"))
     assert all(np.isfinite(h["loss"]) for h in ref["history"])
     loop.train(tiny_config(data_dir, **extra), str(tmp_path / "b"), stop_at=3)
-    out = loop.train(tiny_config(data_dir, **extra), str(tmp_path / "b"))
+    # Resumed with the programs compiled when first drawn instead of at start-up: the same run.
+    out = loop.train(tiny_config(data_dir, **extra, precompile=False), str(tmp_path / "b"))
+    assert "compile" in ref["timings"] and "compile" not in out["timings"]
     assert _max_diff(jax.device_get(ref["state"]["params"]), jax.device_get(out["state"]["params"])) == 0.0
+
+
+_COMPILES: list = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda name, secs, **_: _COMPILES.append(name) if name == "/jax/core/compile/backend_compile_duration" else None)
+
+
+def test_compile_concurrently_serves_the_later_calls():
+    x = jnp.arange(12.0).reshape(3, 4)
+    f = jax.jit(lambda a: jnp.tanh(a) * 3.0)
+    g = jax.jit(lambda a, b: a @ b.T + 1.0)
+    out = loop.compile_concurrently({"f": (f, (x,)), ("g", 1): (g, (x, x))})
+    assert sorted(map(str, out)) == ["('g', 1)", "f"]
+    np.testing.assert_allclose(np.asarray(out[("g", 1)](x, x)), np.asarray(x) @ np.asarray(x).T + 1.0, rtol=1e-6)
+    n = len(_COMPILES)
+    np.testing.assert_allclose(np.asarray(f(x)), np.tanh(np.asarray(x)) * 3.0, rtol=1e-6)
+    g(x, x)
+    assert len(_COMPILES) == n  # jit found both programs: nothing compiled again
+    g(x[:2], x)  # a new shape still compiles (the listener sees compiles)
+    assert len(_COMPILES) > n
 
 
 def test_select_frames_fixed_for_ablation():
@@ -587,10 +609,10 @@ def test_validation_on_held_out_episodes(data_dir, tmp_path, caplog):
     out = loop.train(cfg, workdir)
     # Without a progress bar the log shows the start-up phases, every logged step and each validation pass.
     t = out["timings"]
-    assert all(t[k] > 0 for k in ("load", "sampler", "state", "first_step")) and len(t["validation"]) == 2
+    phases = ("load", "sampler", "compile", "state", "first_step")
+    assert all(t[k] > 0 for k in phases) and len(t["validation"]) == 2
     lines = [r.getMessage() for r in caplog.records if r.name == "coil_jax.train.loop"]
-    assert [m.split(" took")[0] for m in lines if m.startswith("start-up")] == [
-        f"start-up: {k}" for k in ("load", "sampler", "state", "first_step")]
+    assert [m.split(" took")[0] for m in lines if m.startswith("start-up")] == [f"start-up: {k}" for k in phases]
     assert [m.split(" loss")[0] for m in lines if m.startswith("step") and " loss " in m] == [
         f"step {i}/6" for i in range(1, 7)]
     assert sum(" validation (" in m for m in lines) == 2

@@ -420,9 +420,10 @@ class Collector:
         """Stops the host threads and scene-sampling processes (a later shard starts them again)."""
         self.__dict__.pop("_pending", None)
         self.__dict__.pop("_started", None)
-        thread = self.__dict__.pop("_pool", None)
-        if thread is not None:
-            thread.shutdown(wait=True, cancel_futures=True)
+        for name in ("_pool", "_device"):
+            thread = self.__dict__.pop(name, None)
+            if thread is not None:
+                thread.shutdown(wait=True, cancel_futures=True)
         scene_pool = self.__dict__.pop("_scene_pool", None)
         if scene_pool is not None:
             scene_pool.close()
@@ -471,32 +472,50 @@ class Collector:
         return params, scene_fields, state, lab, k_roll
 
     def start_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
-        """Resets one shard's envs and dispatches its rollout (asynchronously); `finish_shard` collects it.
+        """Takes one shard's scenes and hands its reset and rollout to the device thread; `finish_shard`
+        collects it.
 
+        The reset and the rollout run on a thread of their own (one, so shards run in order) because a call
+        of a compiled program does not return at once: on the GPU the calling thread drives the program's
+        loops (MJX's solver, the control scan) and returns only near its end. On that thread the host keeps
+        copying and writing the previous shard while the device rolls this one out.
         prefetch_next: sample shard_index + 1's scenes on a host thread while this shard runs on the device.
         """
         t0 = time.perf_counter()
         params, scene, t_sample = self._take_scenes(shard_index)
         t_wait = time.perf_counter() - t0
-        params, scene_fields, state, lab, k_roll = self.rollout_inputs(shard_index, (params, scene))
-        t1 = time.perf_counter()
-        out = self._rollout(state, lab, k_roll)  # dispatched asynchronously
+        if "_device" not in self.__dict__:
+            from concurrent.futures import ThreadPoolExecutor
+            self._device = ThreadPoolExecutor(1, thread_name_prefix="coil-device")
+        future = self._device.submit(self._device_work, shard_index, params, scene)
         if prefetch_next:
             self._prefetch_scenes(shard_index + 1)
-        # reset: everything before the rollout's dispatch, of which scenes_wait waited for the scenes (sampled
-        # in scenes_sample s, on the prefetch thread unless it is the first shard)
-        return {"out": out, "params": params, "scene_fields": scene_fields, "t1": t1,
-                "time": {"reset": t1 - t0, "scenes_wait": t_wait, "scenes_sample": t_sample}}
+        return {"future": future, "params": params, "time": {"scenes_wait": t_wait, "scenes_sample": t_sample}}
+
+    def _device_work(self, shard_index: int, params, scene) -> tuple:
+        """(rollout outputs on the device, scene fields, time of the call, {'reset', 'dispatch'} s) of one
+        shard; 'dispatch' is how long the rollout's call took to return (near 'rollout' where the call drives
+        the program to its end)."""
+        t0 = time.perf_counter()
+        _, scene_fields, state, lab, k_roll = self.rollout_inputs(shard_index, (params, scene))
+        t1 = time.perf_counter()
+        out = self._rollout(state, lab, k_roll)
+        return out, scene_fields, t1, {"reset": t1 - t0, "dispatch": time.perf_counter() - t1}
 
     def finish_shard(self, started: dict) -> dict:
-        """Host numpy outputs (all attempts) and timing of a `start_shard`; 'rollout' is the time from the
-        dispatch until the outputs are on the host (behind a shard dispatched before it, if any)."""
-        out = jax.tree_util.tree_map(np.asarray, started["out"])
+        """Host numpy outputs (all attempts) and timing of a `start_shard`. 'reset': the scene sampling this
+        shard waited for ('scenes_wait'; the scenes took 'scenes_sample' s, on the prefetch thread unless it
+        is the first shard) and the reset; 'rollout': from the rollout's call until the outputs are on the
+        host (behind a shard started before it, if any); 'dispatch': the part of it the call took to return."""
+        out, scene_fields, t1, t_dev = started["future"].result()
+        out = jax.tree_util.tree_map(np.asarray, out)
         params = started["params"]
         out["asset_kind"] = np.asarray(params.asset_kind, np.int32)
         out["seed"] = np.asarray(params.seed, np.int64)
-        out["scene_fields"] = started["scene_fields"]
-        out["_time"] = {**started["time"], "rollout": time.perf_counter() - started["t1"]}
+        out["scene_fields"] = scene_fields
+        t = started["time"]
+        out["_time"] = {**t, "reset": t["scenes_wait"] + t_dev["reset"], "dispatch": t_dev["dispatch"],
+                        "rollout": time.perf_counter() - t1}
         return out
 
     def run_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:

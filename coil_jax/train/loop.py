@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -37,8 +38,8 @@ log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------------------------- state
 
-def create_train_state(config, model_config, tx, mesh) -> dict:
-    """Fresh state from config.seed, replicated over `mesh` (every process computes the same values)."""
+def _state_init(config, model_config, tx):
+    """() -> the fresh state of config.seed (jit it, or eval_shape it)."""
     def init():
         root = jax.random.PRNGKey(config.seed)
         k_init, k_run = jax.random.split(root)
@@ -46,19 +47,22 @@ def create_train_state(config, model_config, tx, mesh) -> dict:
         return {"step": jnp.zeros((), jnp.int32), "params": params,
                 "ema_params": jax.tree.map(jnp.copy, params), "opt_state": tx.init(params), "rng": k_run}
 
-    return jax.jit(init, out_shardings=sharding.replicated(mesh))()
+    return init
+
+
+def state_initializer(config, model_config, tx, mesh):
+    """jit() -> the fresh state, replicated over `mesh` (every process computes the same values)."""
+    return jax.jit(_state_init(config, model_config, tx), out_shardings=sharding.replicated(mesh))
+
+
+def create_train_state(config, model_config, tx, mesh) -> dict:
+    """Fresh state from config.seed, replicated over `mesh`."""
+    return state_initializer(config, model_config, tx, mesh)()
 
 
 def abstract_train_state(config, model_config, tx, mesh):
     """Shapes / dtypes / shardings of the state without computing it (the restore target)."""
-    def init():
-        root = jax.random.PRNGKey(config.seed)
-        k_init, k_run = jax.random.split(root)
-        params = init_params(model_config, k_init, example_batch(model_config, B=1))
-        return {"step": jnp.zeros((), jnp.int32), "params": params, "ema_params": params,
-                "opt_state": tx.init(params), "rng": k_run}
-
-    shapes = jax.eval_shape(init)
+    shapes = jax.eval_shape(_state_init(config, model_config, tx))
     repl = sharding.replicated(mesh)
     return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=repl), shapes)
 
@@ -132,6 +136,21 @@ def _cached_step(config, model, tx, mesh):
     return _STEP_CACHE[key]
 
 
+def compile_concurrently(jobs: dict, workers: int | None = None) -> dict:
+    """{name: (jitted fn, example args)} -> {name: the fn compiled ahead of time for those args' shapes}.
+
+    The programs are traced one after another (tracing holds the GIL) and compiled side by side in threads
+    (XLA compiles outside it): the spec size buckets' train steps and the validation program build
+    together at start-up, instead of each stalling the loop when first drawn (on an H100 a train step of
+    the gpu preset compiles for ~100 s). They are the programs a call with arguments of these shapes and
+    shardings builds, so jit's own caches (and the persistent one) serve the later calls.
+    """
+    lowered = {name: fn.lower(*args) for name, (fn, args) in jobs.items()}
+    with ThreadPoolExecutor(max_workers=workers or max(1, len(lowered))) as pool:
+        futures = {name: pool.submit(low.compile) for name, low in lowered.items()}
+        return {name: f.result() for name, f in futures.items()}
+
+
 def bucket_configs(config) -> tuple[list, list[float]]:
     """(training config per spec size bucket, their probabilities) (augment.size_buckets); without buckets
     ([config], [1.0])."""
@@ -203,8 +222,10 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     (`coil_jax.train.preemption`); 'stopped_at' in the result is that step (None otherwise).
     history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
     timings: seconds of the start-up phases ('load': dataset, config and split; 'sampler': the sampler and
-      validators; 'state': statistics and initialisation, or the restore; 'first_step': the first step,
-      compilation included) and 'validation' (every validation pass, the first one compiling). Logged at
+      validators; 'compile': the initialisation, every train step (one per size bucket) and the validation
+      program, compiled side by side (config.precompile); 'state': statistics and initialisation, after
+      'compile', or the restore, before it; 'first_step': the first step, its compilation included without
+      precompile) and 'validation' (every validation pass, the first one compiling). Logged at
       INFO ('coil_jax' logger), with one line per logged step when the progress bar is off.
     val_history: per validation step {'step', validate.METRICS...} of the held-out episodes (absent when no
       episode is held out: config.val_fraction * episodes < 1), plus 'fit_<metric>' of fixed frames of
@@ -255,15 +276,19 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     ckpt = checkpoints.Checkpointer(ckpt_dir, max_to_keep=config.max_to_keep,
                                     async_save=config.async_checkpoint)
     latest = ckpt.latest_step() if config.resume else None
+    abstract = abstract_train_state(config, config.model, tx, mesh)
+    init_fn = None
     if latest is not None:
         # Resume with the statistics the run started with (recomputing could differ if data were added).
         norm_stats = checkpoints.load_norm_stats(ckpt_dir)
-        state, sampler_state = ckpt.restore(latest, abstract_train_state(config, config.model, tx, mesh))
+        state, sampler_state = ckpt.restore(latest, abstract)
         if sampler_state["seed"] != config.seed:
             raise ValueError(f"{ckpt_dir}: checkpoint seed {sampler_state['seed']} != config.seed {config.seed}")
         start = int(sampler_state["next_step"])
         assert start == int(state["step"]) == latest, (start, int(state["step"]), latest)
         log.info("resumed from %s step %d", ckpt_dir, start)
+        jax.block_until_ready(state)
+        phase("state")
     else:
         # Statistics of the training split only: held-out episodes count as empty (no copy of the arrays).
         train_length = np.zeros_like(sampler.length)
@@ -272,19 +297,34 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
             [{"length": train_length, "actions": sampler.actions, "proprio": sampler.proprio}],
             action_positions=config.model.get("action_positions", "absolute"),
             action_horizon=config.model.action_horizon)
-        state = create_train_state(config, config.model, tx, mesh)
+        init_fn = state_initializer(config, config.model, tx, mesh)
         start = 0
-    jax.block_until_ready(state)
-    phase("state")
+    norm = sharding.replicate({k: jnp.asarray(v) for k, v in norm_stats.items()}, mesh)
+    # One compiled step per spec size bucket (augment.size_buckets; a single one by default), chosen per
+    # step from (seed, step): the same on every host and after a resume. Compiled at start-up
+    # (config.precompile) or when first drawn.
+    configs, probs = bucket_configs(config)
+    step_fns: dict = {}
+    if config.get("precompile", True):
+        # Every program this run calls (the initialisation too), compiled side by side before the first step
+        # (compile_concurrently); the calls then find them in jit's cache.
+        example = (abstract, sharding.shard_batch(sampler.batch(start), mesh), norm,
+                   sharding.replicate(np.float32(0.0), mesh))
+        jobs = {b: (_cached_step(c, model, tx, mesh), example) for b, c in enumerate(configs)}
+        # The validators share one program or not; each compiles once.
+        jobs.update({("val", id(v.step_fn)): (v.step_fn, (abstract["ema_params"], v.batches[0], norm, v.key))
+                     for v in validators.values() if v.batches})
+        if init_fn is not None:
+            jobs["init"] = (init_fn, ())
+        compile_concurrently(jobs)
+        phase("compile")
+    if init_fn is not None:
+        state = jax.block_until_ready(init_fn())
+        phase("state")
     if is_main:
         checkpoints.check_or_write_split(ckpt_dir, sampler.length.shape[0], val_ids, resuming=latest is not None)
         # Rewritten on resume too (e.g. a longer num_steps), with the run's original norm stats.
         checkpoints.write_sidecars(ckpt_dir, config, norm_stats)
-    norm = sharding.replicate({k: jnp.asarray(v) for k, v in norm_stats.items()}, mesh)
-    # One compiled step per spec size bucket (augment.size_buckets; a single one by default), chosen per
-    # step from (seed, step): the same on every host and after a resume. Compiled when first drawn.
-    configs, probs = bucket_configs(config)
-    step_fns: dict = {}
 
     def step_fn_for(step):
         """(compiled step of this step's bucket, whether this run calls it for the first time)."""

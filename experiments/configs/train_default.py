@@ -25,6 +25,9 @@ def get_config() -> ml_collections.ConfigDict:
     c.tensorboard = True
     c.progress_bar = True
     c.donate_state = True
+    # Compile every train step (one per size bucket) and the validation program side by side before the first
+    # step (coil_jax.train.loop.compile_concurrently); False: each compiles when first called.
+    c.precompile = True
 
     # Held-out validation (coil_jax/train/validate.py): floor(val_fraction * episodes) whole episodes never
     # trained on; every val_every steps, the EMA policy's loss and sampled-chunk errors on val_batches
