@@ -17,7 +17,7 @@ if ls .whl/*.whl >/dev/null 2>&1; then
 else
   export PYTHONPATH=$PWD
 fi
-export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-/tmp/coil_xla}
+export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-$PWD/runs/xla}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1; cat "$OUT/gpu.txt"
 timeout "$TCB" python3 -m benchmarks.bench_collect --batch-sizes=2048 --config=experiments/configs/collect_gpu.py \
   --loop-shards="$LOOP" --out="$OUT/bench_collect.json" 2>&1 | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/bench_collect.log"

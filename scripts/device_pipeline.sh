@@ -40,9 +40,10 @@ if ls .whl/*.whl >/dev/null 2>&1; then
 else
   export PYTHONPATH=$PWD
 fi
-# One compilation cache with scripts/device_bench.sh: on a warm machine the bench call's collection program
-# (the same 2,048-env shape) serves the pipeline's first shard, ~100-150 s of compiling otherwise.
-export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-/tmp/coil_xla}
+# One compilation cache with scripts/device_bench.sh, under the repository (an ignored path the machine keeps
+# between calls while it stays warm): the bench call's collection program (the same 2,048-env shape) then
+# serves the pipeline's first shard, 130-150+ s of compiling otherwise.
+export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-$PWD/runs/xla}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
 if has collect; then
