@@ -392,6 +392,29 @@ def test_training_with_size_buckets_resumes_exactly(data_dir, tmp_path):
     assert _max_diff(jax.device_get(ref["state"]["params"]), jax.device_get(out["state"]["params"])) == 0.0
 
 
+def test_precompile_leaves_nothing_to_compile_in_the_loop(data_dir, tmp_path, caplog):
+    """With precompile, the loop's calls of the train steps (two buckets), the validation program and the
+    initialisation are served by jit's cache: XLA compiles (or loads from the persistent cache) none of
+    them after the 'compile' phase. optim.b1 makes these programs this test's own."""
+    cfg = tiny_config(data_dir, **{"augment.h_buckets": (3, 6), "num_steps": 6, "val_fraction": 0.25,
+                                   "val_every": 3, "val_batches": 1, "fit_batches": 1, "start_batches": 1,
+                                   "optim.b1": 0.85})
+    caplog.set_level(logging.DEBUG)
+    with jax.log_compiles(True):
+        out = loop.train(cfg, str(tmp_path / "run"))
+    msgs = [r.getMessage() for r in caplog.records]
+    mark = next(i for i, m in enumerate(msgs) if m.startswith("start-up: compile"))
+    ours = ("jit(step_fn)", "jit(fn)", "jit(init)")  # train step, validation program, initialisation
+
+    def compiled(ms):
+        return [m for m in ms if m.startswith("Finished XLA compilation of") and m.split()[4] in ours]
+
+    before = {m.split()[4] for m in compiled(msgs[:mark])}
+    assert before == set(ours), before
+    assert compiled(msgs[mark:]) == []
+    assert len(out["val_history"]) == 2 and len(out["history"]) == 6
+
+
 _COMPILES: list = []
 jax.monitoring.register_event_duration_secs_listener(
     lambda name, secs, **_: _COMPILES.append(name) if name == "/jax/core/compile/backend_compile_duration" else None)
