@@ -452,10 +452,14 @@ class Collector:
     def _prefetch_scenes(self, shard_index: int) -> None:
         """Samples shard `shard_index`'s scenes on a host thread while the device runs the current shard
         (deterministic in (seed, shard): the same data as sampling it when it is needed)."""
-        if "_pool" not in self.__dict__:
+        self._pending = (shard_index, self._thread("_pool", "coil-scenes").submit(self._host_scenes, shard_index))
+
+    def _thread(self, attr: str, name: str):
+        """The one-worker host thread kept in `attr` (started on first use, stopped by `close`)."""
+        if attr not in self.__dict__:
             from concurrent.futures import ThreadPoolExecutor
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="coil-scenes")
-        self._pending = (shard_index, self._pool.submit(self._host_scenes, shard_index))
+            setattr(self, attr, ThreadPoolExecutor(1, thread_name_prefix=name))
+        return self.__dict__[attr]
 
     def rollout_inputs(self, shard_index: int, scenes: tuple | None = None):
         """(SceneParams, scene fields (numpy), reset state, labels, rollout key) of one shard: the arguments of
@@ -484,10 +488,7 @@ class Collector:
         t0 = time.perf_counter()
         params, scene, t_sample = self._take_scenes(shard_index)
         t_wait = time.perf_counter() - t0
-        if "_device" not in self.__dict__:
-            from concurrent.futures import ThreadPoolExecutor
-            self._device = ThreadPoolExecutor(1, thread_name_prefix="coil-device")
-        future = self._device.submit(self._device_work, shard_index, params, scene)
+        future = self._thread("_device", "coil-device").submit(self._device_work, shard_index, params, scene)
         if prefetch_next:
             self._prefetch_scenes(shard_index + 1)
         return {"future": future, "params": params, "time": {"scenes_wait": t_wait, "scenes_sample": t_sample}}
