@@ -20,7 +20,8 @@ NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
 STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)
 WU=${WU:-200}            # warm-up steps
 VE=${VE:-1000}           # validation every (the first compiles its programs for over a minute)
-CE=${CE:-250}            # checkpoint every
+CE=${CE:-1000}           # checkpoint every (a timeout's SIGTERM checkpoints the last step anyway; on the H200 in
+                         # session 34 each save of the 1.35 GB state cost ~2.4 s of training: 11% at CE=250)
 T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped
 TOT=${TOT:-585}          # s since start by which everything ends
 EP=${EP:-100}            # evaluation episodes per granularity
@@ -28,6 +29,14 @@ NENV=${NENV:-100}        # evaluation envs per compiled batch
 GR=${GR:-dense_real}     # evaluation granularity
 TASKS=${TASKS:-pick_place}
 EXTRA=${EXTRA:-}         # extra training overrides
+# One compiled training program (every spec padded to H_max x K_max) and no up-front compile: on the H200 in
+# session 34 this started training in 80 s (data 13.5 s, sampler 5.3 s, state 14.9 s from the cache, first step
+# 46.5 s) and then ran ~12 steps/s, while train_gpu.py's four size buckets plus initialisation and validation,
+# compiled side by side (config.precompile), had not finished compiling after 280 s. The buckets' faster steps (an
+# H100: 2,300 samples/s in s32's loop against 1,373 padded in s6's bench) pay for their compiles in
+# longer runs; FAST_START=0 keeps train_gpu.py as it is.
+FAST_START=${FAST_START:-1}
+[ "$FAST_START" = 1 ] && EXTRA="--config.augment.h_buckets=() --config.augment.k_buckets=() --config.precompile=False $EXTRA"
 W=${W:-/tmp/coil}
 STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval run (comma-separated)
 has() { [[ ",$STAGES," == *",$1,"* ]]; }

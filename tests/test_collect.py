@@ -191,6 +191,7 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
         assert a["qpos"].shape == (len(a["length"]), col.T, col.env.mj_model.nq) and a["qpos"].dtype == np.float32
         assert all(ds.SCENE_PREFIX + k in a for k in ds.SCENE_ROW_FIELDS)
     del writer
+    _check_summary(str(tmp_path), d)
     # The observation settings an evaluation of a policy trained on this data must use.
     obs = ds.observation_settings(d.metadata)
     assert obs == {"camera_width": col.cfg.camera_width, "camera_height": col.cfg.camera_height,
@@ -220,6 +221,36 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
 
         frames = iio.imread(out)
         assert frames.shape == (2, 90, 160, 3) and frames[0].std() > 10
+
+
+def _check_summary(root, d):
+    """The dataset summary (which leaves the clouds on disk) against the same figures computed here from every
+    field of every episode, frame by frame."""
+    from coil_jax.data import summary
+
+    s = summary.summarize(root)
+    a = d.load_all()
+    names = d.metadata["asset_names"]
+    assert s["episodes"] == len(a["length"]) == d.num_episodes
+    assert s["per_primitive"] == {p: int(np.sum(a["primitive"] == i)) for i, p in enumerate(summary.PRIMITIVES)
+                                  if np.any(a["primitive"] == i)}
+    seen = {}
+    for row in a["asset_kind"]:
+        for k in row[row >= 0]:
+            seen[names[k]] = seen.get(names[k], 0) + 1
+    assert s["objects_seen"] == seen
+    assert s["length"] == {"min": int(a["length"].min()), "mean": pytest.approx(float(a["length"].mean())),
+                           "max": int(a["length"].max())}
+    frames = [(e, t) for e in range(len(a["length"])) for t in range(int(a["length"][e]))]
+    vis = np.stack([a["visibility"][e, t] for e, t in frames]).astype(np.float64)  # [F, M, C]
+    assert s["visibility_per_camera"] == pytest.approx(vis.mean((0, 1)), abs=6e-4)  # rounded to 3 places
+    assert s["visible_in_any_camera"] == pytest.approx(vis.max(-1).mean(), abs=6e-4)
+    pts = np.mean([a["points_mask"][e, t].mean() for e, t in frames])
+    assert s["points_valid_fraction"] == pytest.approx(pts, abs=6e-4)
+    kept = {p: sum(int(sh["info"]["success"].get(p, 0)) for sh in d.shards) for p in summary.PRIMITIVES}
+    assert {p: v["kept"] for p, v in s["success"].items()} == kept and sum(kept.values()) == d.num_episodes
+    text = summary.format_summary(s)
+    assert f"{d.num_episodes} episodes" in text and "objects seen" in text
 
 
 def test_resume_real_generator_equals_uninterrupted(col, made, tmp_path):

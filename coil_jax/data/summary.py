@@ -32,7 +32,7 @@ def summarize(root: str) -> dict:
     frames = 0
     pts_valid = 0.0
     for i in range(len(d.shards)):
-        a = d.load_shard(i)
+        a = d.load_shard(i, mmap=("points",))  # the clouds are not summarized: left on disk
         per_prim.update(PRIMITIVES[p] for p in a["primitive"])
         for row in a["asset_kind"]:
             kinds.update((names[k] if 0 <= k < len(names) else str(k)) for k in row if k >= 0)
