@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -416,8 +417,16 @@ def test_precompile_leaves_nothing_to_compile_in_the_loop(data_dir, tmp_path, ca
 
 
 _COMPILES: list = []
-jax.monitoring.register_event_duration_secs_listener(
-    lambda name, secs, **_: _COMPILES.append(name) if name == "/jax/core/compile/backend_compile_duration" else None)
+_COMPILE_THREADS: list = []
+
+
+def _on_event(name, secs, **_):
+    if name == "/jax/core/compile/backend_compile_duration":
+        _COMPILES.append(name)
+        _COMPILE_THREADS.append(threading.get_ident())
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_event)
 
 
 def test_compile_concurrently_serves_the_later_calls():
@@ -433,6 +442,28 @@ def test_compile_concurrently_serves_the_later_calls():
     assert len(_COMPILES) == n  # jit found both programs: nothing compiled again
     g(x[:2], x)  # a new shape still compiles (the listener sees compiles)
     assert len(_COMPILES) > n
+
+
+def test_compile_workers_by_backend_and_serial_compiles_stay_in_the_calling_thread():
+    cfg = ml_collections.ConfigDict({"precompile_workers": 0})
+    assert loop.precompile_workers(cfg, "gpu") == 1 and loop.precompile_workers(cfg, "tpu") == 1
+    assert loop.precompile_workers(cfg, "cpu") is None  # one thread per program
+    assert loop.precompile_workers(ml_collections.ConfigDict(), "cpu") is None  # configs from before the key
+    cfg.precompile_workers = 3
+    assert loop.precompile_workers(cfg, "gpu") == 3
+    cfg.precompile_workers = -1
+    with pytest.raises(ValueError, match="precompile_workers"):
+        loop.precompile_workers(cfg, "cpu")
+    x = jnp.arange(6.0)
+    for workers, in_caller in ((1, True), (2, False)):
+        jobs = {i: (jax.jit(lambda a, i=i: jnp.sin(a) + i + 10 * workers), (x,)) for i in range(2)}
+        n = len(_COMPILE_THREADS)
+        out = loop.compile_concurrently(jobs, workers)
+        threads = _COMPILE_THREADS[n:]
+        assert len(threads) == 2
+        assert all(t == threading.get_ident() for t in threads) == in_caller
+        for i in range(2):
+            np.testing.assert_allclose(np.asarray(out[i](x)), np.sin(np.arange(6.0)) + i + 10 * workers, rtol=1e-6)
 
 
 def test_select_frames_fixed_for_ablation():

@@ -139,16 +139,34 @@ def _cached_step(config, model, tx, mesh):
 def compile_concurrently(jobs: dict, workers: int | None = None) -> dict:
     """{name: (jitted fn, example args)} -> {name: the fn compiled ahead of time for those args' shapes}.
 
-    The programs are traced one after another (tracing holds the GIL) and compiled side by side in threads
-    (XLA compiles outside it): the spec size buckets' train steps and the validation program build
-    together at start-up, instead of each stalling the loop when first drawn (on an H100 a train step of
-    the gpu preset compiles for ~100 s). They are the programs a call with arguments of these shapes and
-    shardings builds, so jit's own caches (and the persistent one) serve the later calls.
+    The programs are traced one after another (tracing holds the GIL) and compiled side by side in up to
+    `workers` threads (None: one per program; XLA compiles outside the GIL): the spec size buckets' train
+    steps and the validation program build together at start-up, instead of each stalling the loop when
+    first drawn (on an H100 a train step of the gpu preset compiles for ~100 s). They are the programs a call
+    with arguments of these shapes and shardings builds, so jit's own caches (and the persistent one) serve
+    the later calls. workers=1 compiles them in turn, in the calling thread.
     """
     lowered = {name: fn.lower(*args) for name, (fn, args) in jobs.items()}
+    if workers == 1:
+        return {name: low.compile() for name, low in lowered.items()}
     with ThreadPoolExecutor(max_workers=workers or max(1, len(lowered))) as pool:
         futures = {name: pool.submit(low.compile) for name, low in lowered.items()}
         return {name: f.result() for name, f in futures.items()}
+
+
+def precompile_workers(config, backend: str | None = None) -> int | None:
+    """Threads for compile_concurrently (config.precompile_workers; 0 or unset = by backend): one on a GPU or
+    TPU, where XLA's autotuner times candidate kernels on the device, so compiles side by side disturb each
+    other's timings (and may pick slower kernels): on an H200 (session 34) four compiling threads logged
+    "Delay kernel timed out" and the six programs took at least as long together as one after another
+    would. None (one per program) on the CPU, whose compiles are host work (1.06x, 2 cores, session 33)."""
+    n = int(config.get("precompile_workers", 0) or 0)
+    if n < 0:
+        raise ValueError(f"config.precompile_workers = {n}: expected >= 0 (0 = one on a GPU or TPU, one per "
+                         "program on the CPU)")
+    if n:
+        return n
+    return None if (backend or jax.default_backend()) == "cpu" else 1
 
 
 def bucket_configs(config) -> tuple[list, list[float]]:
@@ -306,8 +324,8 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     configs, probs = bucket_configs(config)
     step_fns: dict = {}
     if config.get("precompile", True):
-        # Every program this run calls (the initialisation too), compiled side by side before the first step
-        # (compile_concurrently); the calls then find them in jit's cache.
+        # Every program this run calls (the initialisation too), compiled before the first step, side by side on
+        # the CPU, in turn on a GPU (precompile_workers); the calls then find them in jit's cache.
         example = (abstract, sharding.shard_batch(sampler.batch(start), mesh), norm,
                    sharding.replicate(np.float32(0.0), mesh))
         jobs = {b: (_cached_step(c, model, tx, mesh), example) for b, c in enumerate(configs)}
@@ -316,7 +334,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                      for v in validators.values() if v.batches})
         if init_fn is not None:
             jobs["init"] = (init_fn, ())
-        compile_concurrently(jobs)
+        compile_concurrently(jobs, precompile_workers(config))
         phase("compile")
     if init_fn is not None:
         state = jax.block_until_ready(init_fn())

@@ -25,9 +25,12 @@ def get_config() -> ml_collections.ConfigDict:
     c.tensorboard = True
     c.progress_bar = True
     c.donate_state = True
-    # Compile every train step (one per size bucket) and the validation program side by side before the first
-    # step (coil_jax.train.loop.compile_concurrently); False: each compiles when first called.
+    # Compile every train step (one per size bucket), the initialisation and the validation program before the
+    # first step (coil_jax.train.loop.compile_concurrently); False: each compiles when first called.
     c.precompile = True
+    # Threads for those compiles: 0 = one on a GPU or TPU (the autotuner times kernels on the device), one per
+    # program on the CPU (coil_jax.train.loop.precompile_workers).
+    c.precompile_workers = 0
 
     # Held-out validation (coil_jax/train/validate.py): floor(val_fraction * episodes) whole episodes never
     # trained on; every val_every steps, the EMA policy's loss and sampled-chunk errors on val_batches
