@@ -119,11 +119,25 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
 
         loop = {"shards": loop_shards}
         for name, prepare in (("serial", None), ("ahead", col.prepare_shard)):  # side by side, same shards
+            made_s = []
+
+            def make(i):
+                t = time.perf_counter()
+                r = col.make_shard(i)
+                made_s.append(time.perf_counter() - t)
+                return r
+
             with tempfile.TemporaryDirectory() as tmp:
                 t = time.perf_counter()
-                ds.write_shards(tmp, col.metadata(), loop_shards, col.make_shard, prepare=prepare)
+                ds.write_shards(tmp, col.metadata(), loop_shards, make, prepare=prepare)
                 t_loop = time.perf_counter() - t
-                loop[name] = {"s": t_loop, "episodes_per_s": ds.Dataset(tmp).num_episodes / t_loop}
+                d = ds.Dataset(tmp)
+                # Where a shard's time goes on the host: waiting for the device thread, copying the outputs,
+                # selecting and converting the kept episodes, and the rest of the loop (mostly writing).
+                per = {k: float(np.mean([sh["info"]["time_s"][k] for sh in d.shards]))
+                       for k in ("wait", "copy", "select")}
+                per["write_and_rest"] = (t_loop - sum(made_s)) / loop_shards
+                loop[name] = {"s": t_loop, "episodes_per_s": d.num_episodes / t_loop, "per_shard_s": per}
     steps = E * col.T
     return {"batch": E, "device": jax.devices()[0].device_kind, "num_devices": n_dev, "T": int(col.T),
             "repeats": repeats, "compile_collect_s": compile_collect,
@@ -199,6 +213,13 @@ def main():
           "behind the previous shard's rollout); dispatch = share of the rollout's time its call took to return "
           "(the device thread's, coil_jax.data.collect.Collector.start_shard); loop ep/s = kept ep/s of --loop-shards shards through the collection "
           "loop (one shard ahead, writing included), serial = the same one shard at a time")
+    for r in rows:
+        for name in ("ahead", "serial") if "loop" in r else ():
+            per = r["loop"][name]["per_shard_s"]
+            print(f"loop {name:>6} ({r['variant']}, {r['batch']} envs), host s per shard: "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in per.items())
+                  + " (wait: for the device thread; copy: the outputs to the host; select: the kept episodes' "
+                    "conversion; write_and_rest: the loop's time outside make_shard)")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

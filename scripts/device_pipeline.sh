@@ -14,7 +14,7 @@
 # checkpoint (same STEPS: the LR schedule's length) and evaluates it.
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
-TC=${TC:-240}            # s of collection (the first 2,048-env shard compiles for 130 s on an H100, over 150 s on an H200)
+TC=${TC:-240}            # s of collection (the first 2,048-env shard: 130 s on an H100 in s32, over 150 s and 82 s on H200s in s33 and s34)
 NE=${NE:-2048}           # envs per collection shard
 NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
 STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)

@@ -8,6 +8,7 @@ One Collector (one compile) is shared by the whole module; its shards are comput
 import dataclasses
 import os
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -307,6 +308,7 @@ def test_the_rollout_is_called_from_the_device_thread(col, shard0, monkeypatch):
     def rollout(*args):
         seen["thread"] = threading.current_thread().name
         seen["released"] = release.wait(timeout=120)  # False if start_shard waited for this call
+        time.sleep(0.5)  # device work that finish_shard must wait for ('wait')
         return real(*args)
 
     monkeypatch.setattr(col, "_rollout", rollout)
@@ -314,7 +316,9 @@ def test_the_rollout_is_called_from_the_device_thread(col, shard0, monkeypatch):
     release.set()
     out = col.finish_shard(started)
     assert seen == {"thread": seen["thread"], "released": True} and seen["thread"].startswith("coil-device")
-    assert 0.0 <= out["_time"]["dispatch"] <= out["_time"]["rollout"]
+    t = out["_time"]
+    assert 0.0 <= t["dispatch"] <= t["rollout"]
+    assert 0.5 <= t["wait"] and 0.0 <= t["copy"] <= t["rollout"]
     for k in ("success", "points", "keypoints", "actions"):
         np.testing.assert_array_equal(out[k], shard0[k], err_msg=k)
 

@@ -507,16 +507,20 @@ class Collector:
         """Host numpy outputs (all attempts) and timing of a `start_shard`. 'reset': the scene sampling this
         shard waited for ('scenes_wait'; the scenes took 'scenes_sample' s, on the prefetch thread unless it
         is the first shard) and the reset; 'rollout': from the rollout's call until the outputs are on the
-        host (behind a shard started before it, if any); 'dispatch': the part of it the call took to return."""
+        host (behind a shard started before it, if any); 'dispatch': the part of it the call took to return;
+        'wait': how long this call waited for the device thread, 'copy': then the outputs' copy to the host."""
+        t0 = time.perf_counter()
         out, scene_fields, t1, t_dev = started["future"].result()
+        t_wait = time.perf_counter() - t0
         out = jax.tree_util.tree_map(np.asarray, out)
+        t_copy = time.perf_counter() - t0 - t_wait
         params = started["params"]
         out["asset_kind"] = np.asarray(params.asset_kind, np.int32)
         out["seed"] = np.asarray(params.seed, np.int64)
         out["scene_fields"] = scene_fields
         t = started["time"]
         out["_time"] = {**t, "reset": t["scenes_wait"] + t_dev["reset"], "dispatch": t_dev["dispatch"],
-                        "rollout": time.perf_counter() - t1}
+                        "rollout": time.perf_counter() - t1, "wait": t_wait, "copy": t_copy}
         return out
 
     def run_shard(self, shard_index: int, prefetch_next: bool = True) -> dict:
@@ -535,6 +539,7 @@ class Collector:
         """(arrays of the successful episodes in the dataset schema, info with success counts per primitive)."""
         started = self.__dict__.get("_started", {}).pop(shard_index, None)
         out = self.finish_shard(started if started is not None else self.start_shard(shard_index))
+        t0 = time.perf_counter()
         ok = out["success"]
         keep = np.nonzero(ok)[0]
         arrays = {
@@ -556,7 +561,8 @@ class Collector:
             "qpos": out["qpos"][keep].astype(np.float32),
             **{ds.SCENE_PREFIX + k: out["scene_fields"][k][keep].astype(np.float32) for k in ds.SCENE_ROW_FIELDS},
         }
-        info = {"attempts": {}, "success": {}, "time_s": out["_time"],
+        # 'select': the host's selection and conversion of the kept episodes (the shard's copy: 'copy')
+        info = {"attempts": {}, "success": {}, "time_s": {**out["_time"], "select": time.perf_counter() - t0},
                 "failures": {k: int(np.sum(~np.asarray(v, bool))) for k, v in out["why"].items()
                              if np.asarray(v).dtype == bool}}
         for p, name in enumerate(("random_6dof", "tool_use")):
