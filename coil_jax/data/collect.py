@@ -501,7 +501,10 @@ class Collector:
         _, scene_fields, state, lab, k_roll = self.rollout_inputs(shard_index, (params, scene))
         t1 = time.perf_counter()
         out = self._rollout(state, lab, k_roll)
-        return out, scene_fields, t1, {"reset": t1 - t0, "dispatch": time.perf_counter() - t1}
+        t_dispatch = time.perf_counter() - t1
+        # Done here, not in finish_shard's copy: its 'wait' is then the device's work, 'copy' the transfer alone.
+        jax.block_until_ready(out)
+        return out, scene_fields, t1, {"reset": t1 - t0, "dispatch": t_dispatch}
 
     def finish_shard(self, started: dict) -> dict:
         """Host numpy outputs (all attempts) and timing of a `start_shard`. 'reset': the scene sampling this
