@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from benchmarks.bench_train import identity_norm, random_batch
+from benchmarks.bench_train import _median_time, identity_norm, random_batch
 from coil_jax.policy.model import COILPolicy
 from coil_jax.train import loop, optim, sharding
 from experiments.configs import train_default, train_gpu
@@ -75,17 +75,14 @@ def main():
         compile_s = time.perf_counter() - t0
         step_ms = []
         for i in range(len(part)):
-            s = jax.tree.map(jnp.copy, state)
-            for _ in range(2):  # warm-up
-                s, m = compiled[i](s, batch, norm, lr)
-            jax.block_until_ready(s)
-            times = []
-            for _ in range(a.steps):
-                t = time.perf_counter()
-                s, m = compiled[i](s, batch, norm, lr)
-                jax.block_until_ready(s)
-                times.append(time.perf_counter() - t)
-            step_ms.append(1e3 * float(np.median(times)))
+            box = [jax.tree.map(jnp.copy, state)]
+
+            def call(fn=compiled[i]):  # threads the (donated) state through the timed steps
+                box[0], _ = fn(box[0], batch, norm, lr)
+                return box[0]
+
+            _median_time(call, 2)  # warm-up
+            step_ms.append(1e3 * _median_time(call, a.steps))
         rows.append({"variant": label, "workers": workers, "programs": len(part), "compile_s": compile_s,
                      "step_ms": step_ms})
         print(f"{label}: {len(part)} programs compiled in {compile_s:.1f} s; steps "

@@ -157,9 +157,10 @@ def compile_concurrently(jobs: dict, workers: int | None = None) -> dict:
 def precompile_workers(config, backend: str | None = None) -> int | None:
     """Threads for compile_concurrently (config.precompile_workers; 0 or unset = by backend): one on a GPU or
     TPU, where XLA's autotuner times candidate kernels on the device, so compiles side by side disturb each
-    other's timings (and may pick slower kernels): on an H200 (session 34) four compiling threads logged
-    "Delay kernel timed out" and the six programs took at least as long together as one after another
-    would. None (one per program) on the CPU, whose compiles are host work (1.06x, 2 cores, session 33)."""
+    other's timings (and may pick slower kernels): on an H200 (session 34) three compiling threads logged
+    "Delay kernel timed out" and the six programs had not finished after 281 s, about what one after another
+    takes at ~47 s a program (an estimate, not a side-by-side run). None (one per program) on the CPU, whose
+    compiles are host work (1.06x, 2 cores, session 33)."""
     n = int(config.get("precompile_workers", 0) or 0)
     if n < 0:
         raise ValueError(f"config.precompile_workers = {n}: expected >= 0 (0 = one on a GPU or TPU, one per "
@@ -241,7 +242,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
     timings: seconds of the start-up phases ('load': dataset, config and split; 'sampler': the sampler and
       validators; 'compile': the initialisation, every train step (one per size bucket) and the validation
-      program, compiled side by side (config.precompile); 'state': statistics and initialisation, after
+      program, compiled before the first step (config.precompile, precompile_workers); 'state': statistics and initialisation, after
       'compile', or the restore, before it; 'first_step': the first step, its compilation included without
       precompile) and 'validation' (every validation pass, the first one compiling). Logged at
       INFO ('coil_jax' logger), with one line per logged step when the progress bar is off.
