@@ -43,7 +43,7 @@ def default_config() -> ml_collections.ConfigDict:
     # at 0.18x the reference, 32 / 16 at 0.31x with the same resting-object drift and no NaN; 24 / 12 let
     # resting objects slide (41 mm). nefc (set by max_contact_points) dominates. With the parked slots
     # floating out of the way (franka_scene.scene.SceneConfig.parking) the nearest 8 pairs per collision
-    # function cover every real contact of a 5-object scene, so 16 -> 8 (README, bench-sim).
+    # function cover every real contact of a 5-object scene, so 16 -> 8 (docs/RESULTS.md, bench-sim).
     c.solver.max_contact_points = 32
     c.solver.max_geom_pairs = 8
 

@@ -10,8 +10,8 @@ on a CPU, so what each variant removes shows up at a scale where the full method
     python -m experiments.ablate --config=experiments/configs/ablate_demos.py \
         [--config.variants="('full','no_flow_randomization')"]
 
-~1 h of training per variant on 2 cores (4,000 steps of batch 32). The `full` variant is the README's
-section-6 run (same data, config and seed): a copy of (or link to) its workdir at <workdir>/full is
+~1 h of training per variant on 2 cores (4,000 steps of batch 32). The `full` variant is docs/RESULTS.md's
+session 14 run (same data, config and seed): a copy of (or link to) its workdir at <workdir>/full is
 reused.
 """
 import ml_collections

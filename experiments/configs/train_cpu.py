@@ -3,7 +3,7 @@ one): 4x wider, for specs up to Medium (H <= 16, K <= 12: the Sparse and Medium 
 
     python -m experiments.train --config=experiments/configs/train_cpu.py --config.data_dir=data/cpu_medium
 
-Session 10, 2-core CPU, data/cpu_medium (685 episodes): see the README, section 4.
+Session 10, 2-core CPU, data/cpu_medium (685 episodes): see docs/RESULTS.md, section 6.
 """
 import ml_collections
 
