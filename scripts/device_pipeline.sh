@@ -37,6 +37,14 @@ EXTRA=${EXTRA:-}         # extra training overrides
 # longer runs; FAST_START=0 keeps train_gpu.py as it is.
 FAST_START=${FAST_START:-1}
 [ "$FAST_START" = 1 ] && EXTRA="--config.augment.h_buckets=() --config.augment.k_buckets=() --config.precompile=False $EXTRA"
+# Training specs up to H x K (augment.h_max x augment.k_max; 32x32 = train_gpu.py's whole range). 16x12 covers
+# Sparse (5 x 5) and Medium (8 x 12), not Dense: with one padded program the GPU preset's step then counts 12.6
+# against 52.7 model GFLOP per sample (jaxpr count, session 35); on the 2-core CPU, side by side at batch 4, a
+# step took 1.24 s against 2.70-3.24 s (2.2-2.6x; benchmarks/results/bench_train_cpu_s35_spec_max.json), not yet
+# timed on a GPU. Evaluate such a policy with GR=medium or GR=sparse (the evaluator refuses specs beyond its training).
+SPEC_MAX=${SPEC_MAX:-32x32}
+[[ "$SPEC_MAX" =~ ^([0-9]+)x([0-9]+)$ ]] || { echo "SPEC_MAX must be HxK, e.g. 16x12; got '$SPEC_MAX'" >&2; exit 2; }
+[ "$SPEC_MAX" != 32x32 ] && EXTRA="--config.augment.h_max=${BASH_REMATCH[1]} --config.augment.k_max=${BASH_REMATCH[2]} $EXTRA"
 W=${W:-/tmp/coil}
 STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval run (comma-separated)
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
@@ -64,12 +72,12 @@ tail -n 8 "$OUT/collect.log"
 python3 -m experiments.dataset_summary "$W/data" > "$OUT/summary.txt" 2>&1; tail -n 30 "$OUT/summary.txt"
 fi
 if has train; then
-echo "[$(($(date +%s)-t0))s] train"
+echo "[$(($(date +%s)-t0))s] train, overrides: $EXTRA" | tee "$OUT/train.log"
 # shellcheck disable=SC2086
 timeout -k 10 "$(left "$T_TRAIN_END")" python3 -m experiments.train --config=experiments/configs/train_gpu.py \
   --config.data_dir="$W/data" --config.workdir="$W/run" --config.num_steps="$STEPS" \
   --config.optim.warmup_steps="$WU" --config.val_every="$VE" --config.checkpoint_every="$CE" \
-  --config.progress_bar=False $EXTRA > "$OUT/train.log" 2>&1
+  --config.progress_bar=False $EXTRA >> "$OUT/train.log" 2>&1
 tail -n 25 "$OUT/train.log"
 ls "$W/run/checkpoints" 2>&1 | tee -a "$OUT/train.log"
 # the TensorBoard scalars (loss, learning rate, gradient norm, throughput), newest file only

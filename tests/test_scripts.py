@@ -1,0 +1,51 @@
+"""scripts/device_pipeline.sh: the training overrides it assembles and its input checks, with a stand-in
+`python3` on PATH that records its arguments (no GPU, nothing trained)."""
+import os
+import pathlib
+import subprocess
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "device_pipeline.sh"
+
+
+def _run(tmp_path, **env):
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    log = tmp_path / "calls.txt"
+    fake = bin_dir / "python3"
+    fake.write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" "$*" >> "{log}"\n')
+    fake.chmod(0o755)
+    full = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "OUT": str(tmp_path / "out"),
+            "W": str(tmp_path / "w"), "STAGES": "train", **env}
+    proc = subprocess.run(["bash", str(SCRIPT)], cwd=tmp_path, env=full, capture_output=True, text=True,
+                          timeout=60)
+    calls = log.read_text().splitlines() if log.exists() else []
+    return proc, [c for c in calls if "experiments.train" in c]
+
+
+def test_spec_max_becomes_the_augmentation_maxima(tmp_path):
+    proc, train = _run(tmp_path, SPEC_MAX="16x12", EXTRA="--config.model.spec_offsets=True")
+    assert proc.returncode == 0, proc.stderr
+    assert len(train) == 1
+    args = train[0].split()
+    assert "--config.augment.h_max=16" in args and "--config.augment.k_max=12" in args
+    # FAST_START's padded program and the user's EXTRA stay, the user's last (so it can override either)
+    assert "--config.augment.h_buckets=()" in args and "--config.precompile=False" in args
+    assert args[-1] == "--config.model.spec_offsets=True"
+    assert "overrides: --config.augment.h_max=16" in (tmp_path / "out" / "train.log").read_text()
+
+
+def test_the_default_spec_range_adds_no_maxima(tmp_path):
+    proc, train = _run(tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert len(train) == 1 and "h_max" not in train[0] and "k_max" not in train[0]
+
+
+@pytest.mark.parametrize("bad", ["16", "16x", "x12", "16 x 12", "a6x12"])
+def test_a_malformed_spec_max_stops_before_anything_runs(tmp_path, bad):
+    proc, train = _run(tmp_path, SPEC_MAX=bad)
+    assert proc.returncode == 2
+    assert "SPEC_MAX must be HxK" in proc.stderr and repr(bad)[1:-1] in proc.stderr
+    assert train == [] and not (tmp_path / "out").exists()
