@@ -26,7 +26,7 @@ T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped
 TOT=${TOT:-585}          # s since start by which everything ends
 EP=${EP:-100}            # evaluation episodes per granularity
 NENV=${NENV:-100}        # evaluation envs per compiled batch
-GR=${GR:-dense_real}     # evaluation granularity
+GR=${GR:-}               # evaluation granularity (default: dense_real; medium where SPEC_MAX is not 32x32)
 TASKS=${TASKS:-pick_place}
 EXTRA=${EXTRA:-}         # extra training overrides
 # One compiled training program (every spec padded to H_max x K_max) and no up-front compile: on the H200 in
@@ -41,10 +41,12 @@ FAST_START=${FAST_START:-1}
 # Sparse (5 x 5) and Medium (8 x 12), not Dense: with one padded program the GPU preset's step then counts 12.6
 # against 52.7 model GFLOP per sample (jaxpr count, session 35); on the 2-core CPU, side by side at batch 4, a
 # step took 1.24 s against 2.70-3.24 s (2.2-2.6x; benchmarks/results/bench_train_cpu_s35_spec_max.json), not yet
-# timed on a GPU. Evaluate such a policy with GR=medium or GR=sparse (the evaluator refuses specs beyond its training).
+# timed on a GPU. Such a policy is evaluated at GR=medium unless GR says otherwise (the evaluator refuses specs
+# beyond its training, so Dense would fail the call's last stage).
 SPEC_MAX=${SPEC_MAX:-32x32}
 [[ "$SPEC_MAX" =~ ^([0-9]+)x([0-9]+)$ ]] || { echo "SPEC_MAX must be HxK, e.g. 16x12; got '$SPEC_MAX'" >&2; exit 2; }
 [ "$SPEC_MAX" != 32x32 ] && EXTRA="--config.augment.h_max=${BASH_REMATCH[1]} --config.augment.k_max=${BASH_REMATCH[2]} $EXTRA"
+[ -z "$GR" ] && { [ "$SPEC_MAX" = 32x32 ] && GR=dense_real || GR=medium; }
 W=${W:-/tmp/coil}
 STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval run (comma-separated)
 has() { [[ ",$STAGES," == *",$1,"* ]]; }

@@ -22,7 +22,7 @@ def _run(tmp_path, **env):
     proc = subprocess.run(["bash", str(SCRIPT)], cwd=tmp_path, env=full, capture_output=True, text=True,
                           timeout=60)
     calls = log.read_text().splitlines() if log.exists() else []
-    return proc, [c for c in calls if "experiments.train" in c]
+    return proc, [c for c in calls if "experiments.train" in c or "experiments.evaluate" in c]
 
 
 def test_spec_max_becomes_the_augmentation_maxima(tmp_path):
@@ -49,3 +49,16 @@ def test_a_malformed_spec_max_stops_before_anything_runs(tmp_path, bad):
     assert proc.returncode == 2
     assert "SPEC_MAX must be HxK" in proc.stderr and repr(bad)[1:-1] in proc.stderr
     assert train == [] and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("spec_max, gr, expected", [
+    ("32x32", None, "dense_real"),   # the whole range: the script's Dense default
+    ("16x12", None, "medium"),       # Dense would be refused by the evaluator: Medium instead
+    ("16x12", "sparse", "sparse"),   # a granularity the user names is kept
+])
+def test_the_evaluation_granularity_follows_the_spec_range(tmp_path, spec_max, gr, expected):
+    env = {"SPEC_MAX": spec_max, "STAGES": "eval", **({"GR": gr} if gr else {})}
+    proc, calls = _run(tmp_path, **env)
+    assert proc.returncode == 0, proc.stderr
+    assert len(calls) == 1 and "experiments.evaluate" in calls[0]
+    assert f"--granularity={expected}" in calls[0].split()
