@@ -9,8 +9,9 @@ Each row is `python -m experiments.train` in a fresh process with an empty compi
 spec size buckets (4 in both presets) compiles a train step per bucket, the initialisation and the
 validation program: without precompile one by one, each when first called (the loop stalls at a bucket's
 first draw, wherever it falls); with it all before the first step, in turn (`precompile_workers=1`, the
-GPU's default) or in threads (`precompile_workers=16`, the CPU's default: XLA compiles outside the GIL, but
-on a GPU its autotuner times kernels on the device, where compiles side by side contend). The table gives
+GPU's default) or in threads (`precompile_workers=16`, at least one per program, as the CPU's default gives:
+XLA compiles outside the GIL, but on a GPU its autotuner times kernels on the device, where compiles side by
+side contend). The table gives
 the logged start-up phases (coil_jax.train.loop.train) and the wall time of the whole run, the number that
 a time-limited GPU call pays.
 

@@ -47,7 +47,7 @@ def test_the_default_spec_range_adds_no_maxima(tmp_path):
 def test_a_malformed_spec_max_stops_before_anything_runs(tmp_path, bad):
     proc, train = _run(tmp_path, SPEC_MAX=bad)
     assert proc.returncode == 2
-    assert "SPEC_MAX must be HxK" in proc.stderr and repr(bad)[1:-1] in proc.stderr
+    assert "SPEC_MAX must be HxK" in proc.stderr and f"'{bad}'" in proc.stderr
     assert train == [] and not (tmp_path / "out").exists()
 
 
