@@ -20,8 +20,9 @@ NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
 STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)
 WU=${WU:-200}            # warm-up steps
 VE=${VE:-1000}           # validation every (the first compiles its programs for over a minute)
-CE=${CE:-1000}           # checkpoint every (a timeout's SIGTERM checkpoints the last step anyway; on the H200 in
-                         # session 34 each save of the 1.35 GB state cost ~2.4 s of training: 11% at CE=250)
+CE=${CE:-2500}           # checkpoint every (a timeout's SIGTERM checkpoints the last step anyway, and a machine
+                         # taken back loses its disk with them; each save of the 1.35 GB state cost ~2.4 s on the
+                         # H200 in s34, 3-4 s on the H100 in s36: 7% of training at CE=1000, ~3% at 2500)
 T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped
 TOT=${TOT:-585}          # s since start by which everything ends
 EP=${EP:-100}            # evaluation episodes per granularity

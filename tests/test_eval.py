@@ -3,6 +3,7 @@
 The MJX tests compile one rollout program per task (~2 min each on a 2-core CPU the first time; the
 persistent compilation cache makes reruns fast)."""
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -225,12 +226,15 @@ def test_evaluate_table_reports_the_reached_gripped_and_lifted_rates():
     row = {"task": "pick_place", "granularity": "medium", "success_rate": 0.2, "ci95": (0.1, 0.3),
            "tracking_error": 0.031, "progress": 0.5, "progress_hold": 0.0, "n": 10,
            "parts_mean": {"object_reached": 0.9, "object_gripped": 0.8, "object_lifted": 0.7, "object_inside": 0.2}}
+    row["grasp_yaw"] = {"threshold_deg": 30.0, "closed": 9, "aligned": 4, "aligned_lifted": 3, "crossed": 5,
+                        "crossed_lifted": 1, "median_deg": 35.0}
     cols = format_table([row]).splitlines()[2].split()
-    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-4:] == ["90%", "80%", "70%", "10"]
+    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-6:] == ["90%", "80%", "70%", "3/4", "1/5", "10"]
     # results written before a diagnostic existed lack it: a dash, not a crash
-    assert format_table([{**row, "parts_mean": {}}]).splitlines()[2].split()[-4:-1] == ["-", "-", "-"]
-    assert format_table([{**row, "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7}}]).splitlines()[2].split()[
-        -4:-1] == ["90%", "-", "70%"]
+    old = {k: v for k, v in row.items() if k != "grasp_yaw"}
+    assert format_table([{**old, "parts_mean": {}}]).splitlines()[2].split()[-6:-1] == ["-"] * 5
+    assert format_table([{**old, "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7}}]).splitlines()[2].split()[
+        -6:-1] == ["90%", "-", "70%", "-", "-"]
 
 
 def test_kabsch_matches_an_independent_numpy_fit():
@@ -777,6 +781,14 @@ def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):
         np.testing.assert_array_equal(p["container_ok"], p["container_moved"] < 0.02)
         ok = np.asarray(r["oracle_success"])
         assert r["summary"]["parts_mean"]["container_ok"] == pytest.approx(p["container_ok"][ok].mean())
+        # the grasp yaw's split, counted here episode by episode
+        t, up = p["grasp_tilt"].astype(float)[ok], p["object_lifted"].astype(bool)[ok]
+        near = [i for i in range(len(t)) if not math.isnan(t[i])]
+        al = [i for i in near if t[i] < 30.0]
+        assert r["summary"]["grasp_yaw"] == {**r["summary"]["grasp_yaw"], "closed": len(near), "aligned": len(al),
+                                             "aligned_lifted": sum(bool(up[i]) for i in al),
+                                             "crossed": len(near) - len(al),
+                                             "crossed_lifted": sum(bool(up[i]) for i in near if i not in al)}
     # the table: paper Table 1's layout (methods x tasks x settings, successes / episodes), then the paper's
     table = logs[-1]
     lines = table.splitlines()

@@ -179,3 +179,28 @@ def test_wilson_errors_and_summary():
     assert s["successes"] == 3 and s["n"] == 4
     assert s["tracking_error"] == pytest.approx(0.02)  # the failed episode's 9.0 is excluded
     assert metrics.summarize([False, False], [1.0, 2.0])["tracking_error"] is None
+
+
+def test_grasp_yaw_split_counts_closings_by_yaw_and_lift():
+    rng = np.random.default_rng(0)
+    tilt = rng.uniform(0.0, 90.0, 200)
+    tilt[rng.random(200) < 0.3] = np.nan                        # never closed near the object
+    lifted = rng.random(200) < 0.5
+    out = metrics.grasp_yaw_split(tilt, lifted)
+    counts = {"closed": 0, "aligned": 0, "aligned_lifted": 0, "crossed": 0, "crossed_lifted": 0}
+    for t, up in zip(tilt.tolist(), lifted.tolist()):
+        if math.isnan(t):
+            continue
+        counts["closed"] += 1
+        side = "aligned" if t < 30.0 else "crossed"
+        counts[side] += 1
+        counts[side + "_lifted"] += int(up)
+    assert {k: out[k] for k in counts} == counts and out["threshold_deg"] == 30.0
+    finite = sorted(t for t in tilt.tolist() if not math.isnan(t))
+    n = len(finite)
+    assert out["median_deg"] == pytest.approx(0.5 * (finite[(n - 1) // 2] + finite[n // 2]))
+    assert metrics.grasp_yaw_split([np.nan, np.nan], [True, False])["median_deg"] is None
+    with pytest.raises(ValueError, match="lifted: expected shape"):
+        metrics.grasp_yaw_split(tilt, lifted[:3])
+    with pytest.raises(ValueError, match="threshold_deg"):
+        metrics.grasp_yaw_split(tilt, lifted, threshold_deg=90.0)

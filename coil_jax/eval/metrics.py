@@ -125,6 +125,33 @@ tracking_error_batch = jax.jit(jax.vmap(tracking_error))
 progress_batch = jax.jit(jax.vmap(progress))
 
 
+GRASP_YAW_ALIGNED_DEG = 30.0
+
+
+def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED_DEG) -> dict:
+    """How a grasp's yaw bears on the lift: of the episodes whose gripper closed near the task object.
+
+    grasp_tilt [E] deg (`tasks` part: at the first closing near the object, the angle between the closing
+    axis and the object's cross-section; NaN where the gripper never closed near it), lifted [E] bool.
+    Returns dict: threshold_deg; closed (episodes with a finite tilt); aligned / aligned_lifted (tilt <
+    threshold: closings across the object, and how many of them lifted it); crossed / crossed_lifted (the
+    rest); median_deg (of the finite tilts; None if none: a random yaw about a vertical axis gives 45).
+    """
+    t = np.asarray(grasp_tilt, np.float64).reshape(-1)
+    up = np.asarray(lifted, bool).reshape(-1)
+    if up.shape != t.shape:
+        raise ValueError(f"lifted: expected shape {t.shape} (one per episode, as grasp_tilt), got {up.shape}")
+    if not 0.0 < threshold_deg < 90.0:
+        raise ValueError(f"threshold_deg must be in (0, 90), got {threshold_deg}")
+    closed = np.isfinite(t)
+    aligned = closed & (t < threshold_deg)
+    crossed = closed & ~aligned
+    return {"threshold_deg": float(threshold_deg), "closed": int(closed.sum()),
+            "aligned": int(aligned.sum()), "aligned_lifted": int((aligned & up).sum()),
+            "crossed": int(crossed.sum()), "crossed_lifted": int((crossed & up).sum()),
+            "median_deg": float(np.median(t[closed])) if closed.any() else None}
+
+
 def summarize(success, tracking_errors=None, progress=None, progress_hold=None) -> dict:
     """Table entry from per-episode results.
 

@@ -522,7 +522,8 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
 
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
-    the tracker and `parts_mean`: each part's mean over the counted episodes), per-episode arrays
+    the tracker, `parts_mean`: each part's mean over the counted episodes, and `grasp_yaw`:
+    `metrics.grasp_yaw_split` of them), per-episode arrays
     (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms and the
     object_lift and object_reach diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
@@ -551,6 +552,9 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     # (a part that is NaN where it is undefined, e.g. grasp_tilt where the gripper never closed near the object:
     # the mean over the episodes that define it)
     summary["parts_mean"] = {k: _mean_defined(v[oracle_ok]) for k, v in parts.items()}
+    if "grasp_tilt" in parts and "object_lifted" in parts:
+        # the grasp's yaw against the lift (the failure the GPU-trained policies share: docs/RESULTS.md, section 4)
+        summary["grasp_yaw"] = metrics.grasp_yaw_split(parts["grasp_tilt"][oracle_ok], parts["object_lifted"][oracle_ok])
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,
