@@ -472,6 +472,15 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
         a = Rotation.from_quat(quat[e, t][[1, 2, 3, 0]]).as_matrix() @ axis_b[e]
         # the hand is still while it closes: a frame's shift at the 2.5 cm boundary moves the angle little
         assert abs(tilt[e] - np.degrees(np.arcsin(min(abs(y @ a), 1.0)))) < 2.0, (e, t, tilt[e])
+        # grasp_turn / start_tilt: against the closing axis at the episode's start (the batch's settled qpos)
+        y = y.copy()  # a view of d.site_xmat, which the next forward kinematics overwrites
+        d.qpos[:] = np.asarray(batch.state.data.qpos)[e]
+        mujoco.mj_kinematics(mj, d)
+        y0 = d.site_xmat[ev.tcp_site].reshape(3, 3)[:, 1]
+        assert abs(out["parts"]["grasp_turn"][e] - np.degrees(np.arccos(min(abs(y @ y0), 1.0)))) < 2.0, e
+        assert abs(out["parts"]["start_tilt"][e] - np.degrees(np.arcsin(min(abs(y0 @ a), 1.0)))) < 2.0, e
+    for k in ("grasp_turn", "start_tilt"):
+        np.testing.assert_array_equal(np.isnan(out["parts"][k]), np.isnan(tilt))
     if task != "sweeping":  # the oracle closes on the carrot and holds it: many stalled frames, not a few
         assert (out["parts"]["grip_frames"][out["success"]] >= 10).all(), out["parts"]["grip_frames"]
         assert (tilt[out["success"]] < 5.0).all(), tilt  # an antipodal grasp across the grasp axis

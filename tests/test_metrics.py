@@ -200,6 +200,16 @@ def test_grasp_yaw_split_counts_closings_by_yaw_and_lift():
     n = len(finite)
     assert out["median_deg"] == pytest.approx(0.5 * (finite[(n - 1) // 2] + finite[n // 2]))
     assert metrics.grasp_yaw_split([np.nan, np.nan], [True, False])["median_deg"] is None
+    # the turn and the start's tilt: medians over the closings, and how many turned < 10 deg
+    turn = np.where(np.isnan(tilt), np.nan, rng.uniform(0.0, 40.0, 200))
+    start = np.where(np.isnan(tilt), np.nan, rng.uniform(0.0, 90.0, 200))
+    more = metrics.grasp_yaw_split(tilt, lifted, grasp_turn=turn, start_tilt=start)
+    assert {k: more[k] for k in out} == out
+    assert more["unturned"] == sum(1 for v in turn.tolist() if not math.isnan(v) and v < 10.0)
+    assert more["turn_median_deg"] == pytest.approx(float(np.median(turn[~np.isnan(turn)])))
+    assert more["start_tilt_median_deg"] == pytest.approx(float(np.median(start[~np.isnan(start)])))
+    with pytest.raises(ValueError, match="grasp_turn: expected shape"):
+        metrics.grasp_yaw_split(tilt, lifted, grasp_turn=turn[:5])
     with pytest.raises(ValueError, match="lifted: expected shape"):
         metrics.grasp_yaw_split(tilt, lifted[:3])
     with pytest.raises(ValueError, match="threshold_deg"):

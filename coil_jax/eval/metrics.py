@@ -126,9 +126,11 @@ progress_batch = jax.jit(jax.vmap(progress))
 
 
 GRASP_YAW_ALIGNED_DEG = 30.0
+GRASP_UNTURNED_DEG = 10.0
 
 
-def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED_DEG) -> dict:
+def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED_DEG, grasp_turn=None,
+                    start_tilt=None) -> dict:
     """How a grasp's yaw bears on the lift: of the episodes whose gripper closed near the task object.
 
     grasp_tilt [E] deg (`tasks` part: at the first closing near the object, the angle between the closing
@@ -136,6 +138,9 @@ def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED
     Returns dict: threshold_deg; closed (episodes with a finite tilt); aligned / aligned_lifted (tilt <
     threshold: closings across the object, and how many of them lifted it); crossed / crossed_lifted (the
     rest); median_deg (of the finite tilts; None if none: a random yaw about a vertical axis gives 45).
+    With grasp_turn / start_tilt [E] deg (the `tasks` parts, finite where grasp_tilt is): unturned (closings
+    whose closing axis had turned less than GRASP_UNTURNED_DEG from the start's), turn_median_deg and
+    start_tilt_median_deg (None if no closing): a hand that does not turn has grasp_tilt ~ start_tilt.
     """
     t = np.asarray(grasp_tilt, np.float64).reshape(-1)
     up = np.asarray(lifted, bool).reshape(-1)
@@ -146,10 +151,22 @@ def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED
     closed = np.isfinite(t)
     aligned = closed & (t < threshold_deg)
     crossed = closed & ~aligned
-    return {"threshold_deg": float(threshold_deg), "closed": int(closed.sum()),
-            "aligned": int(aligned.sum()), "aligned_lifted": int((aligned & up).sum()),
-            "crossed": int(crossed.sum()), "crossed_lifted": int((crossed & up).sum()),
-            "median_deg": float(np.median(t[closed])) if closed.any() else None}
+    out = {"threshold_deg": float(threshold_deg), "closed": int(closed.sum()),
+           "aligned": int(aligned.sum()), "aligned_lifted": int((aligned & up).sum()),
+           "crossed": int(crossed.sum()), "crossed_lifted": int((crossed & up).sum()),
+           "median_deg": float(np.median(t[closed])) if closed.any() else None}
+    for name, key, v in (("grasp_turn", "turn_median_deg", grasp_turn),
+                         ("start_tilt", "start_tilt_median_deg", start_tilt)):
+        if v is None:
+            continue
+        v = np.asarray(v, np.float64).reshape(-1)
+        if v.shape != t.shape:
+            raise ValueError(f"{name}: expected shape {t.shape} (one per episode, as grasp_tilt), got {v.shape}")
+        at = v[closed & np.isfinite(v)]
+        out[key] = float(np.median(at)) if at.size else None
+        if name == "grasp_turn":
+            out["unturned"] = int((at < GRASP_UNTURNED_DEG).sum())
+    return out
 
 
 def summarize(success, tracking_errors=None, progress=None, progress_hold=None) -> dict:

@@ -186,6 +186,10 @@ class Evaluator:
                                      width=cfg.camera_width, height=cfg.camera_height, base_body=self.base_body,
                                      tol=cfg.visibility_tol)
 
+    def _closing_axis(self, state):
+        """Batched: -> [E, 3] the TCP's closing axis (y, base frame) now."""
+        return jax.vmap(lambda st: self._poses(st.data)[3][:, 1])(state)
+
     def _point_cloud(self, state, key):
         """Batched: -> points [E, N, 3], mask [E, N] (the policy's fused, cropped cloud)."""
         def one(st, k):
@@ -217,7 +221,7 @@ class Evaluator:
             return plan, slot_pos
 
         plan, start = jax.vmap(init_one)(state, lab, info, jax.random.split(key, E))
-        mon = jax.vmap(lambda _: tasks_lib.init_monitor())(jnp.arange(E))
+        mon = jax.vmap(tasks_lib.init_monitor)(self._closing_axis(state))
         # The scan casts at t = 0; the carry only needs the cloud's shape before that.
         cloud = (jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype),
                                         jax.eval_shape(self._point_cloud, state, k_obs)) if observe else None)
@@ -311,7 +315,7 @@ class Evaluator:
         trk = jax.vmap(tracker_lib.init)(spec.targets[:, 0], vis0)
         trk_pts = spec.targets[:, 0]
         cam_pos = self.T_base_cam[:, :3, 3]
-        mon = jax.vmap(lambda _: tasks_lib.init_monitor())(jnp.arange(E))
+        mon = jax.vmap(tasks_lib.init_monitor)(self._closing_axis(state))
         n_chunks = -(-self.length // cfg.n_exec)
 
         def chunk(carry, c):
@@ -554,7 +558,10 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     summary["parts_mean"] = {k: _mean_defined(v[oracle_ok]) for k, v in parts.items()}
     if "grasp_tilt" in parts and "object_lifted" in parts:
         # the grasp's yaw against the lift (the failure the GPU-trained policies share: docs/RESULTS.md, section 4)
-        summary["grasp_yaw"] = metrics.grasp_yaw_split(parts["grasp_tilt"][oracle_ok], parts["object_lifted"][oracle_ok])
+        summary["grasp_yaw"] = metrics.grasp_yaw_split(
+            parts["grasp_tilt"][oracle_ok], parts["object_lifted"][oracle_ok],
+            grasp_turn=parts["grasp_turn"][oracle_ok] if "grasp_turn" in parts else None,
+            start_tilt=parts["start_tilt"][oracle_ok] if "start_tilt" in parts else None)
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,

@@ -32,7 +32,10 @@ frames the fingers had stalled more than GRIP_GAP wider than commanded: somethin
 hand that reached the object and did not lift it is one that never closed there, closed on nothing, or held it
 and lost it or never lifted; and `grasp_tilt`, at the first such closing frame, the angle (deg) between the TCP's
 closing axis and the plane normal to the object's annotated grasp axis (0 = an antipodal grasp across it; 90 =
-closing along it; NaN if the gripper never closed near it), which tells a crossed grasp from an offset one.
+closing along it; NaN if the gripper never closed near it), which tells a crossed grasp from an offset one. At
+the same frame, `grasp_turn` is the angle between the closing axis and the one the TCP had at the episode's
+start (sign-free: the fingers are symmetric), and `start_tilt` the tilt that start axis would have there: a
+hand that never turned shows grasp_turn ~0 and grasp_tilt = start_tilt.
 Success is a pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
 """
 from __future__ import annotations
@@ -226,14 +229,18 @@ def _object_surface(td: TaskDef, slot_pos, slot_rot, lab):
     return slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
 
 
-def init_monitor() -> dict:
+def init_monitor(closing0=None) -> dict:
     """Running per-env quantities over an episode (one env): the task object's lift (max rise of the body
     origin) and the TCP's distance to its surface (min), the frames commanded closed near it and those of them
-    with stalled fingers (counts; the previous frame's opening), the tool's lift and tool-object distance
-    (min)."""
+    with stalled fingers (counts; the previous frame's opening), the grasp's angles at the first such closing
+    (grasp_tilt, grasp_turn, start_tilt; NaN until then), the tool's lift and tool-object distance (min).
+    closing0 [3]: the TCP's closing axis (y) at the episode's start, which grasp_turn and start_tilt compare
+    against (None: they stay NaN)."""
+    closing0 = jnp.full((3,), jnp.nan) if closing0 is None else jnp.asarray(closing0, jnp.float32)
     return {"object_lift": jnp.zeros(()), "object_reach": jnp.full((), jnp.inf), "close_near": jnp.zeros((), jnp.int32),
             "grip_frames": jnp.zeros((), jnp.int32), "prev_opening": jnp.full((), jnp.inf),
-            "grasp_tilt": jnp.full((), jnp.nan),
+            "grasp_tilt": jnp.full((), jnp.nan), "grasp_turn": jnp.full((), jnp.nan),
+            "start_tilt": jnp.full((), jnp.nan), "closing0": closing0,
             "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
@@ -248,12 +255,18 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, t
     stalled = (opening > commanded + GRIP_GAP) & (jnp.abs(opening - mon["prev_opening"]) < GRIP_STALL)
     axis = slot_rot[td.obj] @ lab["grasp_axis"][td.obj]
     tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(tcp_rot[:, 1] @ axis), 0.0, 1.0)))
+    # a hand that never turned closes along its start axis: its tilt is then start_tilt and its turn ~0
+    turn = jnp.degrees(jnp.arccos(jnp.clip(jnp.abs(tcp_rot[:, 1] @ mon["closing0"]), 0.0, 1.0)))
+    start_tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(mon["closing0"] @ axis), 0.0, 1.0)))
+    first = close_near & jnp.isnan(mon["grasp_tilt"])
     mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2]),
            "object_reach": jnp.minimum(mon["object_reach"], reach),
            "close_near": mon["close_near"] + close_near.astype(jnp.int32),
            "grip_frames": mon["grip_frames"] + (close_near & stalled).astype(jnp.int32),
            "prev_opening": jnp.asarray(opening, jnp.float32),
-           "grasp_tilt": jnp.where(close_near & jnp.isnan(mon["grasp_tilt"]), tilt, mon["grasp_tilt"])}
+           "grasp_tilt": jnp.where(first, tilt, mon["grasp_tilt"]),
+           "grasp_turn": jnp.where(first, turn, mon["grasp_turn"]),
+           "start_tilt": jnp.where(first, start_tilt, mon["start_tilt"])}
     if td.tool < 0:
         return mon
     lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
@@ -283,7 +296,8 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
              "object_lifted": mon["object_lift"] > OBJECT_LIFT, "object_reach": mon["object_reach"],
              "object_reached": mon["object_reach"] < OBJECT_REACH, "close_near": mon["close_near"],
              "closed_near": mon["close_near"] > 0, "grip_frames": mon["grip_frames"],
-             "object_gripped": mon["grip_frames"] >= GRIP_FRAMES, "grasp_tilt": mon["grasp_tilt"]}
+             "object_gripped": mon["grip_frames"] >= GRIP_FRAMES, "grasp_tilt": mon["grasp_tilt"],
+             "grasp_turn": mon["grasp_turn"], "start_tilt": mon["start_tilt"]}
     if td.goal == "sweep":
         pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
