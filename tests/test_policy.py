@@ -23,7 +23,14 @@ def _offsets_config():
     return c
 
 
-CONFIGS = {"full": lambda: model_config("tiny"), "ablation": _ablation_config, "offsets": _offsets_config}
+def _local_config():
+    c = model_config("tiny")
+    c.point_local_offsets = True
+    return c
+
+
+CONFIGS = {"full": lambda: model_config("tiny"), "ablation": _ablation_config, "offsets": _offsets_config,
+           "local": _local_config}
 
 
 @pytest.fixture(scope="module", params=sorted(CONFIGS))
@@ -178,6 +185,29 @@ def test_tokens_max_pool_nearest_valid_neighbours():
     assert bool(tmask.all())
 
 
+def test_tokens_with_local_offsets_match_a_numpy_loop():
+    """local_fn: each neighbour's features plus a map of its offset from the centre, max-pooled over the k
+    nearest valid points (numpy loop over tokens and neighbours)."""
+    rng = np.random.default_rng(0)
+    B, N, D, M, k = 2, 40, 5, 6, 4
+    pts = rng.uniform(0.0, 0.3, (B, N, 3)).astype(np.float32)
+    mask = rng.random((B, N)) < 0.8
+    feats = rng.normal(size=(B, N, D)).astype(np.float32)
+    W = rng.normal(size=(3, D)).astype(np.float32)
+    local = lambda off: jnp.tanh(off @ W * 10.0)  # noqa: E731  (a nonlinear map: the pool is not linear)
+    tok, tmask, centres = tokenize(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(feats), M, k, local_fn=local)
+    tok0, _, centres0 = tokenize(jnp.asarray(pts), jnp.asarray(mask), jnp.asarray(feats), M, k)
+    np.testing.assert_array_equal(centres, centres0)  # the same centres: only the pooled features change
+    for b in range(B):
+        valid = np.flatnonzero(mask[b])
+        for m in range(M):
+            c = np.asarray(centres[b, m], np.float64)
+            near = valid[np.argsort(np.sum((pts[b, valid] - c) ** 2, -1), kind="stable")[:k]]
+            want = np.max([feats[b, j] + np.tanh((pts[b, j] - c) @ W * 10.0) for j in near], axis=0)
+            np.testing.assert_allclose(tok[b, m], want, atol=1e-5)
+            assert not np.allclose(tok[b, m], tok0[b, m])
+
+
 def test_normalized_positions_and_encodings():
     mask = jnp.asarray([[True, True, True, False, False], [True, False, True, True, True]])
     np.testing.assert_allclose(layers.normalized_step_positions(mask),
@@ -262,6 +292,10 @@ def test_config_validation():
     c = model_config("tiny")
     c.spec_offsets, c.spec_offset_scale = True, 0.0
     with pytest.raises(ValueError, match="spec_offset_scale"):
+        validate(c)
+    c = model_config("tiny")
+    c.point_local_offsets, c.point_local_scale = True, -0.05
+    with pytest.raises(ValueError, match="point_local_scale"):
         validate(c)
     from coil_jax.policy.config import unroll_loops
     c = model_config("tiny")

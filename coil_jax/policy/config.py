@@ -58,6 +58,12 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     # random primitive's spec asks for instead of leaving it to recover the difference through attention.
     c.spec_offsets = False
     c.spec_offset_scale = 0.3  # metres: offsets of this size map to about [-1, 1]
+    # Local point offsets: each point-cloud token pools, with every neighbour's features, an encoding of its
+    # offset from the token's centre (PointNet++'s local frame; a fifth coordinate MLP, Fourier features of the
+    # offset / point_local_scale). Off (the default), a token pools absolute-coordinate features only, from
+    # which an object's orientation is learnt slowly (docs/RESULTS.md, section 4: the yaw probe).
+    c.point_local_offsets = False
+    c.point_local_scale = 0.05  # metres: a token's neighbourhood (knn_k points) spans a few centimetres
 
     # Ablations (evaluation issue).
     c.spatio_temporal = True  # False: separate temporal / spatial encoders + pooled point encoder, no cross-attn
@@ -152,6 +158,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
             raise ValueError(f"coord_num_freqs must be in [0, 16], got {c.coord_num_freqs!r}")
     if c.get("spec_offsets", False) and not float(c.spec_offset_scale) > 0:
         raise ValueError(f"spec_offset_scale: expected a positive length in metres, got {c.spec_offset_scale!r}")
+    if c.get("point_local_offsets", False) and not float(c.point_local_scale) > 0:
+        raise ValueError(f"point_local_scale: expected a positive length in metres, got {c.point_local_scale!r}")
     impl = c.get("attention_impl", "flax")
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")

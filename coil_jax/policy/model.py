@@ -89,6 +89,11 @@ class COILPolicy(nn.Module):
             self.offset_encoder = layers.CoordEncoder(
                 c.encoder_hidden, D, dt, encoding="fourier", center=(0.0, 0.0, 0.0), scale=(sc, sc, sc),
                 num_freqs=int(c.get("coord_num_freqs", 6)))
+        if c.get("point_local_offsets", False):
+            sl = float(c.point_local_scale)
+            self.local_encoder = layers.CoordEncoder(
+                c.encoder_hidden, D, dt, encoding="fourier", center=(0.0, 0.0, 0.0), scale=(sl, sl, sl),
+                num_freqs=int(c.get("coord_num_freqs", 6)))
         self.step_pe_proj = nn.Dense(D, dtype=dt)
         self.current_embed = self.param("current_embed", nn.initializers.normal(0.02), (D,))
         self.proprio_encoder = layers.Mlp(D, D, dt)
@@ -141,8 +146,9 @@ class COILPolicy(nn.Module):
         tok = jnp.concatenate([ut, ct], axis=1)  # [B, H+1, K, D]
         time_mask = jnp.concatenate([jnp.ones((B, 1), bool), step_mask], axis=1)  # [B, H+1]
         pt_feat = self.x_encoder(obs.points)  # [B, N, D]
+        local_fn = self.local_encoder if c.get("point_local_offsets", False) else None
         ctx, ctx_mask, _ = tokenize(obs.points, pts_mask, pt_feat, c.num_context_tokens, c.knn_k,
-                                  unroll_loops(c))
+                                  unroll_loops(c), local_fn)
 
         tok_mask = time_mask[:, :, None] & kp_mask[:, None, :]  # [B, H+1, K]
         if c.spatio_temporal:

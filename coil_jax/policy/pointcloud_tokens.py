@@ -48,10 +48,12 @@ def farthest_point_sampling(points, mask, num_samples: int, unroll: bool = False
     return idx, token_mask
 
 
-def knn_max_pool(points, mask, features, centre_idx, k: int):
+def knn_max_pool(points, mask, features, centre_idx, k: int, local_fn=None):
     """Max-pool of features over the k nearest valid points to each centre.
 
-    points: [B, N, 3], mask: [B, N], features: [B, N, D], centre_idx: [B, M].
+    points: [B, N, 3], mask: [B, N], features: [B, N, D], centre_idx: [B, M]; local_fn: None, or a map
+    [B, M, k, 3] -> [B, M, k, D] of each neighbour's offset from its centre, added to its features before the
+    pool (PointNet++'s local frame: the shape of a patch, whatever its place).
     Returns (centres [B, M, 3], pooled [B, M, D]).
     """
     points = points.astype(jnp.float32)
@@ -62,14 +64,18 @@ def knn_max_pool(points, mask, features, centre_idx, k: int):
     neg_d, nbr = jax.lax.top_k(-d, k)  # [B, M, k], nearest first (the centre itself)
     nbr_valid = jnp.isfinite(neg_d)
     f = jax.vmap(lambda feat, ix: feat[ix])(features, nbr)  # [B, M, k, D]
+    if local_fn is not None:
+        offsets = jax.vmap(lambda p, ix: p[ix])(points, nbr) - centres[:, :, None, :]  # [B, M, k, 3]
+        f = f + local_fn(offsets).astype(f.dtype)
     f = jnp.where(nbr_valid[..., None], f, jnp.finfo(f.dtype).min)
     return centres, jnp.max(f, axis=2)
 
 
-def tokenize(points, mask, features, num_tokens: int, k: int, unroll: bool = False):
-    """FPS + kNN max-pool. Returns (tokens [B, M, D], token_mask [B, M], centres [B, M, 3])."""
+def tokenize(points, mask, features, num_tokens: int, k: int, unroll: bool = False, local_fn=None):
+    """FPS + kNN max-pool (local_fn: see knn_max_pool). Returns (tokens [B, M, D], token_mask [B, M],
+    centres [B, M, 3])."""
     idx, token_mask = farthest_point_sampling(points, mask, num_tokens, unroll)
-    centres, pooled = knn_max_pool(points, mask, features, idx, k)
+    centres, pooled = knn_max_pool(points, mask, features, idx, k, local_fn)
     # Invalid tokens (no valid point at all) would hold finfo.min; zero them to keep LayerNorm finite.
     pooled = jnp.where(token_mask[..., None], pooled, 0)
     return pooled, token_mask, centres

@@ -1,0 +1,154 @@
+"""Can the COIL encoder learn an elongated object's yaw? A supervised probe on synthetic scenes.
+
+The GPU-trained policies grasp with a random yaw (docs/RESULTS.md, section 4). This probe asks whether the
+encoder can represent an object's yaw at all, and how fast, with the action head out of the way. Each synthetic
+scene has three parts:
+* object A: a 15 x 3 x 3 cm box at a random place and yaw psi in [0, pi);
+* object B: a 3 cm sphere;
+* the table plane.
+
+The point cloud holds 60 points on A, 40 on B and the rest on the table. The K = 8 keypoints are 4 on A and 4 on
+B (`--kp-on-object`; 0 puts all 8 on B, which leaves the yaw to the point cloud). The H = 5-step spec lifts and
+moves A's keypoints and keeps B's still. A linear readout of the encoder's pooled condition
+(`COILPolicy.encode`) regresses (cos 2 psi, sin 2 psi), trained jointly with the encoder.
+
+Reported per variant, on 512 held-out scenes: the median and mean yaw error (deg, modulo 180) and the share
+within 30 deg. A random guess scores 45; the principal axis of the 4 keypoints on A scores ~5 (median).
+
+    python -m experiments.probe_yaw --steps=1500 --variants=cloud,cloud_local --out=probe.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from coil_jax.policy.model import COILPolicy
+from coil_jax.policy.types import Observation, SpecBatch
+
+# name: (keypoints on A, model overrides)
+VARIANTS = {
+    "kp": (4, {}),
+    "kp_offsets": (4, {"spec_offsets": True}),
+    "kp_local": (4, {"point_local_offsets": True}),
+    "cloud": (0, {}),
+    "cloud_local": (0, {"point_local_offsets": True}),
+}
+LENGTH, WIDTH = 0.15, 0.03  # object A (m)
+
+
+def scenes(rng: np.random.Generator, B: int, kp_on_object: int, N: int = 256, K: int = 8, H: int = 5):
+    """B synthetic scenes -> (Observation, SpecBatch, target [B, 2] = (cos 2 psi, sin 2 psi), psi [B])."""
+    if not 0 <= kp_on_object <= K:
+        raise ValueError(f"kp_on_object: expected 0..{K}, got {kp_on_object}")
+    psi = rng.uniform(0.0, np.pi, B)
+    ca = np.stack([rng.uniform(0.4, 0.7, B), rng.uniform(-0.2, 0.2, B), np.full(B, WIDTH / 2)], -1)
+    cb = np.stack([rng.uniform(0.4, 0.7, B), rng.uniform(-0.2, 0.2, B), np.full(B, 0.03)], -1)
+    ax = np.stack([np.cos(psi), np.sin(psi), np.zeros(B)], -1)
+    nx = np.stack([-np.sin(psi), np.cos(psi), np.zeros(B)], -1)
+
+    def on_a(n):
+        t, s, z = (rng.uniform(-h, h, (B, n, 1)) for h in (LENGTH / 2, WIDTH / 2, WIDTH / 2))
+        return ca[:, None] + t * ax[:, None] + s * nx[:, None] + z * np.array([0.0, 0.0, 1.0])
+
+    def on_b(n):
+        v = rng.normal(size=(B, n, 3))
+        return cb[:, None] + 0.03 * v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+    n_a, n_b = 60, 40
+    n_t = N - n_a - n_b
+    table = np.concatenate([rng.uniform(0.3, 0.8, (B, n_t, 1)), rng.uniform(-0.3, 0.3, (B, n_t, 1)),
+                            np.zeros((B, n_t, 1))], -1)
+    pts = np.concatenate([on_a(n_a), on_b(n_b), table], 1)
+    u = np.concatenate([on_a(kp_on_object), on_b(K - kp_on_object)], 1)
+    move = np.zeros((B, H, K, 3))
+    d = np.concatenate([rng.uniform(-0.2, 0.2, (B, 1, 2)), np.full((B, 1, 1), 0.1)], -1)
+    move[:, :, :kp_on_object] = (np.linspace(0.0, 1.0, H)[None, :, None] * d)[:, :, None]
+    obs = Observation(points=jnp.asarray(pts, jnp.float32), points_mask=jnp.ones((B, N), bool),
+                      keypoints=jnp.asarray(u, jnp.float32), proprio=jnp.zeros((B, 17), jnp.float32))
+    spec = SpecBatch(targets=jnp.asarray(u[:, None] + move, jnp.float32), step_mask=jnp.ones((B, H), bool),
+                     keypoint_mask=jnp.ones((B, K), bool))
+    target = jnp.asarray(np.stack([np.cos(2 * psi), np.sin(2 * psi)], -1), jnp.float32)
+    return obs, spec, target, psi
+
+
+def yaw_error_deg(pred: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """pred [B, 2] ~ (cos 2 psi, sin 2 psi), psi [B] -> [B] the yaw error in [0, 90] deg (an axis: modulo 180)."""
+    est = 0.5 * np.arctan2(pred[:, 1], pred[:, 0])
+    return np.degrees(np.abs((est - psi + np.pi / 2) % np.pi - np.pi / 2))
+
+
+def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32, lr: float = 1e-3,
+        seed: int = 0) -> dict:
+    model, readout = COILPolicy(model_config), nn.Dense(2)
+    rng = np.random.default_rng(seed)
+    obs, spec, _, _ = scenes(rng, batch, kp_on_object)
+    k = jax.random.key(seed)
+    enc = model.init(k, obs, spec, method=COILPolicy.encode)
+    params = {"enc": enc, "out": readout.init(k, model.apply(enc, obs, spec, method=COILPolicy.encode))}
+    opt = optax.adamw(lr)
+    opt_state = opt.init(params)
+
+    def predict(p, obs, spec):
+        return readout.apply(p["out"], model.apply(p["enc"], obs, spec, method=COILPolicy.encode))
+
+    def loss_fn(p, obs, spec, y):
+        return jnp.mean(jnp.sum((predict(p, obs, spec) - y) ** 2, -1))
+
+    @jax.jit
+    def step(p, s, obs, spec, y):
+        loss, g = jax.value_and_grad(loss_fn)(p, obs, spec, y)
+        up, s = opt.update(g, s, p)
+        return optax.apply_updates(p, up), s, loss
+
+    t0, losses = time.time(), []
+    for i in range(steps):
+        obs, spec, y, _ = scenes(rng, batch, kp_on_object)
+        params, opt_state, loss = step(params, opt_state, obs, spec, y)
+        if (i + 1) % 100 == 0:
+            losses.append(round(float(loss), 4))
+    obs, spec, _, psi = scenes(np.random.default_rng(10_000 + seed), 512, kp_on_object)
+    err = yaw_error_deg(np.asarray(jax.jit(predict)(params, obs, spec)), psi)
+    return {"variant": label, "kp_on_object": kp_on_object, "steps": steps, "batch": batch, "seed": seed,
+            "loss_every_100": losses, "yaw_err_median_deg": float(np.median(err)),
+            "yaw_err_mean_deg": float(err.mean()), "within_30": float((err < 30).mean()),
+            "s": round(time.time() - t0, 1)}
+
+
+def main(argv=None):
+    from experiments.configs import train_default
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--variants", default="kp,cloud,cloud_local", help=f"comma-separated, of {','.join(VARIANTS)}")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="write the rows as JSON here")
+    a = p.parse_args(argv)
+    names = [v for v in a.variants.split(",") if v]
+    bad = [v for v in names if v not in VARIANTS]
+    if bad:
+        raise SystemExit(f"--variants: unknown {bad}; expected a subset of {sorted(VARIANTS)}")
+    rows = []
+    print(f"{'variant':<12} {'median':>7} {'mean':>6} {'<30deg':>7} {'s':>6}  (yaw error, deg; random: 45)")
+    for name in names:
+        kp, overrides = VARIANTS[name]
+        m = train_default.get_config().model  # the CPU preset's model
+        m.update(overrides)
+        r = run(name, m, kp, a.steps, seed=a.seed)
+        rows.append(r)
+        print(f"{name:<12} {r['yaw_err_median_deg']:>7.1f} {r['yaw_err_mean_deg']:>6.1f} "
+              f"{100 * r['within_30']:>6.0f}% {r['s']:>6.0f}", flush=True)
+        if a.out:
+            with open(a.out, "w") as f:
+                json.dump(rows, f, indent=1)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
