@@ -60,8 +60,8 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.spec_offset_scale = 0.3  # metres: offsets of this size map to about [-1, 1]
     # Local point offsets: each point-cloud token pools, with every neighbour's features, an encoding of its
     # offset from the token's centre (PointNet++'s local frame; a fifth coordinate MLP, Fourier features of the
-    # offset / point_local_scale). Off (the default), a token pools absolute-coordinate features only, from
-    # which an object's orientation is learnt slowly (docs/RESULTS.md, section 4: the yaw probe).
+    # offset / point_local_scale). Off (the default), a token pools absolute-coordinate features only. In the
+    # yaw probe (docs/RESULTS.md, section 4) it learnt an object's yaw faster early on, not better at 6,000 steps.
     c.point_local_offsets = False
     c.point_local_scale = 0.05  # metres: a token's neighbourhood (knn_k points) spans a few centimetres
 
