@@ -155,17 +155,18 @@ def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED
            "aligned": int(aligned.sum()), "aligned_lifted": int((aligned & up).sum()),
            "crossed": int(crossed.sum()), "crossed_lifted": int((crossed & up).sum()),
            "median_deg": float(np.median(t[closed])) if closed.any() else None}
-    for name, key, v in (("grasp_turn", "turn_median_deg", grasp_turn),
-                         ("start_tilt", "start_tilt_median_deg", start_tilt)):
-        if v is None:
-            continue
+    def at_closings(name, v):
         v = np.asarray(v, np.float64).reshape(-1)
         if v.shape != t.shape:
             raise ValueError(f"{name}: expected shape {t.shape} (one per episode, as grasp_tilt), got {v.shape}")
-        at = v[closed & np.isfinite(v)]
-        out[key] = float(np.median(at)) if at.size else None
-        if name == "grasp_turn":
-            out["unturned"] = int((at < GRASP_UNTURNED_DEG).sum())
+        return v[closed & np.isfinite(v)]
+
+    median = lambda v: float(np.median(v)) if v.size else None  # noqa: E731
+    if grasp_turn is not None:
+        turn = at_closings("grasp_turn", grasp_turn)
+        out.update(turn_median_deg=median(turn), unturned=int((turn < GRASP_UNTURNED_DEG).sum()))
+    if start_tilt is not None:
+        out["start_tilt_median_deg"] = median(at_closings("start_tilt", start_tilt))
     return out
 
 

@@ -556,12 +556,10 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     # (a part that is NaN where it is undefined, e.g. grasp_tilt where the gripper never closed near the object:
     # the mean over the episodes that define it)
     summary["parts_mean"] = {k: _mean_defined(v[oracle_ok]) for k, v in parts.items()}
-    if "grasp_tilt" in parts and "object_lifted" in parts:
-        # the grasp's yaw against the lift (the failure the GPU-trained policies share: docs/RESULTS.md, section 4)
-        summary["grasp_yaw"] = metrics.grasp_yaw_split(
-            parts["grasp_tilt"][oracle_ok], parts["object_lifted"][oracle_ok],
-            grasp_turn=parts["grasp_turn"][oracle_ok] if "grasp_turn" in parts else None,
-            start_tilt=parts["start_tilt"][oracle_ok] if "start_tilt" in parts else None)
+    # the grasp's yaw against the lift (the failure the GPU-trained policies share: docs/RESULTS.md, section 4)
+    summary["grasp_yaw"] = metrics.grasp_yaw_split(
+        parts["grasp_tilt"][oracle_ok], parts["object_lifted"][oracle_ok],
+        grasp_turn=parts["grasp_turn"][oracle_ok], start_tilt=parts["start_tilt"][oracle_ok])
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,
