@@ -30,6 +30,11 @@ NENV=${NENV:-100}        # evaluation envs per compiled batch
 GR=${GR:-}               # evaluation granularity (default: dense_real; medium where SPEC_MAX is not 32x32)
 TASKS=${TASKS:-pick_place}
 EXTRA=${EXTRA:-}         # extra training overrides
+# Per-device batch size (empty: train_gpu.py's 128). With SPEC_MAX=16x12, 512 ran at ~7,100-7,800 samples/s on an
+# H200 in session 37 (9.9% of peak), where 128 had run at ~2,850 on an H100 in s36 (3.6%): at 128 the step is not
+# bound by its FLOPs. Not yet measured with the 32 x 32 range.
+BS=${BS:-}
+[ -n "$BS" ] && EXTRA="--config.per_device_batch_size=$BS $EXTRA"
 # One compiled training program (every spec padded to H_max x K_max) and no up-front compile: on the H200 in
 # session 34 this started training in 80 s (data 13.5 s, sampler 5.3 s, state 14.9 s from the cache, first step
 # 46.5 s) and then ran ~12 steps/s, while train_gpu.py's four size buckets plus initialisation and validation,
