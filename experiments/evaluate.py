@@ -51,7 +51,7 @@ def load(checkpoint: str, seed: int = 0):
 def format_table(rows: list[dict], title: str = "") -> str:
     head = (f"{'task':<13} {'granularity':<12} {'success':>9} {'95% CI':>15} {'track err (m)':>14} "
             f"{'progress':>9} {'(hold)':>7} {'reached':>8} {'gripped':>8} {'lifted':>7} {'aligned':>8} {'crossed':>8} "
-            f"{'n':>4}")
+            f"{'carried':>8} {'n':>4}")
     lines = ([title] if title else []) + [head, "-" * len(head)]
     pct = lambda v: "-" if v is None else f"{100 * v:.0f}%"
     for r in rows:
@@ -62,10 +62,12 @@ def format_table(rows: list[dict], title: str = "") -> str:
         yaw = r.get("grasp_yaw")
         aligned, crossed = (("-", "-") if not yaw else
                             (f"{yaw['aligned_lifted']}/{yaw['aligned']}", f"{yaw['crossed_lifted']}/{yaw['crossed']}"))
+        carry = r.get("carry")
+        carried = "-" if not carry else f"{carry['carried_succeeded']}/{carry['carried']}"
         lines.append(f"{r['task']:<13} {r['granularity']:<12} {100 * r['success_rate']:>8.1f}% "
                      f"[{100 * lo:>5.1f}, {100 * hi:>5.1f}]% {te:>14} {pct(r.get('progress')):>9} "
                      f"{pct(r.get('progress_hold')):>7} {pct(reached):>8} {pct(gripped):>8} {pct(lifted):>7} "
-                     f"{aligned:>8} {crossed:>8} {r['n']:>4}")
+                     f"{aligned:>8} {crossed:>8} {carried:>8} {r['n']:>4}")
     lines.append("track err: over successful episodes; progress: share of the moving keypoints' targets reached "
                  "in order within 3 cm, over all episodes (hold: the same for holding still); reached: episodes "
                  "whose TCP came within 2.5 cm of the task object's surface; gripped: episodes whose fingers, "
@@ -73,7 +75,8 @@ def format_table(rows: list[dict], title: str = "") -> str:
                  "whose task object rose > 3 cm (reached, not gripped: never closed there or closed on nothing; "
                  "gripped, not lifted: lost or never raised; lifted, failed: a failed placement); aligned / crossed: "
                  "of the episodes whose gripper first closed near the task object within / beyond 30 deg of its "
-                 "cross-section (grasp_tilt), lifted / all")
+                 "cross-section (grasp_tilt), lifted / all; carried: of the episodes whose lifted object came "
+                 "within 5 cm (horizontally) of its goal while lifted, succeeded / all")
     return "\n".join(lines)
 
 

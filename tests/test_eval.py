@@ -228,13 +228,16 @@ def test_evaluate_table_reports_the_reached_gripped_and_lifted_rates():
            "parts_mean": {"object_reached": 0.9, "object_gripped": 0.8, "object_lifted": 0.7, "object_inside": 0.2}}
     row["grasp_yaw"] = {"threshold_deg": 30.0, "closed": 9, "aligned": 4, "aligned_lifted": 3, "crossed": 5,
                         "crossed_lifted": 1, "median_deg": 35.0}
+    row["carry"] = {"near_m": 0.05, "lifted": 7, "lifted_succeeded": 2, "carried": 4, "carried_succeeded": 2,
+                    "dropped_near": 3, "carry_median_m": 0.08, "drop_median_m": 0.1}
     cols = format_table([row]).splitlines()[2].split()
-    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-6:] == ["90%", "80%", "70%", "3/4", "1/5", "10"]
+    assert cols[:3] == ["pick_place", "medium", "20.0%"] and cols[-7:] == ["90%", "80%", "70%", "3/4", "1/5", "2/4",
+                                                                           "10"]
     # results written before a diagnostic existed lack it: a dash, not a crash
-    old = {k: v for k, v in row.items() if k != "grasp_yaw"}
-    assert format_table([{**old, "parts_mean": {}}]).splitlines()[2].split()[-6:-1] == ["-"] * 5
+    old = {k: v for k, v in row.items() if k not in ("grasp_yaw", "carry")}
+    assert format_table([{**old, "parts_mean": {}}]).splitlines()[2].split()[-7:-1] == ["-"] * 6
     assert format_table([{**old, "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7}}]).splitlines()[2].split()[
-        -6:-1] == ["90%", "-", "70%", "-", "-"]
+        -7:-1] == ["90%", "-", "70%", "-", "-", "-"]
 
 
 def test_kabsch_matches_an_independent_numpy_fit():
@@ -481,6 +484,36 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
         assert abs(out["parts"]["start_tilt"][e] - np.degrees(np.arcsin(min(abs(y0 @ a), 1.0)))) < 2.0, e
     for k in ("grasp_turn", "start_tilt"):
         np.testing.assert_array_equal(np.isnan(out["parts"][k]), np.isnan(tilt))
+    # the carry: frames whose object origin rose > 3 cm, the horizontal distance of its box centre from the goal
+    # (the bin's interior centre, or the goal on the table for place_beside / place_front) over them, recomputed
+    # from the recorded free-joint qpos of the object and the bin
+    bounds = np.asarray(batch.lab["bounds"])[:, td.obj]              # [E, 2, 3] body frame
+    c_adr = ev.env.layout.slot_qpos_adr[td.cont]
+    interior = np.asarray(batch.lab["interior_center"])[:, td.cont]  # [E, 3] container frame
+    for e in range(len(pos)):
+        rot = Rotation.from_quat(quat[e][:, [1, 2, 3, 0]]).as_matrix()
+        center = pos[e] + rot @ bounds[e].mean(0)                     # [T, 3]
+        if td.goal == "beside":
+            goal_xy = np.broadcast_to(np.asarray(batch.info["goal"])[e, :2], (len(center), 2))
+        else:
+            c_rot = Rotation.from_quat(out["qpos"][e][:, c_adr + 3:c_adr + 7][:, [1, 2, 3, 0]]).as_matrix()
+            goal_xy = (out["qpos"][e][:, c_adr:c_adr + 3] + c_rot @ interior[e])[:, :2]
+        dist = np.linalg.norm(center[:, :2] - goal_xy, axis=-1)
+        rise = z[e] - z[e, 0]
+        up = rise > 0.03
+        near = (np.abs(rise - 0.03) < 3e-3).sum()  # frames at the 3 cm boundary may flip (xpos lags qpos)
+        assert abs(int(out["parts"]["carry_frames"][e]) - up.sum()) <= near, (e, out["parts"]["carry_frames"][e])
+        if not up.any():
+            assert np.isnan(out["parts"]["carry_goal_dist"][e]) or near, e
+            continue
+        assert abs(out["parts"]["carry_goal_dist"][e] - dist[up].min()) < 5e-3, (e, dist[up].min())
+        # the last lifted frame; a flipped boundary frame moves it one frame, where the object moves little
+        last = np.flatnonzero(up)[-1]
+        assert abs(out["parts"]["drop_goal_dist"][e] - dist[last]) < 1.5e-2, (e, dist[last])
+    if task in ("pick_place", "place_beside", "place_front"):  # the oracle sets the carrot down at its goal
+        tol = 0.04 + 0.02 if td.goal == "beside" else np.linalg.norm(np.asarray(batch.lab["interior_half"])[0, td.cont, :2])
+        assert (out["parts"]["drop_goal_dist"][out["success"]] < tol).all(), (out["parts"]["drop_goal_dist"], tol)
+        assert (out["parts"]["goal_dist"][out["success"]] <= tol).all(), out["parts"]["goal_dist"]
     if task != "sweeping":  # the oracle closes on the carrot and holds it: many stalled frames, not a few
         assert (out["parts"]["grip_frames"][out["success"]] >= 10).all(), out["parts"]["grip_frames"]
         assert (tilt[out["success"]] < 5.0).all(), tilt  # an antipodal grasp across the grasp axis
@@ -798,6 +831,13 @@ def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):
                                              "aligned_lifted": sum(bool(up[i]) for i in al),
                                              "crossed": len(near) - len(al),
                                              "crossed_lifted": sum(bool(up[i]) for i in near if i not in al)}
+        # ... and the carry's: lifted episodes whose carrot came within 5 cm of the bin's centre while lifted
+        ok_e = np.asarray(r["success"], bool)[ok]
+        c = p["carry_goal_dist"].astype(float)[ok]
+        carried = [i for i in range(len(c)) if up[i] and c[i] < 0.05]
+        assert r["summary"]["carry"] == {**r["summary"]["carry"], "lifted": int(up.sum()), "carried": len(carried),
+                                         "carried_succeeded": sum(bool(ok_e[i]) for i in carried)}
+        np.testing.assert_array_equal(np.isnan(c), ~up)  # defined exactly where the carrot was lifted
     # the table: paper Table 1's layout (methods x tasks x settings, successes / episodes), then the paper's
     table = logs[-1]
     lines = table.splitlines()

@@ -214,3 +214,38 @@ def test_grasp_yaw_split_counts_closings_by_yaw_and_lift():
         metrics.grasp_yaw_split(tilt, lifted[:3])
     with pytest.raises(ValueError, match="threshold_deg"):
         metrics.grasp_yaw_split(tilt, lifted, threshold_deg=90.0)
+
+
+def test_carry_split_counts_lifted_objects_by_how_near_their_goal_they_came():
+    rng = np.random.default_rng(1)
+    n = 300
+    lifted = rng.random(n) < 0.6
+    success = lifted & (rng.random(n) < 0.3)
+    carry = np.where(lifted, rng.uniform(0.0, 0.3, n), np.nan)   # NaN: never lifted
+    drop = np.where(lifted, carry + rng.uniform(0.0, 0.2, n), np.nan)
+    out = metrics.carry_split(lifted, success, carry, drop)
+    # counted episode by episode in plain Python
+    want = {"lifted": 0, "lifted_succeeded": 0, "carried": 0, "carried_succeeded": 0, "dropped_near": 0}
+    failed_carry, failed_drop = [], []
+    for up, ok, c, d in zip(lifted.tolist(), success.tolist(), carry.tolist(), drop.tolist()):
+        if not up:
+            continue
+        want["lifted"] += 1
+        want["lifted_succeeded"] += ok
+        if c < 0.05:
+            want["carried"] += 1
+            want["carried_succeeded"] += ok
+            want["dropped_near"] += d < 0.05
+        if not ok:
+            failed_carry.append(c)
+            failed_drop.append(d)
+    assert {k: out[k] for k in want} == want and out["near_m"] == 0.05
+    assert 0 < want["dropped_near"] < want["carried"]  # the draw exercises both sides
+    assert out["carry_median_m"] == pytest.approx(float(np.median(failed_carry)))
+    assert out["drop_median_m"] == pytest.approx(float(np.median(failed_drop)))
+    none = metrics.carry_split([False, False], [False, False], [np.nan, np.nan], [np.nan, np.nan])
+    assert none["lifted"] == 0 and none["carry_median_m"] is None and none["drop_median_m"] is None
+    with pytest.raises(ValueError, match="drop_goal_dist: expected shape"):
+        metrics.carry_split(lifted, success, carry, drop[:5])
+    with pytest.raises(ValueError, match="near_m"):
+        metrics.carry_split(lifted, success, carry, drop, near_m=0.0)

@@ -170,6 +170,40 @@ def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED
     return out
 
 
+CARRY_NEAR_M = 0.05
+
+
+def carry_split(lifted, success, carry_goal_dist, drop_goal_dist, near_m: float = CARRY_NEAR_M) -> dict:
+    """Where the lifted task objects went: of the episodes whose object was lifted.
+
+    lifted, success [E] bool; carry_goal_dist, drop_goal_dist [E] m (`tasks` parts: the object's smallest
+    horizontal distance from its goal while lifted, and that distance at its last lifted frame; NaN where it
+    was never lifted). Returns dict: near_m; lifted, lifted_succeeded; carried (lifted and brought within
+    near_m of the goal) and carried_succeeded; dropped_near (of the carried, those whose last lifted frame was
+    still within near_m: set down at the goal); carry_median_m and drop_median_m over the lifted episodes that
+    failed (None if none): a lifted object that failed with a small carry distance reached its goal and was
+    lost there; one with a large carry distance never got there.
+    """
+    up = np.asarray(lifted, bool).reshape(-1)
+    shape = up.shape
+    arrays = {}
+    for name, v in (("success", success), ("carry_goal_dist", carry_goal_dist), ("drop_goal_dist", drop_goal_dist)):
+        arrays[name] = np.asarray(v, bool if name == "success" else np.float64).reshape(-1)
+        if arrays[name].shape != shape:
+            raise ValueError(f"{name}: expected shape {shape} (one per episode, as lifted), got {arrays[name].shape}")
+    if not near_m > 0.0:
+        raise ValueError(f"near_m must be > 0 (m), got {near_m}")
+    ok, carry, drop = arrays["success"], arrays["carry_goal_dist"], arrays["drop_goal_dist"]
+    carried = up & (carry < near_m)  # NaN compares False: never lifted is never carried
+    failed = up & ~ok
+    median = lambda v: float(np.median(v)) if v.size else None  # noqa: E731
+    return {"near_m": float(near_m), "lifted": int(up.sum()), "lifted_succeeded": int((up & ok).sum()),
+            "carried": int(carried.sum()), "carried_succeeded": int((carried & ok).sum()),
+            "dropped_near": int((carried & (drop < near_m)).sum()),
+            "carry_median_m": median(carry[failed & np.isfinite(carry)]),
+            "drop_median_m": median(drop[failed & np.isfinite(drop)])}
+
+
 def summarize(success, tracking_errors=None, progress=None, progress_hold=None) -> dict:
     """Table entry from per-episode results.
 

@@ -235,7 +235,7 @@ class Evaluator:
                 tcp_quat = tr.mat_to_quat(tcp_rot)
                 act, pl = oracle_lib.oracle_action(td, pl, t, tcp_pos, tcp_quat, slot_pos, slot_rot, lb)
                 mn = tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, tcp_rot, _opening(st.data),
-                                              act[9])
+                                              act[9], inf["goal"])
                 obs = {}
                 if observe:  # joint positions and the opening are qpos's (recorded either way)
                     obs = {"tcp_pose": jnp.concatenate([tcp_pos, tcp_quat]), "visibility": self._visibility(st, kp)}
@@ -346,12 +346,12 @@ class Evaluator:
                     trk, jax.random.split(jax.random.fold_in(kc, 2 + i), E), kp, vis)
                 act = actions[:, i]
 
-                def mon_one(st, mn, lb, s0, a):
+                def mon_one(st, mn, lb, s0, a, g):
                     slot_pos, slot_rot, tcp_pos, tcp_rot = self._poses(st.data)
                     return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, tcp_rot,
-                                                    _opening(st.data), a[9]), tcp_pos
+                                                    _opening(st.data), a[9], g), tcp_pos
 
-                mon, tcp = jax.vmap(mon_one)(state, mon, lab, start, act)
+                mon, tcp = jax.vmap(mon_one)(state, mon, lab, start, act, info["goal"])
                 state = self._control(state, act)
                 return (state, trk, trk_pts, mon), {"keypoints": kp, "tracked": trk_pts, "visible": visible,
                                                      "camera": cam, "tcp": tcp, "actions": act,
@@ -527,7 +527,7 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
     the tracker, `parts_mean`: each part's mean over the counted episodes, and `grasp_yaw`:
-    `metrics.grasp_yaw_split` of them), per-episode arrays
+    `metrics.grasp_yaw_split` of them, and `carry`: `metrics.carry_split`), per-episode arrays
     (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms and the
     object_lift and object_reach diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
@@ -560,6 +560,9 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     summary["grasp_yaw"] = metrics.grasp_yaw_split(
         parts["grasp_tilt"][oracle_ok], parts["object_lifted"][oracle_ok],
         grasp_turn=parts["grasp_turn"][oracle_ok], start_tilt=parts["start_tilt"][oracle_ok])
+    # ... and where the lifted objects went (s37: most lifted carrots failed their placement)
+    summary["carry"] = metrics.carry_split(parts["object_lifted"][oracle_ok], succ[oracle_ok],
+                                           parts["carry_goal_dist"][oracle_ok], parts["drop_goal_dist"][oracle_ok])
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,

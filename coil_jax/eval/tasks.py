@@ -36,6 +36,13 @@ closing along it; NaN if the gripper never closed near it), which tells a crosse
 the same frame, `grasp_turn` is the angle between the closing axis and the one the TCP had at the episode's
 start (sign-free: the fingers are symmetric), and `start_tilt` the tilt that start axis would have there: a
 hand that never turned shows grasp_turn ~0 and grasp_tilt = start_tilt.
+Three more split a failed placement (a lifted object that did not end at its goal): while the object is lifted
+(body origin > 3 cm above its start), `carry_goal_dist` is the smallest horizontal distance of its centre from
+the goal point (the container's interior centre for "inside" and "sweep", the goal on the table for "beside";
+NaN if never lifted), `drop_goal_dist` that distance at the last lifted frame (where it was set down or
+dropped) and `carry_frames` the number of lifted frames; `goal_dist` is the same distance at the end. An
+object carried over the bin and released outside it shows a small carry_goal_dist and a larger
+drop_goal_dist; one never brought there a large carry_goal_dist.
 Success is a pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
 """
 from __future__ import annotations
@@ -229,11 +236,26 @@ def _object_surface(td: TaskDef, slot_pos, slot_rot, lab):
     return slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
 
 
+def _goal_xy(td: TaskDef, slot_pos, slot_rot, lab, goal):
+    """One env: where the task object must go, horizontally [2] (world): the goal on the table for "beside"
+    (fixed relative to the bin's start pose), the container's interior centre now otherwise."""
+    if td.goal == "beside":
+        return goal[:2]
+    return (slot_pos[td.cont] + slot_rot[td.cont] @ lab["interior_center"][td.cont])[:2]
+
+
+def _object_center(td: TaskDef, slot_pos, slot_rot, lab):
+    """One env: the task object's bounding-box centre [3] (world)."""
+    return slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
+
+
 def init_monitor(closing0=None) -> dict:
     """Running per-env quantities over an episode (one env): the task object's lift (max rise of the body
     origin) and the TCP's distance to its surface (min), the frames commanded closed near it and those of them
     with stalled fingers (counts; the previous frame's opening), the grasp's angles at the first such closing
-    (grasp_tilt, grasp_turn, start_tilt; NaN until then), the tool's lift and tool-object distance (min).
+    (grasp_tilt, grasp_turn, start_tilt; NaN until then), the carry (frames lifted, the object's horizontal
+    distance from its goal while lifted: min and at the last lifted frame; NaN until lifted), the tool's lift
+    and tool-object distance (min).
     closing0 [3]: the TCP's closing axis (y) at the episode's start, which grasp_turn and start_tilt compare
     against (None: they stay NaN)."""
     closing0 = jnp.full((3,), jnp.nan) if closing0 is None else jnp.asarray(closing0, jnp.float32)
@@ -241,14 +263,17 @@ def init_monitor(closing0=None) -> dict:
             "grip_frames": jnp.zeros((), jnp.int32), "prev_opening": jnp.full((), jnp.inf),
             "grasp_tilt": jnp.full((), jnp.nan), "grasp_turn": jnp.full((), jnp.nan),
             "start_tilt": jnp.full((), jnp.nan), "closing0": closing0,
+            "carry_frames": jnp.zeros((), jnp.int32), "carry_goal_dist": jnp.full((), jnp.nan),
+            "drop_goal_dist": jnp.full((), jnp.nan),
             "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
 def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos, tcp_rot, opening,
-                   grip_cmd) -> dict:
+                   grip_cmd, goal) -> dict:
     """One env. slot_pos [S, 3], slot_rot [S, 3, 3] now; start_pos [S, 3] settled start (body origins);
     tcp_pos [3], tcp_rot [3, 3] (columns: the TCP axes; y = closing), the finger opening [] (m) now (the same
-    frame); grip_cmd [] the frame's action g (1 = closed; coil_jax.control.ik.action_to_pose's opening map)."""
+    frame); grip_cmd [] the frame's action g (1 = closed; coil_jax.control.ik.action_to_pose's opening map);
+    goal [3] the task's goal (`sample_task_scenes`' info; used by "beside")."""
     reach = jnp.min(jnp.linalg.norm(_object_surface(td, slot_pos, slot_rot, lab) - tcp_pos, axis=-1))
     close_near = (grip_cmd >= GRIP_CLOSED) & (reach < OBJECT_REACH)
     commanded = robot_lib.GRIPPER_MAX_OPENING * (1.0 - jnp.clip(grip_cmd, 0.0, 1.0))
@@ -259,14 +284,20 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, t
     turn = jnp.degrees(jnp.arccos(jnp.clip(jnp.abs(tcp_rot[:, 1] @ mon["closing0"]), 0.0, 1.0)))
     start_tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(mon["closing0"] @ axis), 0.0, 1.0)))
     first = close_near & jnp.isnan(mon["grasp_tilt"])
-    mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], slot_pos[td.obj, 2] - start_pos[td.obj, 2]),
+    rise = slot_pos[td.obj, 2] - start_pos[td.obj, 2]
+    up = rise > OBJECT_LIFT
+    to_goal = jnp.linalg.norm(_object_center(td, slot_pos, slot_rot, lab)[:2] - _goal_xy(td, slot_pos, slot_rot, lab, goal))
+    mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], rise),
            "object_reach": jnp.minimum(mon["object_reach"], reach),
            "close_near": mon["close_near"] + close_near.astype(jnp.int32),
            "grip_frames": mon["grip_frames"] + (close_near & stalled).astype(jnp.int32),
            "prev_opening": jnp.asarray(opening, jnp.float32),
            "grasp_tilt": jnp.where(first, tilt, mon["grasp_tilt"]),
            "grasp_turn": jnp.where(first, turn, mon["grasp_turn"]),
-           "start_tilt": jnp.where(first, start_tilt, mon["start_tilt"])}
+           "start_tilt": jnp.where(first, start_tilt, mon["start_tilt"]),
+           "carry_frames": mon["carry_frames"] + up.astype(jnp.int32),
+           "carry_goal_dist": jnp.fmin(mon["carry_goal_dist"], jnp.where(up, to_goal, jnp.nan)),  # fmin skips NaN
+           "drop_goal_dist": jnp.where(up, to_goal, mon["drop_goal_dist"])}
     if td.tool < 0:
         return mon
     lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
@@ -290,14 +321,17 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
     """One env: (success [] bool, components dict). slot_pos/rot final, start_pos [S, 3] settled start."""
     cont_moved = jnp.linalg.norm(slot_pos[td.cont, :2] - start_pos[td.cont, :2])
     cont_ok = cont_moved < td.container_tol
-    obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
+    obj_c = _object_center(td, slot_pos, slot_rot, lab)
+    goal_dist = jnp.linalg.norm(obj_c[:2] - _goal_xy(td, slot_pos, slot_rot, lab, goal))
     # object_lifted and object_reached are diagnostics, not success terms: they tell where a failure happened.
     parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan, "object_lift": mon["object_lift"],
              "object_lifted": mon["object_lift"] > OBJECT_LIFT, "object_reach": mon["object_reach"],
              "object_reached": mon["object_reach"] < OBJECT_REACH, "close_near": mon["close_near"],
              "closed_near": mon["close_near"] > 0, "grip_frames": mon["grip_frames"],
              "object_gripped": mon["grip_frames"] >= GRIP_FRAMES, "grasp_tilt": mon["grasp_tilt"],
-             "grasp_turn": mon["grasp_turn"], "start_tilt": mon["start_tilt"]}
+             "grasp_turn": mon["grasp_turn"], "start_tilt": mon["start_tilt"], "carry_frames": mon["carry_frames"],
+             "carry_goal_dist": mon["carry_goal_dist"], "drop_goal_dist": mon["drop_goal_dist"],
+             "goal_dist": goal_dist}
     if td.goal == "sweep":
         pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
@@ -311,8 +345,7 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
         ok = inside & cont_ok
     else:
         # The goal is fixed relative to the bin's *start* pose (the bin must not move anyway).
-        err = jnp.linalg.norm(obj_c[:2] - goal[:2])
-        placed = (err < PLACE_TOL) & (obj_c[2] < PLACE_MAX_Z)
-        parts.update(place_error=err, object_placed=placed)
+        placed = (goal_dist < PLACE_TOL) & (obj_c[2] < PLACE_MAX_Z)
+        parts.update(place_error=goal_dist, object_placed=placed)
         ok = placed & cont_ok
     return ok & ~nan, parts
