@@ -29,8 +29,14 @@ def _local_config():
     return c
 
 
+def _centered_config():
+    c = model_config("tiny")
+    c.keypoint_centered = True
+    return c
+
+
 CONFIGS = {"full": lambda: model_config("tiny"), "ablation": _ablation_config, "offsets": _offsets_config,
-           "local": _local_config}
+           "local": _local_config, "centered": _centered_config}
 
 
 @pytest.fixture(scope="module", params=sorted(CONFIGS))
@@ -129,6 +135,24 @@ def test_spec_offsets_encode_target_minus_tracked_keypoint():
     want = enc.apply({"params": params["params"]["offset_encoder"]}, jnp.asarray(offsets, jnp.float32))
     np.testing.assert_allclose(got, want, atol=1e-5)
     assert "offset_encoder" not in init_params(model_config("tiny"), jax.random.PRNGKey(0), (obs, spec, None))["params"]
+
+
+def test_keypoint_centered_encodes_offsets_from_the_valid_keypoints_centroid():
+    """With `keypoint_centered`, its encoder sees u[k] - mean of the valid u (numpy), padded keypoints left out."""
+    config = _centered_config()
+    obs, spec, _ = example_batch(config, B=2, N=96, H=5, K=4)
+    kmask = np.array([[True, True, True, False], [True, False, True, True]])
+    spec = SpecBatch(targets=spec.targets, step_mask=spec.step_mask, keypoint_mask=jnp.asarray(kmask))
+    params = init_params(config, jax.random.PRNGKey(0), (obs, spec, None))
+    _, inter = COILPolicy(config).apply(params, obs, spec, method="encode", capture_intermediates=True)
+    got = inter["intermediates"]["centered_encoder"]["__call__"][0]
+    kp = np.asarray(obs.keypoints, np.float64)
+    centroid = np.stack([kp[b][kmask[b]].mean(0) for b in range(2)])[:, None]
+    enc = layers.CoordEncoder(config.encoder_hidden, config.embed_dim, encoding="fourier", center=(0.0,) * 3,
+                              scale=(config.keypoint_centered_scale,) * 3, num_freqs=config.coord_num_freqs)
+    want = enc.apply({"params": params["params"]["centered_encoder"]}, jnp.asarray(kp - centroid, jnp.float32))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    assert "centered_encoder" not in init_params(model_config("tiny"), jax.random.PRNGKey(0), (obs, spec, None))["params"]
 
 
 def test_bad_batch_shapes_raise(setup):
@@ -296,6 +320,10 @@ def test_config_validation():
     c = model_config("tiny")
     c.point_local_offsets, c.point_local_scale = True, -0.05
     with pytest.raises(ValueError, match="point_local_scale"):
+        validate(c)
+    c = model_config("tiny")
+    c.keypoint_centered, c.keypoint_centered_scale = True, 0.0
+    with pytest.raises(ValueError, match="keypoint_centered_scale"):
         validate(c)
     from coil_jax.policy.config import unroll_loops
     c = model_config("tiny")

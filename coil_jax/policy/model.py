@@ -5,7 +5,8 @@ u [B, 1, K, D] (+ a learned "current" embedding instead of a step position) are 
 into [B, H+1, K, D] (u is slot 0). Each spatio-temporal layer does
     temporal self-attn (per keypoint, over H+1) -> cross-attn to point tokens -> MLP ->
     spatial self-attn (per step, over K) -> cross-attn to point tokens -> MLP,
-all pre-LayerNorm residual blocks. With `spec_offsets`, each spec token adds an encoding of c[j, k] - u[k].
+all pre-LayerNorm residual blocks. With `spec_offsets`, each spec token adds an encoding of c[j, k] - u[k];
+with `keypoint_centered`, each u token one of u[k] - mean(u) (over the valid keypoints).
 Padded steps / keypoints are masked as keys and excluded from the final masked mean-pool, so they never
 change the output. No positional encoding over keypoints, so the model is
 permutation-equivariant over K and the pooled embedding permutation-invariant.
@@ -84,16 +85,17 @@ class COILPolicy(nn.Module):
         self.x_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
         self.u_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
         self.c_encoder = layers.CoordEncoder(c.encoder_hidden, D, dt, **enc)
+        def offset_encoder(scale):  # Fourier features of a displacement / scale (metres)
+            s = float(scale)
+            return layers.CoordEncoder(c.encoder_hidden, D, dt, encoding="fourier", center=(0.0, 0.0, 0.0),
+                                       scale=(s, s, s), num_freqs=int(c.get("coord_num_freqs", 6)))
+
         if c.get("spec_offsets", False):
-            sc = float(c.spec_offset_scale)
-            self.offset_encoder = layers.CoordEncoder(
-                c.encoder_hidden, D, dt, encoding="fourier", center=(0.0, 0.0, 0.0), scale=(sc, sc, sc),
-                num_freqs=int(c.get("coord_num_freqs", 6)))
+            self.offset_encoder = offset_encoder(c.spec_offset_scale)
         if c.get("point_local_offsets", False):
-            sl = float(c.point_local_scale)
-            self.local_encoder = layers.CoordEncoder(
-                c.encoder_hidden, D, dt, encoding="fourier", center=(0.0, 0.0, 0.0), scale=(sl, sl, sl),
-                num_freqs=int(c.get("coord_num_freqs", 6)))
+            self.local_encoder = offset_encoder(c.point_local_scale)
+        if c.get("keypoint_centered", False):
+            self.centered_encoder = offset_encoder(c.keypoint_centered_scale)
         self.step_pe_proj = nn.Dense(D, dtype=dt)
         self.current_embed = self.param("current_embed", nn.initializers.normal(0.02), (D,))
         self.proprio_encoder = layers.Mlp(D, D, dt)
@@ -143,6 +145,10 @@ class COILPolicy(nn.Module):
         if c.get("spec_offsets", False):
             ct = ct + self.offset_encoder(spec.targets - obs.keypoints[:, None])  # c[j, k] - u[k]
         ut = self.u_encoder(obs.keypoints)[:, None] + self.current_embed.astype(ct.dtype)  # [B, 1, K, D]
+        if c.get("keypoint_centered", False):
+            w = kp_mask[..., None].astype(obs.keypoints.dtype)  # padded keypoints stay out of the centroid
+            centroid = jnp.sum(obs.keypoints * w, 1, keepdims=True) / jnp.maximum(jnp.sum(w, 1, keepdims=True), 1.0)
+            ut = ut + self.centered_encoder(obs.keypoints - centroid)[:, None]
         tok = jnp.concatenate([ut, ct], axis=1)  # [B, H+1, K, D]
         time_mask = jnp.concatenate([jnp.ones((B, 1), bool), step_mask], axis=1)  # [B, H+1]
         pt_feat = self.x_encoder(obs.points)  # [B, N, D]
