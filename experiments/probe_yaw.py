@@ -37,9 +37,10 @@ VARIANTS = {
     "kp": (4, {}),
     "kp_offsets": (4, {"spec_offsets": True}),
     "kp_local": (4, {"point_local_offsets": True}),
-    "kp_centered": (4, {"keypoint_centered": True}),
+    "kp_centered": (4, {"keypoint_center": "mean"}),
+    "kp_moving": (4, {"keypoint_center": "moving"}),
     "kp8": (8, {}),  # every keypoint on A, as pick_place's spec puts them all on the carrot
-    "kp8_centered": (8, {"keypoint_centered": True}),
+    "kp8_centered": (8, {"keypoint_center": "mean"}),
     "cloud": (0, {}),
     "cloud_local": (0, {"point_local_offsets": True}),
 }

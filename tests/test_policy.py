@@ -31,7 +31,7 @@ def _local_config():
 
 def _centered_config():
     c = model_config("tiny")
-    c.keypoint_centered = True
+    c.keypoint_center = "moving"
     return c
 
 
@@ -137,21 +137,49 @@ def test_spec_offsets_encode_target_minus_tracked_keypoint():
     assert "offset_encoder" not in init_params(model_config("tiny"), jax.random.PRNGKey(0), (obs, spec, None))["params"]
 
 
-def test_keypoint_centered_encodes_offsets_from_the_valid_keypoints_centroid():
-    """With `keypoint_centered`, its encoder sees u[k] - mean of the valid u (numpy), padded keypoints left out."""
+def _centroid_reference(kp, targets, smask, kmask, mode):
+    """float64 loops: the centroid of the valid keypoints, weighted in "moving" by max_j |c[j, k] - c[0, k]|."""
+    out = []
+    for b in range(len(kp)):
+        w = kmask[b].astype(np.float64)
+        if mode == "moving":
+            m = np.array([max(np.linalg.norm(targets[b, j, k] - targets[b, 0, k]) for j in range(len(smask[b]))
+                              if smask[b, j]) for k in range(kp.shape[1])]) * w
+            w = m if m.sum() > 1e-6 else w
+        out.append((kp[b] * w[:, None]).sum(0) / w.sum())
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("mode", ["mean", "moving"])
+def test_keypoint_center_encodes_offsets_from_a_centroid_of_the_valid_keypoints(mode):
+    """With `keypoint_center`, its encoder sees u[k] minus the centroid (float64 reference); padded keypoints and
+    steps carry no weight, and "moving" falls back to the mean where the spec moves nothing."""
+    from coil_jax.policy.model import _keypoint_centroid
+
     config = _centered_config()
-    obs, spec, _ = example_batch(config, B=2, N=96, H=5, K=4)
-    kmask = np.array([[True, True, True, False], [True, False, True, True]])
-    spec = SpecBatch(targets=spec.targets, step_mask=spec.step_mask, keypoint_mask=jnp.asarray(kmask))
+    config.keypoint_center = mode
+    obs, spec, _ = example_batch(config, B=3, N=96, H=5, K=4)
+    kmask = np.array([[True, True, True, False], [True, False, True, True], [True, True, True, True]])
+    smask = np.array([[True] * 5, [True, True, True, False, False], [True] * 5])
+    targets = np.asarray(spec.targets, np.float64).copy()
+    targets[1, 3:] += 5.0                          # padded steps: a large motion that must not count
+    targets[2] = targets[2, :1]                    # episode 2: the spec moves nothing
+    spec = SpecBatch(targets=jnp.asarray(targets, jnp.float32), step_mask=jnp.asarray(smask),
+                     keypoint_mask=jnp.asarray(kmask))
+    kp = np.asarray(obs.keypoints, np.float64)
+    want_c = _centroid_reference(kp, np.asarray(spec.targets, np.float64), smask, kmask, mode)
+    got_c = _keypoint_centroid(obs.keypoints, spec.targets, spec.step_mask, spec.keypoint_mask, mode)
+    np.testing.assert_allclose(got_c, want_c, atol=1e-5)
+    if mode == "moving":  # the weights matter: not the plain mean where keypoints move unequally
+        assert np.abs(want_c[0] - kp[0][kmask[0]].mean(0)).max() > 1e-3
+        np.testing.assert_allclose(want_c[2], kp[2].mean(0), atol=1e-9)
     params = init_params(config, jax.random.PRNGKey(0), (obs, spec, None))
     _, inter = COILPolicy(config).apply(params, obs, spec, method="encode", capture_intermediates=True)
     got = inter["intermediates"]["centered_encoder"]["__call__"][0]
-    kp = np.asarray(obs.keypoints, np.float64)
-    centroid = np.stack([kp[b][kmask[b]].mean(0) for b in range(2)])[:, None]
     enc = layers.CoordEncoder(config.encoder_hidden, config.embed_dim, encoding="fourier", center=(0.0,) * 3,
-                              scale=(config.keypoint_centered_scale,) * 3, num_freqs=config.coord_num_freqs)
-    want = enc.apply({"params": params["params"]["centered_encoder"]}, jnp.asarray(kp - centroid, jnp.float32))
-    np.testing.assert_allclose(got, want, atol=1e-5)
+                              scale=(config.keypoint_center_scale,) * 3, num_freqs=config.coord_num_freqs)
+    want = enc.apply({"params": params["params"]["centered_encoder"]}, jnp.asarray(kp - want_c[:, None], jnp.float32))
+    np.testing.assert_allclose(got, want, atol=1e-4)
     assert "centered_encoder" not in init_params(model_config("tiny"), jax.random.PRNGKey(0), (obs, spec, None))["params"]
 
 
@@ -322,8 +350,12 @@ def test_config_validation():
     with pytest.raises(ValueError, match="point_local_scale"):
         validate(c)
     c = model_config("tiny")
-    c.keypoint_centered, c.keypoint_centered_scale = True, 0.0
-    with pytest.raises(ValueError, match="keypoint_centered_scale"):
+    c.keypoint_center, c.keypoint_center_scale = "mean", 0.0
+    with pytest.raises(ValueError, match="keypoint_center_scale"):
+        validate(c)
+    c = model_config("tiny")
+    c.keypoint_center = "median"
+    with pytest.raises(ValueError, match="keypoint_center must be one of"):
         validate(c)
     from coil_jax.policy.config import unroll_loops
     c = model_config("tiny")

@@ -18,6 +18,7 @@ POSITIONAL_ENCODINGS = ("normalized", "absolute")
 ATTENTION_IMPLS = ("flax", "xla", "cudnn")
 COORD_ENCODINGS = ("fourier", "linear")  # coil_jax.policy.layers.coord_features
 DTYPES = ("float32", "bfloat16")
+KEYPOINT_CENTERS = ("none", "mean", "moving")  # model.keypoint_center
 
 
 def model_config(preset: str = "default") -> ml_collections.ConfigDict:
@@ -64,12 +65,15 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     # yaw probe (docs/RESULTS.md, section 4) it learnt an object's yaw faster early on, not better at 6,000 steps.
     c.point_local_offsets = False
     c.point_local_scale = 0.05  # metres: a token's neighbourhood (knn_k points) spans a few centimetres
-    # Centred keypoints: each tracked-keypoint token u[k] also encodes u[k] - mean(u) over the valid keypoints
-    # (a sixth coordinate MLP, Fourier features of the offset / keypoint_centered_scale): the keypoints' shape
-    # (an elongated object's axis, the grasp's yaw) in a translation-free frame, where from absolute coordinates
-    # the spatial attention must learn to subtract them. Off (the default): the paper's absolute encoders.
-    c.keypoint_centered = False
-    c.keypoint_centered_scale = 0.1  # metres: keypoints on one object lie within ~10 cm of their centroid
+    # Centred keypoints: each tracked-keypoint token u[k] also encodes u[k] - a centroid of the valid keypoints
+    # (a sixth coordinate MLP, Fourier features of the offset / keypoint_center_scale): the keypoints' shape (an
+    # elongated object's axis, the grasp's yaw) in a translation-free frame, where from absolute coordinates the
+    # spatial attention must learn to subtract them. "mean": the plain centroid; "moving": weighted by how far
+    # the spec moves each keypoint (max_j |c[j, k] - c[0, k]|; the plain centroid where nothing moves), so that
+    # it sits on the object the spec moves, not between it and the static ones. "none" (the default): the
+    # paper's absolute encoders.
+    c.keypoint_center = "none"
+    c.keypoint_center_scale = 0.1  # metres: keypoints on one object lie within ~10 cm of their centroid
 
     # Ablations (evaluation issue).
     c.spatio_temporal = True  # False: separate temporal / spatial encoders + pooled point encoder, no cross-attn
@@ -166,9 +170,11 @@ def validate(c: ml_collections.ConfigDict) -> None:
         raise ValueError(f"spec_offset_scale: expected a positive length in metres, got {c.spec_offset_scale!r}")
     if c.get("point_local_offsets", False) and not float(c.point_local_scale) > 0:
         raise ValueError(f"point_local_scale: expected a positive length in metres, got {c.point_local_scale!r}")
-    if c.get("keypoint_centered", False) and not float(c.keypoint_centered_scale) > 0:
-        raise ValueError(f"keypoint_centered_scale: expected a positive length in metres, "
-                         f"got {c.keypoint_centered_scale!r}")
+    center = c.get("keypoint_center", "none")
+    if center not in KEYPOINT_CENTERS:
+        raise ValueError(f"keypoint_center must be one of {KEYPOINT_CENTERS}, got {center!r}")
+    if center != "none" and not float(c.keypoint_center_scale) > 0:
+        raise ValueError(f"keypoint_center_scale: expected a positive length in metres, got {c.keypoint_center_scale!r}")
     impl = c.get("attention_impl", "flax")
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")

@@ -6,7 +6,7 @@ into [B, H+1, K, D] (u is slot 0). Each spatio-temporal layer does
     temporal self-attn (per keypoint, over H+1) -> cross-attn to point tokens -> MLP ->
     spatial self-attn (per step, over K) -> cross-attn to point tokens -> MLP,
 all pre-LayerNorm residual blocks. With `spec_offsets`, each spec token adds an encoding of c[j, k] - u[k];
-with `keypoint_centered`, each u token one of u[k] - mean(u) (over the valid keypoints).
+with `keypoint_center`, each u token one of u[k] minus a centroid of the valid keypoints (`_keypoint_centroid`).
 Padded steps / keypoints are masked as keys and excluded from the final masked mean-pool, so they never
 change the output. No positional encoding over keypoints, so the model is
 permutation-equivariant over K and the pooled embedding permutation-invariant.
@@ -72,6 +72,18 @@ class SelfAttentionLayer(nn.Module):
         return layers.MlpBlock(self.mlp_ratio, self.dtype, name="mlp")(x)
 
 
+def _keypoint_centroid(keypoints, targets, step_mask, kp_mask, mode: str):
+    """[B, 3]: the centroid of the valid keypoints [B, K, 3] ("mean"), or ("moving") their mean weighted by how
+    far the spec moves each, max over valid steps j of |c[j, k] - c[0, k]| (targets [B, H, K, 3]); the plain
+    mean where no valid keypoint moves. Padded steps and keypoints get no weight."""
+    w = kp_mask.astype(keypoints.dtype)  # [B, K]
+    if mode == "moving":
+        moved = jnp.linalg.norm(targets - targets[:, :1], axis=-1)  # [B, H, K]
+        motion = jnp.max(jnp.where(step_mask[:, :, None], moved, 0.0), axis=1) * w
+        w = jnp.where(jnp.sum(motion, 1, keepdims=True) > 1e-6, motion, w)
+    return jnp.sum(keypoints * w[..., None], 1) / jnp.maximum(jnp.sum(w, 1, keepdims=True), 1e-9)
+
+
 class COILPolicy(nn.Module):
     """COIL policy. encode(obs, spec, train) -> cond [B, C]; velocity(cond, A^tau [B,Ta,A], tau [B]) -> [B,Ta,A]."""
     config: ml_collections.ConfigDict
@@ -94,8 +106,8 @@ class COILPolicy(nn.Module):
             self.offset_encoder = offset_encoder(c.spec_offset_scale)
         if c.get("point_local_offsets", False):
             self.local_encoder = offset_encoder(c.point_local_scale)
-        if c.get("keypoint_centered", False):
-            self.centered_encoder = offset_encoder(c.keypoint_centered_scale)
+        if c.get("keypoint_center", "none") != "none":
+            self.centered_encoder = offset_encoder(c.keypoint_center_scale)
         self.step_pe_proj = nn.Dense(D, dtype=dt)
         self.current_embed = self.param("current_embed", nn.initializers.normal(0.02), (D,))
         self.proprio_encoder = layers.Mlp(D, D, dt)
@@ -145,10 +157,9 @@ class COILPolicy(nn.Module):
         if c.get("spec_offsets", False):
             ct = ct + self.offset_encoder(spec.targets - obs.keypoints[:, None])  # c[j, k] - u[k]
         ut = self.u_encoder(obs.keypoints)[:, None] + self.current_embed.astype(ct.dtype)  # [B, 1, K, D]
-        if c.get("keypoint_centered", False):
-            w = kp_mask[..., None].astype(obs.keypoints.dtype)  # padded keypoints stay out of the centroid
-            centroid = jnp.sum(obs.keypoints * w, 1, keepdims=True) / jnp.maximum(jnp.sum(w, 1, keepdims=True), 1.0)
-            ut = ut + self.centered_encoder(obs.keypoints - centroid)[:, None]
+        if c.get("keypoint_center", "none") != "none":
+            centroid = _keypoint_centroid(obs.keypoints, spec.targets, step_mask, kp_mask, c.keypoint_center)
+            ut = ut + self.centered_encoder(obs.keypoints - centroid[:, None])[:, None]
         tok = jnp.concatenate([ut, ct], axis=1)  # [B, H+1, K, D]
         time_mask = jnp.concatenate([jnp.ones((B, 1), bool), step_mask], axis=1)  # [B, H+1]
         pt_feat = self.x_encoder(obs.points)  # [B, N, D]
