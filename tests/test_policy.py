@@ -180,7 +180,8 @@ def test_keypoint_center_encodes_offsets_from_a_centroid_of_the_valid_keypoints(
                               scale=(config.keypoint_center_scale,) * 3, num_freqs=config.coord_num_freqs)
     want = enc.apply({"params": params["params"]["centered_encoder"]}, jnp.asarray(kp - want_c[:, None], jnp.float32))
     np.testing.assert_allclose(got, want, atol=1e-4)
-    assert "centered_encoder" not in init_params(model_config("tiny"), jax.random.PRNGKey(0), (obs, spec, None))["params"]
+    plain = init_params(model_config("tiny"), jax.random.PRNGKey(0), (obs, spec, None))
+    assert "centered_encoder" not in plain["params"]
 
 
 def test_bad_batch_shapes_raise(setup):

@@ -36,7 +36,7 @@ closing along it; NaN if the gripper never closed near it), which tells a crosse
 the same frame, `grasp_turn` is the angle between the closing axis and the one the TCP had at the episode's
 start (sign-free: the fingers are symmetric), and `start_tilt` the tilt that start axis would have there: a
 hand that never turned shows grasp_turn ~0 and grasp_tilt = start_tilt.
-Three more split a failed placement (a lifted object that did not end at its goal): while the object is lifted
+Four more split a failed placement (a lifted object that did not end at its goal): while the object is lifted
 (body origin > 3 cm above its start), `carry_goal_dist` is the smallest horizontal distance of its centre from
 the goal point (the container's interior centre for "inside" and "sweep", the goal on the table for "beside";
 NaN if never lifted), `drop_goal_dist` that distance at the last lifted frame (where it was set down or
@@ -286,7 +286,8 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, t
     first = close_near & jnp.isnan(mon["grasp_tilt"])
     rise = slot_pos[td.obj, 2] - start_pos[td.obj, 2]
     up = rise > OBJECT_LIFT
-    to_goal = jnp.linalg.norm(_object_center(td, slot_pos, slot_rot, lab)[:2] - _goal_xy(td, slot_pos, slot_rot, lab, goal))
+    to_goal = jnp.linalg.norm(_object_center(td, slot_pos, slot_rot, lab)[:2]
+                              - _goal_xy(td, slot_pos, slot_rot, lab, goal))
     mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], rise),
            "object_reach": jnp.minimum(mon["object_reach"], reach),
            "close_near": mon["close_near"] + close_near.astype(jnp.int32),

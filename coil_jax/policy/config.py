@@ -174,7 +174,8 @@ def validate(c: ml_collections.ConfigDict) -> None:
     if center not in KEYPOINT_CENTERS:
         raise ValueError(f"keypoint_center must be one of {KEYPOINT_CENTERS}, got {center!r}")
     if center != "none" and not float(c.keypoint_center_scale) > 0:
-        raise ValueError(f"keypoint_center_scale: expected a positive length in metres, got {c.keypoint_center_scale!r}")
+        raise ValueError(f"keypoint_center_scale: expected a positive length in metres, "
+                         f"got {c.keypoint_center_scale!r}")
     impl = c.get("attention_impl", "flax")
     if impl not in ATTENTION_IMPLS:
         raise ValueError(f"attention_impl must be one of {ATTENTION_IMPLS}, got {impl!r}")
