@@ -15,6 +15,11 @@ moves A's keypoints and keeps B's still. A linear readout of the encoder's poole
 Reported per variant, on 512 held-out scenes: the median and mean yaw error (deg, modulo 180) and the share
 within 30 deg. A random guess scores 45; the principal axis of the 4 keypoints on A scores ~5 (median).
 
+`--target=flow` asks the same through the policy's own path instead of a readout: the whole COILPolicy trains
+with its flow-matching loss on an action chunk that holds a top-down grasp across A (`grasp_chunk`: the TCP's
+closing axis normal to A's, of the two signs the one with y >= 0, as the collector's planner picks the mirror
+grasp nearer home), and the yaw is read from chunks sampled with its Euler steps.
+
     python -m experiments.probe_yaw --steps=1500 --variants=cloud,cloud_local --out=probe.json
 """
 from __future__ import annotations
@@ -29,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from coil_jax.policy.model import COILPolicy
+from coil_jax.policy import flow
+from coil_jax.policy.model import COILPolicy, init_params
 from coil_jax.policy.types import Observation, SpecBatch
 
 # name: (keypoints on A, model overrides)
@@ -82,44 +88,83 @@ def scenes(rng: np.random.Generator, B: int, kp_on_object: int, N: int = 256, K:
     return obs, spec, target, psi
 
 
+def grasp_chunk(psi: np.ndarray, horizon: int) -> np.ndarray:
+    """[B] yaw -> [B, horizon, 10] action chunks [x, y, z, r6, g]: at the origin, open, every step the top-down
+    grasp across an object of yaw psi (approach z down, closing axis y normal to the object's axis, y_y >= 0);
+    r6 = the rotation's first two columns."""
+    y = np.stack([-np.sin(psi), np.cos(psi), np.zeros_like(psi)], -1)
+    y = np.where(y[:, 1:2] < 0, -y, y)  # of the two mirror grasps, the one with y_y >= 0
+    z = np.broadcast_to(np.array([0.0, 0.0, -1.0]), y.shape)
+    x = np.cross(y, z)
+    a = np.concatenate([np.zeros((len(psi), 3)), x, y, np.zeros((len(psi), 1))], -1)
+    return np.repeat(a[:, None], horizon, 1).astype(np.float32)
+
+
+def chunk_yaw(actions: np.ndarray) -> np.ndarray:
+    """[B, T, 10] chunks -> [B, 2] (cos 2 psi, sin 2 psi) of the object yaw their mean closing axis (r6's second
+    column) is normal to."""
+    y = actions[:, :, 6:9].mean(1)
+    est = np.arctan2(y[:, 1], y[:, 0]) - np.pi / 2
+    return np.stack([np.cos(2 * est), np.sin(2 * est)], -1)
+
+
 def yaw_error_deg(pred: np.ndarray, psi: np.ndarray) -> np.ndarray:
     """pred [B, 2] ~ (cos 2 psi, sin 2 psi), psi [B] -> [B] the yaw error in [0, 90] deg (an axis: modulo 180)."""
     est = 0.5 * np.arctan2(pred[:, 1], pred[:, 0])
     return np.degrees(np.abs((est - psi + np.pi / 2) % np.pi - np.pi / 2))
 
 
+TARGETS = ("readout", "flow")
+
+
 def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32, lr: float = 1e-3,
-        seed: int = 0) -> dict:
+        seed: int = 0, target: str = "readout") -> dict:
+    if target not in TARGETS:
+        raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
     model, readout = COILPolicy(model_config), nn.Dense(2)
+    horizon = int(model_config.action_horizon)
     rng = np.random.default_rng(seed)
     obs, spec, _, _ = scenes(rng, batch, kp_on_object)
     k = jax.random.key(seed)
-    enc = model.init(k, obs, spec, method=COILPolicy.encode)
-    params = {"enc": enc, "out": readout.init(k, model.apply(enc, obs, spec, method=COILPolicy.encode))}
+    if target == "readout":
+        enc = model.init(k, obs, spec, method=COILPolicy.encode)
+        params = {"enc": enc, "out": readout.init(k, model.apply(enc, obs, spec, method=COILPolicy.encode))}
+    else:
+        params = init_params(model_config, k, (obs, spec))
     opt = optax.adamw(lr)
     opt_state = opt.init(params)
 
     def predict(p, obs, spec):
         return readout.apply(p["out"], model.apply(p["enc"], obs, spec, method=COILPolicy.encode))
 
-    def loss_fn(p, obs, spec, y):
+    def loss_fn(p, obs, spec, y, chunk, key):
+        if target == "flow":
+            return flow.loss(model, p, obs, spec, chunk, key)[0]
         return jnp.mean(jnp.sum((predict(p, obs, spec) - y) ** 2, -1))
 
     @jax.jit
-    def step(p, s, obs, spec, y):
-        loss, g = jax.value_and_grad(loss_fn)(p, obs, spec, y)
+    def step(p, s, obs, spec, y, chunk, key):
+        loss, g = jax.value_and_grad(loss_fn)(p, obs, spec, y, chunk, key)
         up, s = opt.update(g, s, p)
         return optax.apply_updates(p, up), s, loss
 
     t0, losses = time.time(), []
     for i in range(steps):
-        obs, spec, y, _ = scenes(rng, batch, kp_on_object)
-        params, opt_state, loss = step(params, opt_state, obs, spec, y)
+        obs, spec, y, psi = scenes(rng, batch, kp_on_object)
+        chunk = jnp.asarray(grasp_chunk(psi, horizon)) if target == "flow" else jnp.zeros(())
+        params, opt_state, loss = step(params, opt_state, obs, spec, y, chunk, jax.random.fold_in(k, i))
         if (i + 1) % 100 == 0:
             losses.append(round(float(loss), 4))
     obs, spec, _, psi = scenes(np.random.default_rng(10_000 + seed), 512, kp_on_object)
-    err = yaw_error_deg(np.asarray(jax.jit(predict)(params, obs, spec)), psi)
-    return {"variant": label, "kp_on_object": kp_on_object, "steps": steps, "batch": batch, "seed": seed,
+    if target == "flow":
+        sample = jax.jit(lambda p, o, sp: flow.sample(model, p, o, sp, jax.random.key(10_000 + seed)))
+        sampled = sample(params, obs, spec)
+        pred = chunk_yaw(np.asarray(sampled))
+    else:
+        pred = np.asarray(jax.jit(predict)(params, obs, spec))
+    err = yaw_error_deg(pred, psi)
+    return {"variant": label, "target": target, "kp_on_object": kp_on_object, "steps": steps, "batch": batch,
+            "seed": seed,
             "loss_every_100": losses, "yaw_err_median_deg": float(np.median(err)),
             "yaw_err_mean_deg": float(err.mean()), "within_30": float((err < 30).mean()),
             "s": round(time.time() - t0, 1)}
@@ -132,6 +177,8 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--variants", default="kp,cloud,cloud_local", help=f"comma-separated, of {','.join(VARIANTS)}")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--target", default="readout", choices=TARGETS,
+                   help="readout: a linear readout of the condition; flow: the policy's flow-matching head")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args(argv)
     names = [v for v in a.variants.split(",") if v]
@@ -144,7 +191,7 @@ def main(argv=None):
         kp, overrides = VARIANTS[name]
         m = train_default.get_config().model  # the CPU preset's model
         m.update(overrides)
-        r = run(name, m, kp, a.steps, seed=a.seed)
+        r = run(name, m, kp, a.steps, seed=a.seed, target=a.target)
         rows.append(r)
         print(f"{name:<12} {r['yaw_err_median_deg']:>7.1f} {r['yaw_err_mean_deg']:>6.1f} "
               f"{100 * r['within_30']:>6.0f}% {r['s']:>6.0f}", flush=True)

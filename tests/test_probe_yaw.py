@@ -39,3 +39,23 @@ def test_probe_runs_and_writes_its_rows(tmp_path):
     assert 0.0 <= rows[0]["yaw_err_median_deg"] <= 90.0 and rows[0]["kp_on_object"] == 0
     with pytest.raises(SystemExit, match="unknown"):
         probe_yaw.main(["--variants=nope"])
+
+
+def test_grasp_chunks_close_across_the_object_and_read_back_its_yaw():
+    psi = np.random.default_rng(2).uniform(0.0, np.pi, 200)
+    a = probe_yaw.grasp_chunk(psi, horizon=4)
+    assert a.shape == (200, 4, 10)
+    x, y = a[0, 0, 3:6].astype(np.float64), a[0, 0, 6:9].astype(np.float64)
+    axis = np.stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)], -1)
+    # a proper rotation: orthonormal columns, the approach z = x cross y straight down
+    np.testing.assert_allclose(np.cross(x, y), [0.0, 0.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(np.einsum("bi,bi->b", a[:, 0, 6:9], axis), 0.0, atol=1e-6)  # closing across
+    assert (a[:, :, 7] >= 0).all()                                  # the mirror grasp with y_y >= 0
+    np.testing.assert_allclose(probe_yaw.yaw_error_deg(probe_yaw.chunk_yaw(a), psi), 0.0, atol=1e-3)
+
+
+def test_flow_target_trains_the_policy_and_samples_its_chunks(tmp_path):
+    rows = probe_yaw.main(["--steps=2", "--variants=kp_moving", "--target=flow", f"--out={tmp_path / 'f.json'}"])
+    assert rows[0]["target"] == "flow" and 0.0 <= rows[0]["yaw_err_median_deg"] <= 90.0
+    with pytest.raises(ValueError, match="target must be one of"):
+        probe_yaw.run("kp", None, 4, 1, target="nope")
