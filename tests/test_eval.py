@@ -511,7 +511,8 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
         last = np.flatnonzero(up)[-1]
         assert abs(out["parts"]["drop_goal_dist"][e] - dist[last]) < 1.5e-2, (e, dist[last])
     if task in ("pick_place", "place_beside", "place_front"):  # the oracle sets the carrot down at its goal
-        tol = 0.04 + 0.02 if td.goal == "beside" else np.linalg.norm(np.asarray(batch.lab["interior_half"])[0, td.cont, :2])
+        half = np.asarray(batch.lab["interior_half"])[0, td.cont, :2]
+        tol = tasks.PLACE_TOL + 0.02 if td.goal == "beside" else np.linalg.norm(half)
         assert (out["parts"]["drop_goal_dist"][out["success"]] < tol).all(), (out["parts"]["drop_goal_dist"], tol)
         assert (out["parts"]["goal_dist"][out["success"]] <= tol).all(), out["parts"]["goal_dist"]
     if task != "sweeping":  # the oracle closes on the carrot and holds it: many stalled frames, not a few

@@ -342,22 +342,15 @@ def test_config_validation():
         c[field] = value
         with pytest.raises(ValueError, match=field):
             validate(c)
-    c = model_config("tiny")
-    c.spec_offsets, c.spec_offset_scale = True, 0.0
-    with pytest.raises(ValueError, match="spec_offset_scale"):
-        validate(c)
-    c = model_config("tiny")
-    c.point_local_offsets, c.point_local_scale = True, -0.05
-    with pytest.raises(ValueError, match="point_local_scale"):
-        validate(c)
-    c = model_config("tiny")
-    c.keypoint_center, c.keypoint_center_scale = "mean", 0.0
-    with pytest.raises(ValueError, match="keypoint_center_scale"):
-        validate(c)
-    c = model_config("tiny")
-    c.keypoint_center = "median"
-    with pytest.raises(ValueError, match="keypoint_center must be one of"):
-        validate(c)
+    # an option's length scale must be positive once the option is on; keypoint_center takes its modes only
+    for overrides, match in (({"spec_offsets": True, "spec_offset_scale": 0.0}, "spec_offset_scale"),
+                             ({"point_local_offsets": True, "point_local_scale": -0.05}, "point_local_scale"),
+                             ({"keypoint_center": "mean", "keypoint_center_scale": 0.0}, "keypoint_center_scale"),
+                             ({"keypoint_center": "median"}, "keypoint_center must be one of")):
+        c = model_config("tiny")
+        c.update(overrides)
+        with pytest.raises(ValueError, match=match):
+            validate(c)
     from coil_jax.policy.config import unroll_loops
     c = model_config("tiny")
     assert c.unroll_loops is None and unroll_loops(c) == (jax.default_backend() != "cpu")

@@ -125,6 +125,10 @@ tracking_error_batch = jax.jit(jax.vmap(tracking_error))
 progress_batch = jax.jit(jax.vmap(progress))
 
 
+def _median_or_none(v: np.ndarray):
+    return float(np.median(v)) if v.size else None
+
+
 GRASP_YAW_ALIGNED_DEG = 30.0
 GRASP_UNTURNED_DEG = 10.0
 
@@ -154,19 +158,18 @@ def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED
     out = {"threshold_deg": float(threshold_deg), "closed": int(closed.sum()),
            "aligned": int(aligned.sum()), "aligned_lifted": int((aligned & up).sum()),
            "crossed": int(crossed.sum()), "crossed_lifted": int((crossed & up).sum()),
-           "median_deg": float(np.median(t[closed])) if closed.any() else None}
+           "median_deg": _median_or_none(t[closed])}
     def at_closings(name, v):
         v = np.asarray(v, np.float64).reshape(-1)
         if v.shape != t.shape:
             raise ValueError(f"{name}: expected shape {t.shape} (one per episode, as grasp_tilt), got {v.shape}")
         return v[closed & np.isfinite(v)]
 
-    median = lambda v: float(np.median(v)) if v.size else None  # noqa: E731
     if grasp_turn is not None:
         turn = at_closings("grasp_turn", grasp_turn)
-        out.update(turn_median_deg=median(turn), unturned=int((turn < GRASP_UNTURNED_DEG).sum()))
+        out.update(turn_median_deg=_median_or_none(turn), unturned=int((turn < GRASP_UNTURNED_DEG).sum()))
     if start_tilt is not None:
-        out["start_tilt_median_deg"] = median(at_closings("start_tilt", start_tilt))
+        out["start_tilt_median_deg"] = _median_or_none(at_closings("start_tilt", start_tilt))
     return out
 
 
@@ -196,12 +199,11 @@ def carry_split(lifted, success, carry_goal_dist, drop_goal_dist, near_m: float 
     ok, carry, drop = arrays["success"], arrays["carry_goal_dist"], arrays["drop_goal_dist"]
     carried = up & (carry < near_m)  # NaN compares False: never lifted is never carried
     failed = up & ~ok
-    median = lambda v: float(np.median(v)) if v.size else None  # noqa: E731
     return {"near_m": float(near_m), "lifted": int(up.sum()), "lifted_succeeded": int((up & ok).sum()),
             "carried": int(carried.sum()), "carried_succeeded": int((carried & ok).sum()),
             "dropped_near": int((carried & (drop < near_m)).sum()),
-            "carry_median_m": median(carry[failed & np.isfinite(carry)]),
-            "drop_median_m": median(drop[failed & np.isfinite(drop)])}
+            "carry_median_m": _median_or_none(carry[failed & np.isfinite(carry)]),
+            "drop_median_m": _median_or_none(drop[failed & np.isfinite(drop)])}
 
 
 def summarize(success, tracking_errors=None, progress=None, progress_hold=None) -> dict:
