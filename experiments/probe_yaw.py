@@ -18,13 +18,18 @@ within 30 deg. A random guess scores 45; the principal axis of the 4 keypoints o
 `--target=flow` asks the same through the policy's own path instead of a readout: the whole COILPolicy trains
 with its flow-matching loss on an action chunk that holds a top-down grasp across A (`grasp_chunk`: the TCP's
 closing axis normal to A's, of the two signs the one with y >= 0, as the collector's planner picks the mirror
-grasp nearer home), and the yaw is read from chunks sampled with its Euler steps.
+grasp nearer home), and the yaw is read from chunks sampled with its Euler steps. `--target=head` is that
+path's control: the head alone (`COILPolicy.velocity`), its condition the true (cos 2 psi, sin 2 psi) instead of
+the encoder's output. `--set KEY=VALUE` overrides a model config field in every variant (e.g. the tau prior);
+`--keypoint-noise` gives the observed keypoints the training augmentation's noise (`--sigma-occluded`: its
+sigma, m, on the keypoints no camera sees).
 
     python -m experiments.probe_yaw --steps=1500 --variants=cloud,cloud_local --out=probe.json
 """
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import time
 
@@ -37,6 +42,7 @@ import optax
 from coil_jax.policy import flow
 from coil_jax.policy.model import COILPolicy, init_params
 from coil_jax.policy.types import Observation, SpecBatch
+from experiments.configs import train_default
 
 # name: (keypoints on A, model overrides)
 VARIANTS = {
@@ -53,8 +59,18 @@ VARIANTS = {
 LENGTH, WIDTH = 0.15, 0.03  # object A (m)
 
 
-def scenes(rng: np.random.Generator, B: int, kp_on_object: int, N: int = 256, K: int = 8, H: int = 5):
-    """B synthetic scenes -> (Observation, SpecBatch, target [B, 2] = (cos 2 psi, sin 2 psi), psi [B])."""
+# `--keypoint-noise`: the training augmentation's noise on u at the collected data's visibility (a keypoint is
+# seen by some camera in ~70% of frames: experiments.dataset_summary)
+_AUG = train_default.get_config().augment
+SIGMA_VISIBLE, SIGMA_OCCLUDED, VISIBLE_FRACTION = _AUG.sigma_visible, _AUG.sigma_occluded, 0.7
+
+
+def scenes(rng: np.random.Generator, B: int, kp_on_object: int, N: int = 256, K: int = 8, H: int = 5,
+           keypoint_noise: bool = False, sigma_occluded: float = SIGMA_OCCLUDED):
+    """B synthetic scenes -> (Observation, SpecBatch, target [B, 2] = (cos 2 psi, sin 2 psi), psi [B]).
+
+    keypoint_noise: the observed u gets Gaussian noise (SIGMA_VISIBLE on a VISIBLE_FRACTION of the keypoints,
+    sigma_occluded on the rest); the spec keeps the true positions (c[0] = the true u), as in training."""
     if not 0 <= kp_on_object <= K:
         raise ValueError(f"kp_on_object: expected 0..{K}, got {kp_on_object}")
     psi = rng.uniform(0.0, np.pi, B)
@@ -80,8 +96,12 @@ def scenes(rng: np.random.Generator, B: int, kp_on_object: int, N: int = 256, K:
     move = np.zeros((B, H, K, 3))
     d = np.concatenate([rng.uniform(-0.2, 0.2, (B, 1, 2)), np.full((B, 1, 1), 0.1)], -1)
     move[:, :, :kp_on_object] = (np.linspace(0.0, 1.0, H)[None, :, None] * d)[:, :, None]
+    u_obs = u
+    if keypoint_noise:
+        sigma = np.where(rng.uniform(size=(B, K, 1)) < VISIBLE_FRACTION, SIGMA_VISIBLE, sigma_occluded)
+        u_obs = u + sigma * rng.normal(size=u.shape)
     obs = Observation(points=jnp.asarray(pts, jnp.float32), points_mask=jnp.ones((B, N), bool),
-                      keypoints=jnp.asarray(u, jnp.float32), proprio=jnp.zeros((B, 17), jnp.float32))
+                      keypoints=jnp.asarray(u_obs, jnp.float32), proprio=jnp.zeros((B, 17), jnp.float32))
     spec = SpecBatch(targets=jnp.asarray(u[:, None] + move, jnp.float32), step_mask=jnp.ones((B, H), bool),
                      keypoint_mask=jnp.ones((B, K), bool))
     target = jnp.asarray(np.stack([np.cos(2 * psi), np.sin(2 * psi)], -1), jnp.float32)
@@ -114,21 +134,26 @@ def yaw_error_deg(pred: np.ndarray, psi: np.ndarray) -> np.ndarray:
     return np.degrees(np.abs((est - psi + np.pi / 2) % np.pi - np.pi / 2))
 
 
-TARGETS = ("readout", "flow")
+TARGETS = ("readout", "flow", "head")
 
 
 def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32, lr: float = 1e-3,
-        seed: int = 0, target: str = "readout") -> dict:
+        seed: int = 0, target: str = "readout", keypoint_noise: bool = False,
+        sigma_occluded: float = SIGMA_OCCLUDED) -> dict:
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
     model, readout = COILPolicy(model_config), nn.Dense(2)
     horizon = int(model_config.action_horizon)
     rng = np.random.default_rng(seed)
-    obs, spec, _, _ = scenes(rng, batch, kp_on_object)
+    noise = {"keypoint_noise": keypoint_noise, "sigma_occluded": sigma_occluded}
+    obs, spec, _, _ = scenes(rng, batch, kp_on_object, **noise)
     k = jax.random.key(seed)
     if target == "readout":
         enc = model.init(k, obs, spec, method=COILPolicy.encode)
         params = {"enc": enc, "out": readout.init(k, model.apply(enc, obs, spec, method=COILPolicy.encode))}
+    elif target == "head":
+        a0 = jnp.zeros((batch, horizon, int(model_config.action_dim)), jnp.float32)
+        params = model.init(k, jnp.zeros((batch, 2)), a0, jnp.zeros((batch,)), method=COILPolicy.velocity)
     else:
         params = init_params(model_config, k, (obs, spec))
     opt = optax.adamw(lr)
@@ -140,6 +165,9 @@ def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32
     def loss_fn(p, obs, spec, y, chunk, key):
         if target == "flow":
             return flow.loss(model, p, obs, spec, chunk, key)[0]
+        if target == "head":
+            return flow.flow_matching_loss(lambda x, t: model.apply(p, y, x, t, method="velocity"), chunk, key,
+                                           None, (model_config.tau_beta_a, model_config.tau_beta_b))[0]
         return jnp.mean(jnp.sum((predict(p, obs, spec) - y) ** 2, -1))
 
     @jax.jit
@@ -150,48 +178,80 @@ def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32
 
     t0, losses = time.time(), []
     for i in range(steps):
-        obs, spec, y, psi = scenes(rng, batch, kp_on_object)
-        chunk = jnp.asarray(grasp_chunk(psi, horizon)) if target == "flow" else jnp.zeros(())
+        obs, spec, y, psi = scenes(rng, batch, kp_on_object, **noise)
+        chunk = jnp.asarray(grasp_chunk(psi, horizon)) if target != "readout" else jnp.zeros(())
         params, opt_state, loss = step(params, opt_state, obs, spec, y, chunk, jax.random.fold_in(k, i))
         if (i + 1) % 100 == 0:
             losses.append(round(float(loss), 4))
-    obs, spec, _, psi = scenes(np.random.default_rng(10_000 + seed), 512, kp_on_object)
-    if target == "flow":
+    obs, spec, y, psi = scenes(np.random.default_rng(10_000 + seed), 512, kp_on_object, **noise)
+    if target == "head":
+        x0 = jax.random.normal(jax.random.key(10_000 + seed), (512, horizon, int(model_config.action_dim)))
+        sample = jax.jit(lambda p, y: flow.euler_integrate(
+            lambda x, t: model.apply(p, y, x, t, method="velocity"), x0, int(model_config.num_sampling_steps)))
+        pred = chunk_yaw(np.asarray(sample(params, y)))
+    elif target == "flow":
         sample = jax.jit(lambda p, o, sp: flow.sample(model, p, o, sp, jax.random.key(10_000 + seed)))
         sampled = sample(params, obs, spec)
         pred = chunk_yaw(np.asarray(sampled))
     else:
         pred = np.asarray(jax.jit(predict)(params, obs, spec))
     err = yaw_error_deg(pred, psi)
-    return {"variant": label, "target": target, "kp_on_object": kp_on_object, "steps": steps, "batch": batch,
+    return {"variant": label, "target": target, "kp_on_object": kp_on_object, "keypoint_noise": keypoint_noise,
+            "sigma_occluded": sigma_occluded if keypoint_noise else None, "steps": steps, "batch": batch,
             "seed": seed,
             "loss_every_100": losses, "yaw_err_median_deg": float(np.median(err)),
             "yaw_err_mean_deg": float(err.mean()), "within_30": float((err < 30).mean()),
             "s": round(time.time() - t0, 1)}
 
 
-def main(argv=None):
-    from experiments.configs import train_default
+def parse_set(kv: str, model_config) -> tuple[str, object]:
+    """"KEY=VALUE" -> (KEY, VALUE as a Python literal of the field's type; a bare word is a string)."""
+    key, sep, raw = kv.partition("=")
+    if not sep or key not in model_config:
+        raise SystemExit(f"--set: expected KEY=VALUE with KEY a model config field, got {kv!r}")
+    old = model_config[key]
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        value = raw
+    if type(old) is float and type(value) is int:
+        value = float(value)
+    if old is not None and type(value) is not type(old):
+        raise SystemExit(f"--set {key}: expected a {type(old).__name__} (now {old!r}), got {raw!r}")
+    return key, value
 
+
+def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--variants", default="kp,cloud,cloud_local", help=f"comma-separated, of {','.join(VARIANTS)}")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--target", default="readout", choices=TARGETS,
-                   help="readout: a linear readout of the condition; flow: the policy's flow-matching head")
+                   help="readout: a linear readout of the condition; flow: the policy's flow-matching head; "
+                        "head: the head alone, conditioned on the true yaw (the flow path's control)")
+    p.add_argument("--keypoint-noise", action="store_true",
+                   help="the training augmentation's noise on the observed keypoints u (the spec stays exact)")
+    p.add_argument("--sigma-occluded", type=float, default=SIGMA_OCCLUDED,
+                   help="with --keypoint-noise: the noise (m) on the keypoints no camera sees")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a model config override for every variant, e.g. tau_beta_a=1.0 (repeatable)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args(argv)
     names = [v for v in a.variants.split(",") if v]
     bad = [v for v in names if v not in VARIANTS]
     if bad:
         raise SystemExit(f"--variants: unknown {bad}; expected a subset of {sorted(VARIANTS)}")
+    sets = dict(parse_set(kv, train_default.get_config().model) for kv in a.set)
     rows = []
     print(f"{'variant':<12} {'median':>7} {'mean':>6} {'<30deg':>7} {'s':>6}  (yaw error, deg; random: 45)")
     for name in names:
         kp, overrides = VARIANTS[name]
         m = train_default.get_config().model  # the CPU preset's model
         m.update(overrides)
-        r = run(name, m, kp, a.steps, seed=a.seed, target=a.target)
+        m.update(sets)
+        r = run(name, m, kp, a.steps, seed=a.seed, target=a.target, keypoint_noise=a.keypoint_noise,
+                sigma_occluded=a.sigma_occluded)
+        r["set"] = sets
         rows.append(r)
         print(f"{name:<12} {r['yaw_err_median_deg']:>7.1f} {r['yaw_err_mean_deg']:>6.1f} "
               f"{100 * r['within_30']:>6.0f}% {r['s']:>6.0f}", flush=True)

@@ -6,6 +6,8 @@ import pytest
 
 from experiments import probe_yaw
 
+STEPS_HEAD = 400
+
 
 def test_scenes_are_labelled_with_the_object_yaw():
     obs, spec, target, psi = probe_yaw.scenes(np.random.default_rng(0), 64, kp_on_object=4)
@@ -59,3 +61,25 @@ def test_flow_target_trains_the_policy_and_samples_its_chunks(tmp_path):
     assert rows[0]["target"] == "flow" and 0.0 <= rows[0]["yaw_err_median_deg"] <= 90.0
     with pytest.raises(ValueError, match="target must be one of"):
         probe_yaw.run("kp", None, 4, 1, target="nope")
+
+
+def test_head_control_learns_the_yaw_it_is_given():
+    # the flow path's control: the head alone, conditioned on the true (cos 2 psi, sin 2 psi), learns to sample
+    # grasps across the box (a random yaw scores 45 deg), through the same loss, sampler and chunk read-out
+    from experiments.configs import train_default
+
+    row = probe_yaw.run("kp8", train_default.get_config().model, 8, steps=STEPS_HEAD, target="head")
+    assert row["target"] == "head" and row["yaw_err_median_deg"] < 15.0, row
+
+
+def test_set_overrides_the_model_config_of_every_variant():
+    rows = probe_yaw.main(["--steps=2", "--variants=cloud_local", "--set", "tau_beta_a=1.0",
+                           "--set", "tau_beta_b=1.5"])
+    assert rows[0]["set"] == {"tau_beta_a": 1.0, "tau_beta_b": 1.5}
+    m = {"tau_beta_a": 1.5, "spec_offsets": False, "keypoint_center": "none", "unet_down_dims": (32, 64)}
+    assert [probe_yaw.parse_set(kv, m) for kv in ("tau_beta_a=1", "spec_offsets=True", "keypoint_center=moving",
+                                                   "unet_down_dims=(16, 32)")] == [
+        ("tau_beta_a", 1.0), ("spec_offsets", True), ("keypoint_center", "moving"), ("unet_down_dims", (16, 32))]
+    for bad in ("nope=1", "tau_beta_a", "tau_beta_a=fast", "spec_offsets=1"):
+        with pytest.raises(SystemExit, match="--set"):
+            probe_yaw.main(["--steps=1", "--variants=kp", "--set", bad])

@@ -90,7 +90,10 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
 
     # Flow matching.
     c.num_sampling_steps = 16  # Euler steps, d tau = 1/16
-    c.tau_beta_a = 1.5  # tau ~ Beta(1.5, 1.0)
+    # tau ~ Beta(1.5, 1.0), the paper's words in its convention (tau = 0 noise, 1 data): more weight near the
+    # data. pi0, whose prior this looks like, puts the Beta(1.5, 1) on 1 - tau (the noisy end): that is
+    # tau_beta_a = 1.0, tau_beta_b = 1.5 here (docs/RESULTS.md section 4, the yaw probe of session 38).
+    c.tau_beta_a = 1.5
     c.tau_beta_b = 1.0
 
     # Unroll the two sequential loops (farthest-point sampling, the Euler steps) into straight-line code:
