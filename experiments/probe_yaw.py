@@ -241,12 +241,13 @@ def main(argv=None):
     bad = [v for v in names if v not in VARIANTS]
     if bad:
         raise SystemExit(f"--variants: unknown {bad}; expected a subset of {sorted(VARIANTS)}")
-    sets = dict(parse_set(kv, train_default.get_config().model) for kv in a.set)
+    base = train_default.get_config().model
+    sets = dict(parse_set(kv, base) for kv in a.set)
     rows = []
     print(f"{'variant':<12} {'median':>7} {'mean':>6} {'<30deg':>7} {'s':>6}  (yaw error, deg; random: 45)")
     for name in names:
         kp, overrides = VARIANTS[name]
-        m = train_default.get_config().model  # the CPU preset's model
+        m = base.copy_and_resolve_references()  # the CPU preset's model, a fresh copy per variant
         m.update(overrides)
         m.update(sets)
         r = run(name, m, kp, a.steps, seed=a.seed, target=a.target, keypoint_noise=a.keypoint_noise,
