@@ -24,6 +24,13 @@ the encoder's output. `--set KEY=VALUE` overrides a model config field in every 
 `--keypoint-noise` gives the observed keypoints the training augmentation's noise (`--sigma-occluded`: its
 sigma, m, on the keypoints no camera sees).
 
+`--episode` (with `--target=flow`) makes each example a frame t of a synthetic approach, as the collected
+random primitives are (`approach`): the hand starts at the home yaw and turns to the grasp yaw in TURN_FRAMES
+frames (a minimum-jerk profile; t is uniform over an EPISODE_FRAMES-frame episode, the rest holding the grasp
+yaw), the proprioception holds the hand's current orientation and the chunk the commanded ones from t on. The
+yaw is then scored at t = 0 (home: only the object tells it), at the chunk's last step, against holding still.
+`--early-fraction` draws that share of each batch at t < EARLY_FRAMES (coil_jax.train.sampler's early share).
+
     python -m experiments.probe_yaw --steps=1500 --variants=cloud,cloud_local --out=probe.json
 """
 from __future__ import annotations
@@ -120,6 +127,54 @@ def grasp_chunk(psi: np.ndarray, horizon: int) -> np.ndarray:
     return np.repeat(a[:, None], horizon, 1).astype(np.float32)
 
 
+EPISODE_FRAMES, TURN_FRAMES, EARLY_FRAMES = 138, 24, 8  # the collected episodes' length and turn (s39)
+
+
+def grasp_axis(psi: np.ndarray) -> np.ndarray:
+    """[B] object yaw -> [B] angle (rad, in [0, pi]) of the grasp's closing axis: normal to the object's axis,
+    of the two mirror grasps the one with y_y >= 0 (grasp_chunk)."""
+    return (psi + np.pi / 2) % np.pi
+
+
+def top_down_r6(phi: np.ndarray) -> np.ndarray:
+    """[...] closing-axis angle -> [..., 6] rot6d (x and y columns) of the top-down hand (z down) with y at phi."""
+    y = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], -1)
+    x = np.cross(y, np.array([0.0, 0.0, -1.0]))
+    return np.concatenate([x, y], -1)
+
+
+def approach(rng: np.random.Generator, psi: np.ndarray, horizon: int, early_fraction: float = 0.0, t=None):
+    """A frame of the synthetic approach per scene -> (t [B], proprio [B, 17], chunk [B, horizon, 10], the
+    closing-axis angle the chunk's last step commands [B]). The hand's closing axis turns from the home angle
+    pi/2 to grasp_axis(psi) as s(t / TURN_FRAMES), s the minimum-jerk profile, then holds; t uniform over the
+    episode's frames, except early_fraction of them uniform in [0, EARLY_FRAMES) (or the given t)."""
+    B = psi.shape[0]
+    if t is None:
+        t = rng.integers(0, EPISODE_FRAMES, B)
+        early = rng.uniform(size=B) < early_fraction
+        t = np.where(early, rng.integers(0, EARLY_FRAMES, B), t)
+    t = np.broadcast_to(np.asarray(t), (B,))
+    goal = grasp_axis(psi)
+
+    def phi(frame):
+        x = np.clip(frame / TURN_FRAMES, 0.0, 1.0)
+        return np.pi / 2 + (10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5) * (goal[..., None] - np.pi / 2)
+
+    frames = t[:, None] + np.arange(horizon)[None]
+    ang = phi(frames)
+    chunk = np.concatenate([np.zeros((B, horizon, 3)), top_down_r6(ang), np.zeros((B, horizon, 1))], -1)
+    proprio = np.zeros((B, 17))
+    proprio[:, 11:17] = top_down_r6(phi(t[:, None])[:, 0])
+    return t, proprio.astype(np.float32), chunk.astype(np.float32), ang[:, -1]
+
+
+def axis_error_deg(r6: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """[B, 6] rot6d, [B] closing-axis angle -> [B] the angle (deg, in [0, 90]) between the y column and phi,
+    as axes (modulo 180)."""
+    est = np.arctan2(r6[:, 4], r6[:, 3])
+    return np.degrees(np.abs((est - phi + np.pi / 2) % np.pi - np.pi / 2))
+
+
 def chunk_yaw(actions: np.ndarray) -> np.ndarray:
     """[B, T, 10] chunks -> [B, 2] (cos 2 psi, sin 2 psi) of the object yaw their mean closing axis (r6's second
     column) is normal to."""
@@ -139,9 +194,11 @@ TARGETS = ("readout", "flow", "head")
 
 def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32, lr: float = 1e-3,
         seed: int = 0, target: str = "readout", keypoint_noise: bool = False,
-        sigma_occluded: float = SIGMA_OCCLUDED) -> dict:
+        sigma_occluded: float = SIGMA_OCCLUDED, episode: bool = False, early_fraction: float = 0.0) -> dict:
     if target not in TARGETS:
         raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+    if episode and target != "flow":
+        raise ValueError(f"episode: only with target 'flow', got {target!r}")
     model, readout = COILPolicy(model_config), nn.Dense(2)
     horizon = int(model_config.action_horizon)
     rng = np.random.default_rng(seed)
@@ -180,6 +237,9 @@ def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32
     for i in range(steps):
         obs, spec, y, psi = scenes(rng, batch, kp_on_object, **noise)
         chunk = jnp.asarray(grasp_chunk(psi, horizon)) if target != "readout" else jnp.zeros(())
+        if episode:
+            _, proprio, chunk, _ = approach(rng, psi, horizon, early_fraction)
+            obs = obs.replace(proprio=jnp.asarray(proprio))
         params, opt_state, loss = step(params, opt_state, obs, spec, y, chunk, jax.random.fold_in(k, i))
         if (i + 1) % 100 == 0:
             losses.append(round(float(loss), 4))
@@ -191,14 +251,21 @@ def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32
         pred = chunk_yaw(np.asarray(sample(params, y)))
     elif target == "flow":
         sample = jax.jit(lambda p, o, sp: flow.sample(model, p, o, sp, jax.random.key(10_000 + seed)))
-        sampled = sample(params, obs, spec)
-        pred = chunk_yaw(np.asarray(sampled))
+        if episode:  # at home (t = 0): the chunk's last step against the commanded one
+            _, proprio, _, phi_end = approach(rng, psi, horizon, t=0)
+            sampled = np.asarray(sample(params, obs.replace(proprio=jnp.asarray(proprio)), spec))
+            err = axis_error_deg(sampled[:, -1, 3:9], phi_end)
+            hold = axis_error_deg(proprio[:, 11:17], phi_end)
+        else:
+            pred = chunk_yaw(np.asarray(sample(params, obs, spec)))
     else:
         pred = np.asarray(jax.jit(predict)(params, obs, spec))
-    err = yaw_error_deg(pred, psi)
+    if not episode:
+        err = yaw_error_deg(pred, psi)
     return {"variant": label, "target": target, "kp_on_object": kp_on_object, "keypoint_noise": keypoint_noise,
             "sigma_occluded": sigma_occluded if keypoint_noise else None, "steps": steps, "batch": batch,
-            "seed": seed,
+            "seed": seed, "episode": episode, "early_fraction": early_fraction if episode else None,
+            **({"hold_err_median_deg": float(np.median(hold))} if episode else {}),
             "loss_every_100": losses, "yaw_err_median_deg": float(np.median(err)),
             "yaw_err_mean_deg": float(err.mean()), "within_30": float((err < 30).mean()),
             "s": round(time.time() - t0, 1)}
@@ -226,6 +293,7 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--variants", default="kp,cloud,cloud_local", help=f"comma-separated, of {','.join(VARIANTS)}")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=32, help="examples per step")
     p.add_argument("--target", default="readout", choices=TARGETS,
                    help="readout: a linear readout of the condition; flow: the policy's flow-matching head; "
                         "head: the head alone, conditioned on the true yaw (the flow path's control)")
@@ -233,6 +301,10 @@ def main(argv=None):
                    help="the training augmentation's noise on the observed keypoints u (the spec stays exact)")
     p.add_argument("--sigma-occluded", type=float, default=SIGMA_OCCLUDED,
                    help="with --keypoint-noise: the noise (m) on the keypoints no camera sees")
+    p.add_argument("--episode", action="store_true",
+                   help="with --target=flow: frames of a synthetic approach, scored at home (module docstring)")
+    p.add_argument("--early-fraction", type=float, default=0.0,
+                   help=f"with --episode: share of each batch at t < {EARLY_FRAMES}")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="a model config override for every variant, e.g. tau_beta_a=1.0 (repeatable)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -250,8 +322,8 @@ def main(argv=None):
         m = base.copy_and_resolve_references()  # the CPU preset's model, a fresh copy per variant
         m.update(overrides)
         m.update(sets)
-        r = run(name, m, kp, a.steps, seed=a.seed, target=a.target, keypoint_noise=a.keypoint_noise,
-                sigma_occluded=a.sigma_occluded)
+        r = run(name, m, kp, a.steps, batch=a.batch, seed=a.seed, target=a.target, keypoint_noise=a.keypoint_noise,
+                sigma_occluded=a.sigma_occluded, episode=a.episode, early_fraction=a.early_fraction)
         r["set"] = sets
         rows.append(r)
         print(f"{name:<12} {r['yaw_err_median_deg']:>7.1f} {r['yaw_err_mean_deg']:>6.1f} "

@@ -83,3 +83,41 @@ def test_set_overrides_the_model_config_of_every_variant():
     for bad in ("nope=1", "tau_beta_a", "tau_beta_a=fast", "spec_offsets=1"):
         with pytest.raises(SystemExit, match="--set"):
             probe_yaw.main(["--steps=1", "--variants=kp", "--set", bad])
+
+
+def test_approach_turns_the_hand_from_home_to_the_grasp():
+    rng = np.random.default_rng(3)
+    psi = rng.uniform(0.0, np.pi, 300)
+    goal = probe_yaw.grasp_axis(psi)
+    home = np.full_like(psi, np.pi / 2)
+    # the grasp axis is grasp_chunk's closing axis
+    np.testing.assert_allclose(probe_yaw.axis_error_deg(probe_yaw.grasp_chunk(psi, 1)[:, 0, 3:9], goal), 0.0,
+                               atol=1e-4)
+    t, proprio, chunk, end = probe_yaw.approach(rng, psi, horizon=16, t=0)
+    np.testing.assert_allclose(probe_yaw.axis_error_deg(proprio[:, 11:17], home), 0.0, atol=1e-4)  # at home
+    assert np.all(proprio[:, :11] == 0) and chunk.shape == (300, 16, 10)
+    # the chunk's step i is frame i of the minimum-jerk turn: at i = T/2 halfway (numpy: the angle bisector)
+    half = probe_yaw.TURN_FRAMES // 2
+    np.testing.assert_allclose(probe_yaw.axis_error_deg(chunk[:, half, 3:9], (home + goal) / 2), 0.0, atol=1e-3)
+    np.testing.assert_allclose(probe_yaw.axis_error_deg(chunk[:, -1, 3:9], end), 0.0, atol=1e-3)
+    # after the turn the hand holds the grasp
+    _, proprio, chunk, _ = probe_yaw.approach(rng, psi, 16, t=probe_yaw.TURN_FRAMES)
+    np.testing.assert_allclose(probe_yaw.axis_error_deg(proprio[:, 11:17], goal), 0.0, atol=1e-3)
+    np.testing.assert_allclose(probe_yaw.axis_error_deg(chunk.reshape(-1, 10)[:, 3:9], np.repeat(goal, 16)), 0.0,
+                               atol=1e-3)
+    # frames: uniform over the episode, plus the early share at t < EARLY_FRAMES
+    t = np.concatenate([probe_yaw.approach(rng, psi, 16, early_fraction=0.5)[0] for _ in range(20)])
+    assert t.min() >= 0 and t.max() < probe_yaw.EPISODE_FRAMES
+    base = probe_yaw.EARLY_FRAMES / probe_yaw.EPISODE_FRAMES
+    np.testing.assert_allclose((t < probe_yaw.EARLY_FRAMES).mean(), 0.5 + 0.5 * base, atol=0.03)
+
+
+def test_episode_mode_scores_the_home_frame_against_holding_still(tmp_path):
+    rows = probe_yaw.main(["--steps=2", "--variants=kp_moving", "--target=flow", "--episode",
+                           "--early-fraction=0.5"])
+    r = rows[0]
+    assert r["episode"] and r["early_fraction"] == 0.5 and 0.0 <= r["yaw_err_median_deg"] <= 90.0
+    # holding still at home: the grasp is a median 45 deg away (uniform object yaw), 74% of it by chunk step 15
+    assert 25.0 < r["hold_err_median_deg"] < 40.0, r
+    with pytest.raises(ValueError, match="episode"):
+        probe_yaw.run("kp", None, 4, 1, target="head", episode=True)

@@ -197,6 +197,37 @@ def test_sampler_deterministic_and_padded(data_dir):
     np.testing.assert_allclose(counts / counts.sum(), arrays["length"] / arrays["length"].sum(), atol=0.02)
 
 
+def test_sampler_early_share(data_dir):
+    arrays = Dataset(data_dir).load_all()
+    L = arrays["length"]
+    s = Sampler(arrays, batch_size=64, action_horizon=8, seed=5, early_fraction=0.25, early_frames=3)
+    uniform = Sampler(arrays, batch_size=64, action_horizon=8, seed=5)
+    eps, ts = zip(*(s.indices(k) for k in range(300)))
+    eps, ts = np.concatenate(eps), np.concatenate(ts)
+    assert np.all(ts >= 0) and np.all(ts < L[eps])
+    # The uniform draw puts frame t < 3 at a rate of 3 / mean length; the early share adds 16 of 64 per batch.
+    u_eps, u_ts = np.concatenate([uniform.indices(k)[0] for k in range(300)]), \
+        np.concatenate([uniform.indices(k)[1] for k in range(300)])
+    base = (u_ts < 3).mean()
+    np.testing.assert_allclose(base, 3 * len(L) / L.sum(), atol=0.01)
+    np.testing.assert_allclose((ts < 3).mean(), 0.25 + 0.75 * base, atol=0.01)
+    # Exactly 16 early draws per batch (at least: a uniform draw may land there too), at varying places.
+    counts = [(s.indices(k)[1] < 3).sum() for k in range(50)]
+    assert min(counts) >= 16
+    assert len({tuple(np.flatnonzero(s.indices(k)[1] < 3)) for k in range(5)}) > 1
+    # Each frame t < 3 equally often among them, episodes uniform (not length-weighted).
+    early = ts < 3
+    np.testing.assert_allclose(np.bincount(ts[early], minlength=3) / early.sum(), 1 / 3, atol=0.03)
+    np.testing.assert_array_equal(s.indices(9)[0], s.indices(9)[0])  # deterministic in (seed, step)
+    # Validation views keep the data's own frame distribution.
+    v = s.view(np.arange(len(L)), seed=5)
+    np.testing.assert_array_equal(v.indices(4)[1], uniform.indices(4)[1])
+    with pytest.raises(ValueError, match="early_fraction"):
+        Sampler(arrays, batch_size=8, action_horizon=8, seed=0, early_fraction=1.5)
+    with pytest.raises(ValueError, match="early_frames"):
+        Sampler(arrays, batch_size=8, action_horizon=8, seed=0, early_fraction=0.5, early_frames=0)
+
+
 def test_sampler_on_memory_mapped_clouds_equals_in_memory(data_dir):
     mapped = Sampler.from_dataset(data_dir, batch_size=32, action_horizon=8, seed=2)
     assert isinstance(mapped.points, ShardedArray)
@@ -391,6 +422,17 @@ def test_training_with_size_buckets_resumes_exactly(data_dir, tmp_path):
     out = loop.train(tiny_config(data_dir, **extra, precompile=False), str(tmp_path / "b"))
     assert "compile" in ref["timings"] and "compile" not in out["timings"]
     assert _max_diff(jax.device_get(ref["state"]["params"]), jax.device_get(out["state"]["params"])) == 0.0
+
+
+def test_training_with_an_early_share_resumes_exactly(data_dir, tmp_path):
+    extra = {"early_fraction": 0.5, "early_frames": 2, "num_steps": 6}
+    ref = loop.train(tiny_config(data_dir, **extra), str(tmp_path / "a"))
+    loop.train(tiny_config(data_dir, **extra), str(tmp_path / "b"), stop_at=3)
+    out = loop.train(tiny_config(data_dir, **extra), str(tmp_path / "b"))
+    assert _max_diff(jax.device_get(ref["state"]["params"]), jax.device_get(out["state"]["params"])) == 0.0
+    # the share reaches the sampler: other frames, other parameters than the uniform draw's
+    uniform = loop.train(tiny_config(data_dir, num_steps=6), str(tmp_path / "c"))
+    assert _max_diff(jax.device_get(ref["state"]["params"]), jax.device_get(uniform["state"]["params"])) > 0.0
 
 
 def test_precompile_leaves_nothing_to_compile_in_the_loop(data_dir, tmp_path, caplog):

@@ -273,7 +273,8 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                                                  config.seed)
     phase("load")
     sampler = Sampler(arrays, batch_size=local_bs, action_horizon=config.model.action_horizon,
-                      seed=config.seed, process_index=jax.process_index(), episodes=train_ids)
+                      seed=config.seed, process_index=jax.process_index(), episodes=train_ids,
+                      early_fraction=config.get("early_fraction", 0.0), early_frames=config.get("early_frames", 8))
     del arrays
     model = COILPolicy(config.model)
     # {prefix: Validator}: held-out episodes ('val') and, as the in-sample reference, training ones ('fit').

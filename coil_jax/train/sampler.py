@@ -15,7 +15,12 @@ A batch is a dict of numpy arrays (leading axis B = this host's share of the glo
 | `actions` | [B, Ta, 10] | float32 | raw actions a[t : t+Ta], padded with the episode's last action |
 | `action_mask` | [B, Ta] | bool | False past the episode end |
 
-(episode, t) is drawn uniformly over all valid frames of the chosen episodes (default: all). The batch of
+(episode, t) is drawn uniformly over all valid frames of the chosen episodes (default: all), except that a fixed
+share `early_fraction` of each batch (default 0) is drawn at an episode's start: a uniform episode, t uniform in
+[0, early_frames). Why: a random primitive turns the hand to its grasp yaw in its first ~20 frames of ~140, and
+by frame 8 (19% of the turn commanded, always in its final direction) the hand's own pose (proprioception) shows
+which way it turns; only the frames before make the policy read the yaw from the object, ~6% of uniform draws
+(docs/RESULTS.md, section 4). The batch of
 step `s` on host `p` is a pure function of (seed, s, p): resuming at step s gives exactly the batches an
 uninterrupted run would have seen, whatever happened before. The correspondence / noise augmentation is
 not done here but on the device (`coil_jax.train.augment`), from these raw arrays.
@@ -42,10 +47,18 @@ class Sampler:
     arrays: dict with the fields in FIELDS, concatenated over shards (see `from_dataset`).
     batch_size: examples per call on this host; action_horizon: Ta.
     episodes: the episode indices to draw from (default: all); e.g. the training split (validate.py).
+    early_fraction: share of each batch drawn at t < early_frames of a uniformly drawn episode (module docstring):
+      round(early_fraction * batch_size) examples, at places in the batch drawn at random.
     """
 
     def __init__(self, arrays: dict, batch_size: int, action_horizon: int, seed: int, process_index: int = 0,
-                 episodes=None):
+                 episodes=None, early_fraction: float = 0.0, early_frames: int = 8):
+        if not 0.0 <= early_fraction <= 1.0:
+            raise ValueError(f"early_fraction: expected a share in [0, 1], got {early_fraction!r}")
+        if int(early_frames) < 1:
+            raise ValueError(f"early_frames: expected an integer >= 1, got {early_frames!r}")
+        self.early_count = int(round(early_fraction * int(batch_size)))
+        self.early_frames = int(early_frames)
         self.batch_size = int(batch_size)
         self.action_horizon = int(action_horizon)
         self.seed = int(seed)
@@ -75,9 +88,11 @@ class Sampler:
 
     def view(self, episodes, seed: int, first_frames: bool = False) -> "Sampler":
         """A sampler over other episodes of the same in-memory arrays (shared, not copied), with its own seed.
-        first_frames: draw episodes uniformly (with replacement), each at its first frame t = 0."""
+        first_frames: draw episodes uniformly (with replacement), each at its first frame t = 0. A view draws
+        no early share (validation measures the data's own frame distribution)."""
         other = copy.copy(self)
         other.seed = int(seed)
+        other.early_count = 0
         other.first_frames = bool(first_frames)
         other._choose(episodes)
         return other
@@ -96,6 +111,10 @@ class Sampler:
         j = np.searchsorted(self.ends, f, side="right")
         ep = self.episodes[j]
         t = f - (self.ends[j] - self.length[ep])
+        if self.early_count:
+            at = rng.permutation(self.batch_size)[:self.early_count]
+            ep[at] = self.episodes[rng.integers(0, self.episodes.size, size=at.size)]
+            t[at] = np.floor(rng.uniform(size=at.size) * np.minimum(self.early_frames, self.length[ep[at]]))
         return ep.astype(np.int64), t.astype(np.int64)
 
     def gather(self, ep, t) -> dict:

@@ -45,6 +45,12 @@ def get_config() -> ml_collections.ConfigDict:
     # turns the hand from home, before anything moved. 0 = off.
     c.start_batches = 1
 
+    # Share of each batch drawn at an episode's first early_frames frames instead of uniformly over frames
+    # (coil_jax.train.sampler): there the policy must read the grasp yaw from the object, later the hand's own
+    # turn shows it. 0 = the paper's uniform frames.
+    c.early_fraction = 0.0
+    c.early_frames = 8
+
     c.ema_decay = 0.995
     c.mask_padded_actions = True  # no loss on the chunk past the episode end (padded with the last action)
 
