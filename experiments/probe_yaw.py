@@ -115,21 +115,6 @@ def scenes(rng: np.random.Generator, B: int, kp_on_object: int, N: int = 256, K:
     return obs, spec, target, psi
 
 
-def grasp_chunk(psi: np.ndarray, horizon: int) -> np.ndarray:
-    """[B] yaw -> [B, horizon, 10] action chunks [x, y, z, r6, g]: at the origin, open, every step the top-down
-    grasp across an object of yaw psi (approach z down, closing axis y normal to the object's axis, y_y >= 0);
-    r6 = the rotation's first two columns."""
-    y = np.stack([-np.sin(psi), np.cos(psi), np.zeros_like(psi)], -1)
-    y = np.where(y[:, 1:2] < 0, -y, y)  # of the two mirror grasps, the one with y_y >= 0
-    z = np.broadcast_to(np.array([0.0, 0.0, -1.0]), y.shape)
-    x = np.cross(y, z)
-    a = np.concatenate([np.zeros((len(psi), 3)), x, y, np.zeros((len(psi), 1))], -1)
-    return np.repeat(a[:, None], horizon, 1).astype(np.float32)
-
-
-EPISODE_FRAMES, TURN_FRAMES, EARLY_FRAMES = 138, 24, 8  # the collected episodes' length and turn (s39)
-
-
 def grasp_axis(psi: np.ndarray) -> np.ndarray:
     """[B] object yaw -> [B] angle (rad, in [0, pi]) of the grasp's closing axis: normal to the object's axis,
     of the two mirror grasps the one with y_y >= 0 (grasp_chunk)."""
@@ -141,6 +126,18 @@ def top_down_r6(phi: np.ndarray) -> np.ndarray:
     y = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], -1)
     x = np.cross(y, np.array([0.0, 0.0, -1.0]))
     return np.concatenate([x, y], -1)
+
+
+def grasp_chunk(psi: np.ndarray, horizon: int) -> np.ndarray:
+    """[B] yaw -> [B, horizon, 10] action chunks [x, y, z, r6, g]: at the origin, open, every step the top-down
+    grasp across an object of yaw psi (approach z down, closing axis y normal to the object's axis, y_y >= 0);
+    r6 = the rotation's first two columns."""
+    r6 = top_down_r6(grasp_axis(psi))
+    a = np.concatenate([np.zeros((len(psi), 3)), r6, np.zeros((len(psi), 1))], -1)
+    return np.repeat(a[:, None], horizon, 1).astype(np.float32)
+
+
+EPISODE_FRAMES, TURN_FRAMES, EARLY_FRAMES = 138, 24, 8  # the collected episodes' length and turn (s39)
 
 
 def approach(rng: np.random.Generator, psi: np.ndarray, horizon: int, early_fraction: float = 0.0, t=None):
@@ -171,8 +168,7 @@ def approach(rng: np.random.Generator, psi: np.ndarray, horizon: int, early_frac
 def axis_error_deg(r6: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """[B, 6] rot6d, [B] closing-axis angle -> [B] the angle (deg, in [0, 90]) between the y column and phi,
     as axes (modulo 180)."""
-    est = np.arctan2(r6[:, 4], r6[:, 3])
-    return np.degrees(np.abs((est - phi + np.pi / 2) % np.pi - np.pi / 2))
+    return _axis_diff_deg(np.arctan2(r6[:, 4], r6[:, 3]), phi)
 
 
 def chunk_yaw(actions: np.ndarray) -> np.ndarray:
@@ -185,8 +181,12 @@ def chunk_yaw(actions: np.ndarray) -> np.ndarray:
 
 def yaw_error_deg(pred: np.ndarray, psi: np.ndarray) -> np.ndarray:
     """pred [B, 2] ~ (cos 2 psi, sin 2 psi), psi [B] -> [B] the yaw error in [0, 90] deg (an axis: modulo 180)."""
-    est = 0.5 * np.arctan2(pred[:, 1], pred[:, 0])
-    return np.degrees(np.abs((est - psi + np.pi / 2) % np.pi - np.pi / 2))
+    return _axis_diff_deg(0.5 * np.arctan2(pred[:, 1], pred[:, 0]), psi)
+
+
+def _axis_diff_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles a, b (rad) of two horizontal axes -> their difference modulo 180, in [0, 90] deg."""
+    return np.degrees(np.abs((a - b + np.pi / 2) % np.pi - np.pi / 2))
 
 
 TARGETS = ("readout", "flow", "head")
@@ -236,10 +236,12 @@ def run(label: str, model_config, kp_on_object: int, steps: int, batch: int = 32
     t0, losses = time.time(), []
     for i in range(steps):
         obs, spec, y, psi = scenes(rng, batch, kp_on_object, **noise)
-        chunk = jnp.asarray(grasp_chunk(psi, horizon)) if target != "readout" else jnp.zeros(())
         if episode:
             _, proprio, chunk, _ = approach(rng, psi, horizon, early_fraction)
             obs = obs.replace(proprio=jnp.asarray(proprio))
+        else:
+            chunk = grasp_chunk(psi, horizon) if target != "readout" else np.zeros(())
+        chunk = jnp.asarray(chunk)
         params, opt_state, loss = step(params, opt_state, obs, spec, y, chunk, jax.random.fold_in(k, i))
         if (i + 1) % 100 == 0:
             losses.append(round(float(loss), 4))
