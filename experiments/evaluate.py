@@ -33,6 +33,8 @@ _OUT = flags.DEFINE_string("out", "runs/eval", "output directory")
 _VIDEOS = flags.DEFINE_string("videos", "", "comma-separated episode indices to save as GIFs")
 _VIDEO_CAMERA = flags.DEFINE_string("video_camera", "overview", "camera of the videos: overview, cam_left, cam_right")
 _TRACKER = flags.DEFINE_string("tracker", "", tracker_lib.FLAG_HELP)
+_LENGTH = flags.DEFINE_integer("episode_length", 0, "control steps per episode (0: the task's own length, "
+                               "coil_jax.eval.tasks.TASK_DEFS); the oracle's specs are unaffected past its plan")
 
 
 def random_policy(seed: int = 0, preset: str = "tiny"):
@@ -94,18 +96,23 @@ def save_video(path: str, record: dict, env_index: int, fps: float | None = None
 
 
 def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview",
-        tracker=""):
+        tracker="", episode_length=0):
     import coil_jax
     from coil_jax.eval import rollout
 
     coil_jax.enable_compilation_cache()
     trk = tracker_lib.parse_config(tracker)  # before loading: a typo fails at once
+    if int(episode_length) < 0:
+        raise ValueError(f"--episode_length: expected an integer >= 1 (control steps) or 0 for the task's own "
+                         f"length, got {episode_length}")
     policy = load(checkpoint, seed)
-    cfg = rollout.policy_eval_config(policy, tracker=trk)  # the cameras it was trained with
+    # the cameras it was trained with
+    cfg = rollout.policy_eval_config(policy, tracker=trk, episode_length=int(episode_length) or None)
     print(f"observation: {cfg.camera_width} x {cfg.camera_height} cameras, {cfg.num_points} points, "
           f"ctrl_dt {cfg.ctrl_dt} s ({'from the checkpoint' if policy.config.get('observation') else 'defaults'}); "
           f"tracker {tracker_lib.describe(trk)}")
     ev = rollout.Evaluator(task, cfg)
+    print(f"episodes of {ev.length} control steps ({ev.length * cfg.ctrl_dt:g} s)")
     os.makedirs(out, exist_ok=True)
     rows = []
     for g in granularities:
@@ -138,7 +145,7 @@ def main(argv):
             raise ValueError(f"--granularity: expected one of {sorted(GRANULARITIES)} or 'all', got {g!r}")
     videos = [v for v in _VIDEOS.value.split(",") if v.strip()]
     run(_CKPT.value, _TASK.value, grans, _EPISODES.value, _NUM_ENVS.value, _SEED.value, _OUT.value, videos,
-        _VIDEO_CAMERA.value, _TRACKER.value)
+        _VIDEO_CAMERA.value, _TRACKER.value, _LENGTH.value)
 
 
 if __name__ == "__main__":

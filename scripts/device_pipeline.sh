@@ -29,6 +29,8 @@ EP=${EP:-100}            # evaluation episodes per granularity
 NENV=${NENV:-100}        # evaluation envs per compiled batch
 GR=${GR:-}               # evaluation granularity (default: dense_real; medium where SPEC_MAX is not 32x32)
 TASKS=${TASKS:-pick_place}
+EL=${EL:-0}              # evaluation episode length in control steps (0: the task's own; evaluations write to
+                         # W/eval_<task>, or W/eval_<task>_L<EL> when EL is set, so two lengths keep both results)
 EXTRA=${EXTRA:-}         # extra training overrides
 # Per-device batch size (empty: train_gpu.py's 128). With SPEC_MAX=16x12, 512 ran at ~7,100-7,800 samples/s on an
 # H200 in session 37 (9.9% of peak), where 128 had run at ~2,850 on an H100 in s36 (3.6%): at 128 the step is not
@@ -93,10 +95,11 @@ ev=$(ls -t "$W"/run/tb/events.* 2>/dev/null | head -n 1); [ -n "$ev" ] && cp "$e
 fi
 has eval && for task in ${TASKS//,/ }; do
   echo "[$(($(date +%s)-t0))s] evaluate $task"
+  ed="$W/eval_$task"; [ "$EL" != 0 ] && ed="${ed}_L$EL"
   timeout -k 10 "$(left "$TOT")" python3 -m experiments.evaluate --checkpoint="$W/run/checkpoints" --task="$task" \
-    --granularity="$GR" --episodes="$EP" --num_envs="$NENV" --out="$W/eval_$task" 2>&1 \
-    | tr '\r' '\n' | grep -v '^\s*$' | tail -n 30 > "$OUT/eval_$task.log"
-  tail -n 12 "$OUT/eval_$task.log"
-  find "$W/eval_$task" -name '*.json' -size -4M -exec cp {} "$OUT/" \; 2>/dev/null
+    --granularity="$GR" --episodes="$EP" --num_envs="$NENV" --episode_length="$EL" --out="$ed" 2>&1 \
+    | tr '\r' '\n' | grep -v '^\s*$' | tail -n 30 > "$OUT/$(basename "$ed").log"
+  tail -n 12 "$OUT/$(basename "$ed").log"
+  find "$ed" -name '*.json' -size -4M -exec cp {} "$OUT/" \; 2>/dev/null
 done
 echo "[$(($(date +%s)-t0))s] done"

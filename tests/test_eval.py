@@ -462,6 +462,21 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
     assert (np.abs(out["parts"]["close_near"] - close_near) <= boundary).all(), (out["parts"]["close_near"], close_near)
     assert (np.abs(out["parts"]["grip_frames"] - grip) <= boundary).all(), (out["parts"]["grip_frames"], grip)
     np.testing.assert_array_equal(out["parts"]["object_gripped"], out["parts"]["grip_frames"] >= 3)
+    # last_hold_frame / held_at_end: the last of those stalled frames (-1: none) and whether it is the last frame;
+    # the oracle lets go at its release keyframe and the episode runs on past it
+    held = near_closed & stalled
+    last = np.where(held.any(1), held.shape[1] - 1 - np.argmax(held[:, ::-1], 1), -1)
+    np.testing.assert_array_equal(out["parts"]["held_at_end"], held[:, -1])
+    ok = out["success"]
+    np.testing.assert_array_equal(out["parts"]["last_hold_frame"][ok], last[ok])
+    assert not out["parts"]["held_at_end"][ok].any()
+    if task != "sweeping":
+        from coil_jax.eval import oracle as oracle_lib
+        opens = int(oracle_lib._key_times(oracle_lib.PICK_TIMES)[6])  # the release segment's start
+        assert ((out["parts"]["last_hold_frame"][ok] > opens - 5) & (out["parts"]["last_hold_frame"][ok] < opens)).all(), \
+            (out["parts"]["last_hold_frame"], opens)
+    else:  # its hand holds the brush, never the carrot
+        assert (out["parts"]["last_hold_frame"] == -1).all()
     # grasp_tilt: at the first of those frames, the angle between the TCP's closing axis (y; MuJoCo's forward
     # kinematics of the recorded qpos) and the plane normal to the object's grasp axis (from its free-joint quat)
     tilt = out["parts"]["grasp_tilt"]
@@ -524,6 +539,30 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
     ok0, _ = jax.vmap(lambda st, lb, g: ev_success_now(ev, td, st, lb, g))(batch.state, batch.lab,
                                                                           batch.info["goal"])
     assert not np.asarray(ok0).any()
+
+
+def test_task_lengths_leave_time_past_the_collectors_release():
+    """A policy paced like its training data opens the gripper when the collector's primitive did: every task's
+    episode runs >= 1.5 s (30 control steps of 0.05 s) past that, and past the oracle's whole plan."""
+    from coil_jax.data import primitives as prim
+    from coil_jax.eval import oracle, tasks
+
+    ph = prim.default_phases()
+    # the step at which each primitive's release segment (gripper open) starts
+    opens_6dof = prim.key_times(ph, prim.RANDOM_6DOF)[prim.K6_RELEASE - 1]
+    opens_tool = prim.key_times(ph, prim.TOOL_USE)[prim.KT_RELEASE - 1]
+    assert 0 < opens_6dof < prim.episode_length(ph, prim.RANDOM_6DOF) and 0 < opens_tool
+    for name, td in tasks.TASK_DEFS.items():
+        data_opens = opens_tool if td.goal == "sweep" else opens_6dof
+        assert td.length >= data_opens + 30, (name, td.length, data_opens)
+        assert td.length >= oracle.plan_end(td) + 5, (name, td.length)
+
+
+def test_evaluate_refuses_a_negative_episode_length(tmp_path):
+    from experiments import evaluate
+
+    with pytest.raises(ValueError, match=r"--episode_length: expected an integer >= 1 .* got -3"):
+        evaluate.run("random", "pick_place", ["sparse"], 1, 1, 0, str(tmp_path), episode_length=-3)
 
 
 def ev_success_now(ev, td, st, lb, goal):
@@ -669,12 +708,14 @@ def test_task_demos_are_the_oracles_rollouts_in_the_dataset_schema(evaluators, t
     a = d.load_shard(0)
     info = writer.meta["shards"][0]["info"]
     assert info["attempts"] == {"random_6dof": 3} and d.num_episodes == info["success"]["random_6dof"] >= 2
-    # shard 0 is pick_place's (120 frames), padded with its last frame to sweeping's 140
-    assert d.metadata["demos"]["tasks"] == ["pick_place", "sweeping"] and d.dims["M"] == 48 and d.dims["T"] == 140
-    assert (a["length"] == 120).all() and (a["primitive"] == 0).all()
+    # shard 0 is pick_place's (PICK_LENGTH frames), padded with its last frame to sweeping's longer SWEEP_LENGTH
+    from coil_jax.eval.tasks import PICK_LENGTH as TP, SWEEP_LENGTH as TS
+    assert TS > TP
+    assert d.metadata["demos"]["tasks"] == ["pick_place", "sweeping"] and d.dims["M"] == 48 and d.dims["T"] == TS
+    assert (a["length"] == TP).all() and (a["primitive"] == 0).all()
     for k in ("actions", "keypoints", "qpos", "points"):
-        np.testing.assert_array_equal(a[k][:, 120:], np.repeat(a[k][:, 119:120], 20, 1))
-    a = {k: (v[:, :120] if ds.ALL_FIELDS[k].shape[1:2] == ("T",) else v) for k, v in a.items()}
+        np.testing.assert_array_equal(a[k][:, TP:], np.repeat(a[k][:, TP - 1:TP], TS - TP, 1))
+    a = {k: (v[:, :TP] if ds.ALL_FIELDS[k].shape[1:2] == ("T",) else v) for k, v in a.items()}
     # the same scenes and plans as the evaluator's oracle without observations: the same actions and tracks
     ev = _evaluator(evaluators, "pick_place")
     batch = ev.make_batch(demos.shard_seed(cfg.seed, 0), 3)

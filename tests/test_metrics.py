@@ -223,7 +223,10 @@ def test_carry_split_counts_lifted_objects_by_how_near_their_goal_they_came():
     success = lifted & (rng.random(n) < 0.3)
     carry = np.where(lifted, rng.uniform(0.0, 0.3, n), np.nan)   # NaN: never lifted
     drop = np.where(lifted, carry + rng.uniform(0.0, 0.2, n), np.nan)
-    out = metrics.carry_split(lifted, success, carry, drop)
+    held = lifted & (rng.random(n) < 0.5)
+    out = metrics.carry_split(lifted, success, carry, drop, held_at_end=held)
+    assert out["held_at_end"] == sum(u and not o and h for u, o, h in zip(lifted, success, held)) > 0
+    assert "held_at_end" not in metrics.carry_split(lifted, success, carry, drop)
     # counted episode by episode in plain Python
     want = {"lifted": 0, "lifted_succeeded": 0, "carried": 0, "carried_succeeded": 0, "dropped_near": 0}
     failed_carry, failed_drop = [], []
@@ -247,5 +250,7 @@ def test_carry_split_counts_lifted_objects_by_how_near_their_goal_they_came():
     assert none["lifted"] == 0 and none["carry_median_m"] is None and none["drop_median_m"] is None
     with pytest.raises(ValueError, match="drop_goal_dist: expected shape"):
         metrics.carry_split(lifted, success, carry, drop[:5])
+    with pytest.raises(ValueError, match="held_at_end: expected shape"):
+        metrics.carry_split(lifted, success, carry, drop, held_at_end=held[:3])
     with pytest.raises(ValueError, match="near_m"):
         metrics.carry_split(lifted, success, carry, drop, near_m=0.0)

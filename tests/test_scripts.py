@@ -62,3 +62,12 @@ def test_the_evaluation_granularity_follows_the_spec_range(tmp_path, spec_max, g
     assert proc.returncode == 0, proc.stderr
     assert len(calls) == 1 and "experiments.evaluate" in calls[0]
     assert f"--granularity={expected}" in calls[0].split()
+
+
+@pytest.mark.parametrize("el, out_dir", [(None, "eval_pick_place"), ("180", "eval_pick_place_L180")])
+def test_the_evaluation_length_is_passed_on_and_names_its_folder(tmp_path, el, out_dir):
+    proc, calls = _run(tmp_path, STAGES="eval", **({"EL": el} if el else {}))
+    assert proc.returncode == 0, proc.stderr
+    args = calls[0].split()
+    assert f"--episode_length={el or 0}" in args and f"--out={tmp_path / 'w' / out_dir}" in args
+    assert (tmp_path / "out" / f"{out_dir}.log").exists()

@@ -817,6 +817,21 @@ def test_sigterm_checkpoints_the_step_in_flight_and_resume_is_exact(run_a, data_
     assert _max_diff(_restore_state(run_a[0], 6), _restore_state(workdir, 6)) == 0.0
 
 
+def test_final_checkpoint_is_saved_before_the_final_validation(data_dir, tmp_path, monkeypatch):
+    # A kill during the last validation (on a GPU its first call compiles for a minute, past `timeout -k`'s
+    # grace) must not lose the run's last steps: here that validation raises instead.
+    def dies(self, params, norm):
+        raise KeyboardInterrupt("killed during validation")
+
+    monkeypatch.setattr(validate.Validator, "__call__", dies)
+    workdir = str(tmp_path / "final")
+    cfg = tiny_config(data_dir, val_fraction=0.25, val_every=1000, val_batches=1, num_steps=4, checkpoint_every=3)
+    with pytest.raises(KeyboardInterrupt, match="during validation"):
+        loop.train(cfg, workdir)
+    # Step 4 is no checkpoint_every step: only the end of the run saves it.
+    assert checkpoints.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps() == [3, 4]
+
+
 def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):
     orig = Sampler.batch
 

@@ -176,7 +176,8 @@ def grasp_yaw_split(grasp_tilt, lifted, threshold_deg: float = GRASP_YAW_ALIGNED
 CARRY_NEAR_M = 0.05
 
 
-def carry_split(lifted, success, carry_goal_dist, drop_goal_dist, near_m: float = CARRY_NEAR_M) -> dict:
+def carry_split(lifted, success, carry_goal_dist, drop_goal_dist, near_m: float = CARRY_NEAR_M,
+                held_at_end=None) -> dict:
     """Where the lifted task objects went: of the episodes whose object was lifted.
 
     lifted, success [E] bool; carry_goal_dist, drop_goal_dist [E] m (`tasks` parts: the object's smallest
@@ -185,13 +186,16 @@ def carry_split(lifted, success, carry_goal_dist, drop_goal_dist, near_m: float 
     near_m of the goal) and carried_succeeded; dropped_near (of the carried, those whose last lifted frame was
     still within near_m: set down at the goal); carry_median_m and drop_median_m over the lifted episodes that
     failed (None if none): a lifted object that failed with a small carry distance reached its goal and was
-    lost there; one with a large carry distance never got there.
+    lost there; one with a large carry distance never got there. With held_at_end [E] bool (`tasks` part: the
+    fingers still closed on the object at the last frame), also held_at_end: the lifted episodes that failed
+    with the object still in the hand (out of time, not dropped).
     """
     up = np.asarray(lifted, bool).reshape(-1)
     shape = up.shape
     arrays = {}
-    for name, v in (("success", success), ("carry_goal_dist", carry_goal_dist), ("drop_goal_dist", drop_goal_dist)):
-        arrays[name] = np.asarray(v, bool if name == "success" else np.float64).reshape(-1)
+    named = [("success", success), ("carry_goal_dist", carry_goal_dist), ("drop_goal_dist", drop_goal_dist)]
+    for name, v in named + ([("held_at_end", held_at_end)] if held_at_end is not None else []):
+        arrays[name] = np.asarray(v, bool if name in ("success", "held_at_end") else np.float64).reshape(-1)
         if arrays[name].shape != shape:
             raise ValueError(f"{name}: expected shape {shape} (one per episode, as lifted), got {arrays[name].shape}")
     if not near_m > 0.0:
@@ -199,11 +203,14 @@ def carry_split(lifted, success, carry_goal_dist, drop_goal_dist, near_m: float 
     ok, carry, drop = arrays["success"], arrays["carry_goal_dist"], arrays["drop_goal_dist"]
     carried = up & (carry < near_m)  # NaN compares False: never lifted is never carried
     failed = up & ~ok
-    return {"near_m": float(near_m), "lifted": int(up.sum()), "lifted_succeeded": int((up & ok).sum()),
-            "carried": int(carried.sum()), "carried_succeeded": int((carried & ok).sum()),
-            "dropped_near": int((carried & (drop < near_m)).sum()),
-            "carry_median_m": _median_or_none(carry[failed & np.isfinite(carry)]),
-            "drop_median_m": _median_or_none(drop[failed & np.isfinite(drop)])}
+    out = {"near_m": float(near_m), "lifted": int(up.sum()), "lifted_succeeded": int((up & ok).sum()),
+           "carried": int(carried.sum()), "carried_succeeded": int((carried & ok).sum()),
+           "dropped_near": int((carried & (drop < near_m)).sum()),
+           "carry_median_m": _median_or_none(carry[failed & np.isfinite(carry)]),
+           "drop_median_m": _median_or_none(drop[failed & np.isfinite(drop)])}
+    if "held_at_end" in arrays:
+        out["held_at_end"] = int((failed & arrays["held_at_end"]).sum())
+    return out
 
 
 def summarize(success, tracking_errors=None, progress=None, progress_hold=None) -> dict:

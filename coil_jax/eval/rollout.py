@@ -562,7 +562,8 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
         grasp_turn=parts["grasp_turn"][oracle_ok], start_tilt=parts["start_tilt"][oracle_ok])
     # ... and where the lifted objects went (s37: most lifted carrots failed their placement)
     summary["carry"] = metrics.carry_split(parts["object_lifted"][oracle_ok], succ[oracle_ok],
-                                           parts["carry_goal_dist"][oracle_ok], parts["drop_goal_dist"][oracle_ok])
+                                           parts["carry_goal_dist"][oracle_ok], parts["drop_goal_dist"][oracle_ok],
+                                           held_at_end=parts["held_at_end"][oracle_ok])
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,

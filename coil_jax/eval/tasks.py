@@ -43,6 +43,9 @@ NaN if never lifted), `drop_goal_dist` that distance at the last lifted frame (w
 dropped) and `carry_frames` the number of lifted frames; `goal_dist` is the same distance at the end. An
 object carried over the bin and released outside it shows a small carry_goal_dist and a larger
 drop_goal_dist; one never brought there a large carry_goal_dist.
+Two more time the release: `last_hold_frame`, the last frame (control step, from 0) whose fingers were
+commanded closed near the object and stalled on it (-1: never), and `held_at_end`, whether the episode's last
+frame was one: a lifted object that failed while still in the hand ran out of time.
 Success is a pure function of (task info, settled start poses, the running monitors, final poses); see `success`.
 """
 from __future__ import annotations
@@ -82,12 +85,20 @@ class TaskDef:
     goal: str
 
 
+# Episode lengths (control steps of 0.05 s). A policy moves at its training data's pace, not the oracle's:
+# the collector's random 6-DoF primitive closes the gripper at step 42 and opens it at 124, its tool use opens
+# at 126 (coil_jax.data.primitives.default_phases), where the oracle opens at 100 (pick) and 122 (sweep). In
+# 120-step episodes the s40 GPU policy closed on the carrot at ~42 like its data and, in most failed
+# pick-and-place episodes, still held it over the bin at the end; these lengths leave 1.5-2 s past the data's
+# release (test_task_lengths_leave_time_past_the_collectors_release).
+PICK_LENGTH, SWEEP_LENGTH = 160, 170
+
 TASK_DEFS = {
-    "sweeping": TaskDef("sweeping", 0, 1, CONT0, ((0, 24), (1, 24)), 0.10, 140, "sweeping", "sweep"),
-    "pick_place": TaskDef("pick_place", -1, 0, CONT0, ((0, 48),), 0.02, 120, "pick_place", "inside"),
-    "place_beside": TaskDef("place_beside", -1, 0, CONT0, ((0, 24), (CONT0, 24)), 0.02, 120, "place_beside",
-                            "beside"),
-    "place_front": TaskDef("place_front", -1, 0, CONT0, ((0, 48),), 0.02, 120, "pick_place", "beside"),
+    "sweeping": TaskDef("sweeping", 0, 1, CONT0, ((0, 24), (1, 24)), 0.10, SWEEP_LENGTH, "sweeping", "sweep"),
+    "pick_place": TaskDef("pick_place", -1, 0, CONT0, ((0, 48),), 0.02, PICK_LENGTH, "pick_place", "inside"),
+    "place_beside": TaskDef("place_beside", -1, 0, CONT0, ((0, 24), (CONT0, 24)), 0.02, PICK_LENGTH,
+                            "place_beside", "beside"),
+    "place_front": TaskDef("place_front", -1, 0, CONT0, ((0, 48),), 0.02, PICK_LENGTH, "pick_place", "beside"),
 }
 
 # success thresholds (m)
@@ -254,8 +265,9 @@ def init_monitor(closing0=None) -> dict:
     origin) and the TCP's distance to its surface (min), the frames commanded closed near it and those of them
     with stalled fingers (counts; the previous frame's opening), the grasp's angles at the first such closing
     (grasp_tilt, grasp_turn, start_tilt; NaN until then), the carry (frames lifted, the object's horizontal
-    distance from its goal while lifted: min and at the last lifted frame; NaN until lifted), the tool's lift
-    and tool-object distance (min).
+    distance from its goal while lifted: min and at the last lifted frame; NaN until lifted), the hold (the
+    frames seen, the last one whose fingers were commanded closed near the object and stalled on it: -1 until
+    then, and whether the latest frame was one), the tool's lift and tool-object distance (min).
     closing0 [3]: the TCP's closing axis (y) at the episode's start, which grasp_turn and start_tilt compare
     against (None: they stay NaN)."""
     closing0 = jnp.full((3,), jnp.nan) if closing0 is None else jnp.asarray(closing0, jnp.float32)
@@ -265,6 +277,8 @@ def init_monitor(closing0=None) -> dict:
             "start_tilt": jnp.full((), jnp.nan), "closing0": closing0,
             "carry_frames": jnp.zeros((), jnp.int32), "carry_goal_dist": jnp.full((), jnp.nan),
             "drop_goal_dist": jnp.full((), jnp.nan),
+            "frame": jnp.zeros((), jnp.int32), "last_hold": jnp.full((), -1, jnp.int32),
+            "holding": jnp.zeros((), bool),
             "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
@@ -292,6 +306,8 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, t
            "object_reach": jnp.minimum(mon["object_reach"], reach),
            "close_near": mon["close_near"] + close_near.astype(jnp.int32),
            "grip_frames": mon["grip_frames"] + (close_near & stalled).astype(jnp.int32),
+           "frame": mon["frame"] + 1, "holding": close_near & stalled,
+           "last_hold": jnp.where(close_near & stalled, mon["frame"], mon["last_hold"]),
            "prev_opening": jnp.asarray(opening, jnp.float32),
            "grasp_tilt": jnp.where(first, tilt, mon["grasp_tilt"]),
            "grasp_turn": jnp.where(first, turn, mon["grasp_turn"]),
@@ -332,7 +348,7 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
              "object_gripped": mon["grip_frames"] >= GRIP_FRAMES, "grasp_tilt": mon["grasp_tilt"],
              "grasp_turn": mon["grasp_turn"], "start_tilt": mon["start_tilt"], "carry_frames": mon["carry_frames"],
              "carry_goal_dist": mon["carry_goal_dist"], "drop_goal_dist": mon["drop_goal_dist"],
-             "goal_dist": goal_dist}
+             "goal_dist": goal_dist, "last_hold_frame": mon["last_hold"], "held_at_end": mon["holding"]}
     if td.goal == "sweep":
         pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))

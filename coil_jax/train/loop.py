@@ -409,7 +409,15 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                     t_log, n_log = time.perf_counter(), 0
                 if bar is not None:
                     bar.update(1)
-                if validators and (done % config.get("val_every", config.checkpoint_every) == 0 or done == end):
+                # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.
+                # Saved before validating: a kill during validation (whose first call compiles for a minute on a
+                # GPU) then loses no step; a stopping run skips validation.
+                stopping = stop.requested or ckpt.reached_preemption(done)
+                if stopping or done % config.checkpoint_every == 0 or done == end:
+                    _check_finite(*pending)
+                    ckpt.save(done, state, sampler.state(done))
+                val_now = done % config.get("val_every", config.checkpoint_every) == 0 or done == end
+                if validators and val_now and not stopping:
                     _check_finite(*pending)
                     rec, t_val = {"step": done}, time.perf_counter()
                     for prefix, validator in validators.items():
@@ -425,11 +433,6 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                     t_log += timings["validation"][-1]  # validation time is not training throughput
                     log.info("step %d validation (%.1f s) %s", done, timings["validation"][-1],
                              {k: round(v, 5) for k, v in rec.items()})
-                # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.
-                stopping = stop.requested or ckpt.reached_preemption(done)
-                if stopping or done % config.checkpoint_every == 0 or done == end:
-                    _check_finite(*pending)
-                    ckpt.save(done, state, sampler.state(done))
                 if stopping:
                     stopped_at = done
                     log.warning("stop requested (signal %s): checkpoint at step %d, rerun to resume", stop.signum,
