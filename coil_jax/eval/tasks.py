@@ -266,8 +266,8 @@ def init_monitor(closing0=None) -> dict:
     with stalled fingers (counts; the previous frame's opening), the grasp's angles at the first such closing
     (grasp_tilt, grasp_turn, start_tilt; NaN until then), the carry (frames lifted, the object's horizontal
     distance from its goal while lifted: min and at the last lifted frame; NaN until lifted), the hold (the
-    frames seen, the last one whose fingers were commanded closed near the object and stalled on it: -1 until
-    then, and whether the latest frame was one), the tool's lift and tool-object distance (min).
+    frames seen and the last one whose fingers were commanded closed near the object and stalled on it: -1
+    until then), the tool's lift and tool-object distance (min).
     closing0 [3]: the TCP's closing axis (y) at the episode's start, which grasp_turn and start_tilt compare
     against (None: they stay NaN)."""
     closing0 = jnp.full((3,), jnp.nan) if closing0 is None else jnp.asarray(closing0, jnp.float32)
@@ -278,7 +278,6 @@ def init_monitor(closing0=None) -> dict:
             "carry_frames": jnp.zeros((), jnp.int32), "carry_goal_dist": jnp.full((), jnp.nan),
             "drop_goal_dist": jnp.full((), jnp.nan),
             "frame": jnp.zeros((), jnp.int32), "last_hold": jnp.full((), -1, jnp.int32),
-            "holding": jnp.zeros((), bool),
             "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
 
 
@@ -306,7 +305,7 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, t
            "object_reach": jnp.minimum(mon["object_reach"], reach),
            "close_near": mon["close_near"] + close_near.astype(jnp.int32),
            "grip_frames": mon["grip_frames"] + (close_near & stalled).astype(jnp.int32),
-           "frame": mon["frame"] + 1, "holding": close_near & stalled,
+           "frame": mon["frame"] + 1,
            "last_hold": jnp.where(close_near & stalled, mon["frame"], mon["last_hold"]),
            "prev_opening": jnp.asarray(opening, jnp.float32),
            "grasp_tilt": jnp.where(first, tilt, mon["grasp_tilt"]),
@@ -348,7 +347,8 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
              "object_gripped": mon["grip_frames"] >= GRIP_FRAMES, "grasp_tilt": mon["grasp_tilt"],
              "grasp_turn": mon["grasp_turn"], "start_tilt": mon["start_tilt"], "carry_frames": mon["carry_frames"],
              "carry_goal_dist": mon["carry_goal_dist"], "drop_goal_dist": mon["drop_goal_dist"],
-             "goal_dist": goal_dist, "last_hold_frame": mon["last_hold"], "held_at_end": mon["holding"]}
+             "goal_dist": goal_dist, "last_hold_frame": mon["last_hold"],
+             "held_at_end": (mon["frame"] > 0) & (mon["last_hold"] == mon["frame"] - 1)}
     if td.goal == "sweep":
         pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
