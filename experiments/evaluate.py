@@ -9,6 +9,8 @@ keypoints at the chosen granularity (coil_jax/eval/specs.py). Prints the table, 
 episodes (<out>/<task>_<granularity>_ep<i>.gif): the MuJoCo scene replayed offscreen (--video_camera) with the
 specified flow (spec c, blue) and the executed flow (ground-truth keypoints, orange) drawn in
 (coil_jax.data.render; a matplotlib plot when no OpenGL context can be created).
+Under the table, each result's success had its episodes ended earlier (every 40th control step; the same
+rollouts: the policy never sees the episode's length, so a shorter episode is a prefix of a longer one).
 `--checkpoint=random` evaluates an untrained tiny policy (pipeline smoke test). `--tracker=perfect` replaces
 the simulated tracker's noise with the true keypoint positions (or `--tracker=sigma_visible=0.01,...` sets
 fields of coil_jax.eval.tracker.TrackerConfig); the JSON records the tracker used.
@@ -82,6 +84,20 @@ def format_table(rows: list[dict], title: str = "") -> str:
     return "\n".join(lines)
 
 
+def format_by_step(rows: list[dict], every: int = 40) -> str:
+    """One line per result: its success rate had the episodes ended at every `every`-th control step (and at
+    the last), from the same rollouts (`summary.success_by_step`; results written before it: no line)."""
+    lines = []
+    for r in rows:
+        by = r.get("success_by_step")
+        if not by or not r["n"]:
+            continue
+        cells = [f"{t}: {100 * k / r['n']:.0f}%" for i, (t, k) in enumerate(zip(by["steps"], by["successes"]))
+                 if t % every == 0 or i == len(by["steps"]) - 1]
+        lines.append(f"{r['task']} {r['granularity']}: success had the episodes ended at step  " + "  ".join(cells))
+    return "\n".join(lines)
+
+
 def save_video(path: str, record: dict, env_index: int, fps: float | None = None, stride: int = 2, env=None,
                camera: str = "overview", ctrl_dt: float = 0.05, title: str = "") -> str:
     """GIF (or MP4) of one evaluated episode (coil_jax.data.render.render_eval_episode): the MuJoCo scene
@@ -131,6 +147,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
                 print("video:", path)
     table = format_table(rows, f"checkpoint {checkpoint}")
     print(table)
+    print(format_by_step(rows))
     return rows
 
 

@@ -238,6 +238,13 @@ def test_evaluate_table_reports_the_reached_gripped_and_lifted_rates():
     assert format_table([{**old, "parts_mean": {}}]).splitlines()[2].split()[-7:-1] == ["-"] * 6
     assert format_table([{**old, "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7}}]).splitlines()[2].split()[
         -7:-1] == ["90%", "-", "70%", "-", "-", "-"]
+    # success had the episodes ended earlier: every 40th step and the last (17 chunks of 8 here)
+    from experiments.evaluate import format_by_step
+
+    by = {"steps": list(range(8, 137, 8)), "successes": [0] * 9 + [1] * 5 + [2] * 3}
+    assert format_by_step([{**row, "success_by_step": by}]).split("step")[-1].split() == [
+        "40:", "0%", "80:", "10%", "120:", "20%", "136:", "20%"]
+    assert format_by_step([old]) == ""
 
 
 def test_kabsch_matches_an_independent_numpy_fit():
@@ -588,6 +595,34 @@ class _Replay:
 _REPLAY = _Replay(8)
 
 
+def _pick_place_success_np(ev, batch, m, qpos, e, tol=0.003):
+    """pick_place's success at one recorded state, in numpy (None within tol of a bound)."""
+    import mujoco
+
+    from coil_jax.eval import tasks
+
+    d = mujoco.MjData(m)
+
+    def poses(q):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        b, R = d.xpos[ev.base_body], d.xmat[ev.base_body].reshape(3, 3)
+        ids = np.asarray(ev.env.layout.slot_body_ids)
+        return (d.xpos[ids] - b) @ R, np.einsum("ji,sjk->sik", R, d.xmat[ids].reshape(-1, 3, 3))
+
+    start, _ = poses(np.asarray(batch.state.data.qpos)[e])
+    pos, rot = poses(qpos)
+    lab = {k: np.asarray(v)[e] for k, v in batch.lab.items()}
+    o, c = 0, tasks.CONT0
+    centre = pos[o] + rot[o] @ lab["bounds"][o].mean(0)
+    local = rot[c].T @ (centre - pos[c]) - lab["interior_center"][c]
+    h = lab["interior_half"][c]
+    # signed slack of each bound (> 0 inside) and of the bin's 2 cm
+    slack = np.array([h[0] - abs(local[0]), h[1] - abs(local[1]), h[2] - local[2], local[2] + h[2] + 0.01,
+                      0.02 - np.linalg.norm(pos[c, :2] - start[c, :2])])
+    return None if (np.abs(slack) < tol).any() else bool((slack > 0).all())
+
+
 def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking_error(evaluators, tmp_path):
     ev = _evaluator(evaluators, "pick_place")
     batch = ev.make_batch(seed=0, num_envs=3)
@@ -612,6 +647,25 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
     with pytest.raises(ValueError, match=r"specs: 32 valid spec steps \(H\) exceeds 16"):
         ev.run_policy(batch, small, dense)
     assert res["tracked"].shape == res["keypoints"].shape == (3, ev.length, 32, 3)
+    # success had the episode ended after each chunk, against numpy on the recorded states: the carrot's
+    # centre inside the bin's interior box and the bin moved < 2 cm (frames within 3 mm of a bound skipped:
+    # MJX's body poses lag qpos by the step's last substep)
+    from coil_jax.data import render
+
+    by = res["success_by_step"]
+    np.testing.assert_array_equal(res["success_steps"], 8 * np.arange(1, ev.length // 8 + 1))
+    np.testing.assert_array_equal(by[:, -1], res["success"])
+    compared = 0
+    for e in range(3):
+        m = render.episode_model(ev.env.mj_model, ev.env.rows, res["scene_fields"], e)
+        want = [_pick_place_success_np(ev, batch, m, res["qpos_end"][e] if f == ev.length else res["qpos"][e, f], e)
+                for f in res["success_steps"]]
+        for c, w in enumerate(want):
+            if w is not None:
+                compared += 1
+                assert by[e, c] == w, (e, c, w)
+    assert compared >= 50  # of 60
+    assert not by[:, 0].any() and by[ok, -1].all()  # the carrot starts on the table and ends in the bin
     # the tracker is noisy but close to the truth while visible
     vis = res["visible"] & np.asarray(res["spec_keypoint_mask"])[:, None, :]
     err = np.linalg.norm(res["tracked"] - res["keypoints"], axis=-1)[vis]
@@ -620,8 +674,6 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
     # substep by which MuJoCo's positions lag qpos after mj_step), the scene rows
     # rebuild each env's model; and the video of an episode renders (skipped without an OpenGL context)
     import mujoco
-
-    from coil_jax.data import render
 
     assert res["qpos"].shape == (3, ev.length, ev.env.mj_model.nq)
     for e in range(3):
@@ -880,6 +932,11 @@ def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):
         assert r["summary"]["carry"] == {**r["summary"]["carry"], "lifted": int(up.sum()), "carried": len(carried),
                                          "carried_succeeded": sum(bool(ok_e[i]) for i in carried)}
         np.testing.assert_array_equal(np.isnan(c), ~up)  # defined exactly where the carrot was lifted
+        # success had the episodes been shorter: per episode after each chunk of 8 steps, the last the result
+        by = np.asarray(r["success_by_step"], bool)
+        assert by.shape == (3, -(-ev.length // 8)) and (by[:, -1] == np.asarray(r["success"])).all()
+        assert r["summary"]["success_by_step"] == {"steps": list(range(8, 8 * by.shape[1] + 1, 8)),
+                                                   "successes": by[ok].sum(0).tolist()}
     # the table: paper Table 1's layout (methods x tasks x settings, successes / episodes), then the paper's
     table = logs[-1]
     lines = table.splitlines()

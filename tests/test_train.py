@@ -830,6 +830,12 @@ def test_final_checkpoint_is_saved_before_the_final_validation(data_dir, tmp_pat
         loop.train(cfg, workdir)
     # Step 4 is no checkpoint_every step: only the end of the run saves it.
     assert checkpoints.Checkpointer(os.path.join(workdir, "checkpoints")).all_steps() == [3, 4]
+    # val_every = 0: no validation, not even the last step's (the same episodes still held out)
+    out = loop.train(tiny_config(data_dir, val_fraction=0.25, val_every=0, val_batches=1, num_steps=4,
+                                 checkpoint_every=3), str(tmp_path / "none"))
+    assert out["val_history"] == [] and out["history"][-1]["step"] == 4
+    with pytest.raises(ValueError, match=r"config.val_every: expected >= 1 .* or 0 \(none\), got -1"):
+        loop.train(tiny_config(data_dir, val_every=-1, num_steps=1), str(tmp_path / "bad"))
 
 
 def test_nan_stops_without_saving(data_dir, tmp_path, monkeypatch):

@@ -358,16 +358,19 @@ class Evaluator:
                                                      "qpos": state.data.qpos}
 
             (state, trk, trk_pts, mon), rec = jax.lax.scan(step, (state, trk, trk_pts, mon), jnp.arange(cfg.n_exec))
-            return (state, trk, trk_pts, mon), rec
+            # Success if the episode ended here: the policy never sees the episode's length and every key is
+            # folded in per chunk, so a shorter episode is this one's prefix (one rollout, every length).
+            return (state, trk, trk_pts, mon), (rec, self._success(state, mon, lab, info, start)[0])
 
-        (state, trk, trk_pts, mon), rec = jax.lax.scan(chunk, (state, trk, trk_pts, mon), jnp.arange(n_chunks))
+        (state, trk, trk_pts, mon), (rec, ok_by_chunk) = jax.lax.scan(chunk, (state, trk, trk_pts, mon),
+                                                                      jnp.arange(n_chunks))
         # [chunks, n_exec, E, ...] -> [E, chunks * n_exec, ...]
         rec = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x.reshape((-1,) + x.shape[2:]), 0, 1), rec)
         ok, parts = self._success(state, mon, lab, info, start)
         te = metrics.tracking_error_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask,
                                           jnp.ones(rec["keypoints"].shape[:2], bool))
         progress = metrics.progress_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask)
-        return rec, ok, parts, (te, *progress)
+        return rec, ok, parts, (te, *progress), ok_by_chunk.T
 
     def _policy_program(self, pid, build: Callable) -> Callable:
         """The cached jitted rollout under key `pid` (built by `build()` if absent), most recent last."""
@@ -390,7 +393,8 @@ class Evaluator:
         e.g. an end-effector path); `specs` still define the tracked keypoints and the tracking error.
         policy_id: hashable key of the compiled program cache (default id(policy_fn)).
         Returns numpy: success [E], tracking_error [E] (m), progress / progress_hold [E] (metrics.progress),
-        parts, and records keypoints / tracked [E, T, K, 3],
+        success_by_step [E, C] (the success check after each of the C chunks: success had the episode ended at
+        control step success_steps [C] = n_exec, 2 n_exec, ...; the last is `success`), parts, and records keypoints / tracked [E, T, K, 3],
         visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before
         its action, like keypoints; qpos_end [E, nq] after the last), spec_targets [E, H, K, 3] with
         spec_step_mask / spec_keypoint_mask, and scene_fields (the batch's per-env model rows, numpy
@@ -421,11 +425,13 @@ class Evaluator:
             pid = id(policy_fn) if policy_id is None else policy_id
             run = self._policy_program(pid, lambda: jax.jit(lambda *a: self._policy_impl(*a, policy_fn)))
         t0 = time.perf_counter()
-        rec, ok, parts, (te, prog, hold) = run(batch.state, batch.lab, batch.info, spec_batch, cond_batch, extra,
-                                               kp_idx, key)
+        rec, ok, parts, (te, prog, hold), ok_by_chunk = run(batch.state, batch.lab, batch.info, spec_batch,
+                                                            cond_batch, extra, kp_idx, key)
         out = _align_qpos(jax.tree_util.tree_map(np.asarray, rec), batch)
         out["scene_fields"] = {k: np.asarray(v) for k, v in batch.scene.fields.items()}
         out["success"] = np.asarray(ok)
+        out["success_by_step"] = np.asarray(ok_by_chunk)
+        out["success_steps"] = self.config.n_exec * np.arange(1, ok_by_chunk.shape[1] + 1)
         out["tracking_error"] = np.asarray(te)
         out["progress"], out["progress_hold"] = np.asarray(prog), np.asarray(hold)
         out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
@@ -492,7 +498,7 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
         yield batch, oracle
 
 
-PER_EPISODE_KEYS = ("success", "tracking_error", "progress", "progress_hold", "oracle_success")
+PER_EPISODE_KEYS = ("success", "tracking_error", "progress", "progress_hold", "oracle_success", "success_by_step")
 
 
 def per_episode(res: dict) -> dict:
@@ -527,13 +533,14 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
     the tracker, `parts_mean`: each part's mean over the counted episodes, and `grasp_yaw`:
-    `metrics.grasp_yaw_split` of them, and `carry`: `metrics.carry_split`), per-episode arrays
-    (success, tracking_error, progress, progress_hold, oracle_success; `parts`: the success terms and the
+    `metrics.grasp_yaw_split` of them, `carry`: `metrics.carry_split`, and `success_by_step`: {steps, successes},
+    how many counted episodes had succeeded had the episode ended at each chunk's end), per-episode arrays
+    (success, tracking_error, progress, progress_hold, oracle_success, success_by_step [E, C]; `parts`: the success terms and the
     object_lift and object_reach diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
-    succ, te, prog, hold, oracle_ok, parts, records = [], [], [], [], [], [], []
+    succ, te, prog, hold, oracle_ok, parts, records, by_step = [], [], [], [], [], [], [], []
     for i, (batch, oracle) in enumerate(oracle_batches(ev, episodes, num_envs, seed, cache_dir)):
         specs = specs_lib.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], granularity,
                                      seed=seed * 1000 + i)
@@ -542,6 +549,7 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
         res = ev.run_policy(batch, policy_fn, specs, key=jax.random.key(seed * 1000 + i), policy_id=policy_id,
                             cond_specs=cond, extra=extra)
         succ.append(res["success"])
+        by_step.append(res["success_by_step"])
         te.append(res["tracking_error"])
         prog.append(res["progress"])
         hold.append(res["progress_hold"])
@@ -549,7 +557,8 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
         parts.append(res["parts"])
         if keep_records:
             records.append(res)
-    succ, te, prog, hold, oracle_ok = (np.concatenate(x)[:episodes] for x in (succ, te, prog, hold, oracle_ok))
+    succ, te, prog, hold, oracle_ok, by_step = (np.concatenate(x)[:episodes]
+                                                for x in (succ, te, prog, hold, oracle_ok, by_step))
     parts = {k: np.concatenate([p[k] for p in parts])[:episodes] for k in parts[0]}
     summary = metrics.summarize(succ[oracle_ok], te[oracle_ok], prog[oracle_ok], hold[oracle_ok])
     # why episodes fail: each part's mean (success terms and diagnostics) over the counted episodes (rates for the boolean ones)
@@ -564,10 +573,13 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     summary["carry"] = metrics.carry_split(parts["object_lifted"][oracle_ok], succ[oracle_ok],
                                            parts["carry_goal_dist"][oracle_ok], parts["drop_goal_dist"][oracle_ok],
                                            held_at_end=parts["held_at_end"][oracle_ok])
+    # ... and had the episodes been shorter (one rollout: a shorter episode is a prefix of this one)
+    summary["success_by_step"] = {"steps": res["success_steps"].tolist(),
+                                  "successes": by_step[oracle_ok].sum(0).astype(int).tolist()}
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
                    oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,
-           "oracle_success": oracle_ok, "parts": parts}
+           "oracle_success": oracle_ok, "success_by_step": by_step, "parts": parts}
     if keep_records:
         out["records"] = records
     return out

@@ -279,14 +279,17 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     model = COILPolicy(config.model)
     # {prefix: Validator}: held-out episodes ('val') and, as the in-sample reference, training ones ('fit').
     validators = {}
-    if val_ids.size:
+    val_every = config.get("val_every", config.checkpoint_every)
+    if val_every < 0:
+        raise ValueError(f"config.val_every: expected >= 1 (steps between validations) or 0 (none), got {val_every}")
+    if val_ids.size and val_every:  # val_every = 0: nothing validated, nothing compiled for it
         validators["val"] = validate.Validator(sampler, val_ids, config, model, mesh,
                                                config.get("val_batches", 4))
-    if config.get("fit_batches", 0) > 0:
+    if config.get("fit_batches", 0) > 0 and val_every:
         shared = validators["val"].step_fn if validators else None
         validators["fit"] = validate.Validator(sampler, train_ids, config, model, mesh, config.fit_batches,
                                                validate.FIT_SEED_OFFSET, shared)
-    if val_ids.size and config.get("start_batches", 0) > 0:  # the held-out episodes' first frames
+    if val_ids.size and val_every and config.get("start_batches", 0) > 0:  # the held-out episodes' first frames
         validators["start"] = validate.Validator(sampler, val_ids, config, model, mesh, config.start_batches,
                                                  validate.START_SEED_OFFSET, validators["val"].step_fn,
                                                  first_frames=True)
@@ -416,7 +419,7 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                 if stopping or done % config.checkpoint_every == 0 or done == end:
                     _check_finite(*pending)
                     ckpt.save(done, state, sampler.state(done))
-                val_now = done % config.get("val_every", config.checkpoint_every) == 0 or done == end
+                val_now = val_every > 0 and (done % val_every == 0 or done == end)
                 if validators and val_now and not stopping:
                     _check_finite(*pending)
                     rec, t_val = {"step": done}, time.perf_counter()

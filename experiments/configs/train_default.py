@@ -34,7 +34,9 @@ def get_config() -> ml_collections.ConfigDict:
 
     # Held-out validation (coil_jax/train/validate.py): floor(val_fraction * episodes) whole episodes never
     # trained on; every val_every steps, the EMA policy's loss and sampled-chunk errors on val_batches
-    # fixed batches of their frames. No episode is held out when val_fraction * episodes < 1.
+    # fixed batches of their frames, and at the run's last step. No episode is held out when
+    # val_fraction * episodes < 1. val_every = 0: no validation at all (nothing compiled for it: a GPU run
+    # evaluated in closed loop right after saves the minute the first validation spends compiling).
     c.val_fraction = 0.05
     c.val_every = 500
     c.val_batches = 4
