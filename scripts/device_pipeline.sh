@@ -20,7 +20,8 @@ NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
 STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)
 WU=${WU:-200}            # warm-up steps
 VE=${VE:-0}              # validation every (0: none; the first compiles its programs for over a minute, and
-                         # the run's last step validates too: s41's H100 spent ~80 s there before T_TRAIN_END)
+                         # the run's last step validates too: s41's H100 ran ~80 s past its last step's save,
+                         # most likely validating, until T_TRAIN_END)
 CE=${CE:-2500}           # checkpoint every (a timeout's SIGTERM checkpoints the last step anyway, and a machine
                          # taken back loses its disk with them; each save of the 1.35 GB state cost ~2.4 s on the
                          # H200 in s34, 3-4 s on the H100 in s36: 7% of training at CE=1000, ~3% at 2500)

@@ -394,7 +394,8 @@ class Evaluator:
         policy_id: hashable key of the compiled program cache (default id(policy_fn)).
         Returns numpy: success [E], tracking_error [E] (m), progress / progress_hold [E] (metrics.progress),
         success_by_step [E, C] (the success check after each of the C chunks: success had the episode ended at
-        control step success_steps [C] = n_exec, 2 n_exec, ...; the last is `success`), parts, and records keypoints / tracked [E, T, K, 3],
+        control step success_steps [C] = n_exec, 2 n_exec, ...; the last is `success`), parts, and records
+        keypoints / tracked [E, T, K, 3],
         visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before
         its action, like keypoints; qpos_end [E, nq] after the last), spec_targets [E, H, K, 3] with
         spec_step_mask / spec_keypoint_mask, and scene_fields (the batch's per-env model rows, numpy
@@ -535,8 +536,8 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     the tracker, `parts_mean`: each part's mean over the counted episodes, and `grasp_yaw`:
     `metrics.grasp_yaw_split` of them, `carry`: `metrics.carry_split`, and `success_by_step`: {steps, successes},
     how many counted episodes had succeeded had the episode ended at each chunk's end), per-episode arrays
-    (success, tracking_error, progress, progress_hold, oracle_success, success_by_step [E, C]; `parts`: the success terms and the
-    object_lift and object_reach diagnostics of `tasks.success`) and, with
+    (success, tracking_error, progress, progress_hold, oracle_success, success_by_step [E, C]; `parts`: the
+    success terms and the object_lift and object_reach diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
