@@ -190,7 +190,11 @@ def write_outputs(rows: list[dict], workdir: str) -> None:
     plt.close(fig)
 
 
-def run(config, log=print) -> list[dict]:
+def run(config, log=print, evaluator=None) -> list[dict]:
+    """Trains (or reuses) every variant, evaluates each at every granularity and returns the table's rows.
+    evaluator: a rollout.Evaluator of config.task built with this run's settings (the data's cameras and
+    point count, config.episode_length, config.tracker; `Evaluator.check_reusable`), to reuse its compiled
+    programs across calls; None builds one."""
     import coil_jax
     from coil_jax.eval import rollout
     from coil_jax.eval import tracker as tracker_lib
@@ -201,7 +205,11 @@ def run(config, log=print) -> list[dict]:
     data_dir = ensure_data(config)
     # Every variant trains on data_dir, so they all see its cameras and point clouds.
     eval_cfg = rollout.dataset_eval_config(data_dir, episode_length=int(config.episode_length) or None, tracker=trk)
-    ev = rollout.Evaluator(config.task, eval_cfg)
+    if evaluator is None:
+        ev = rollout.Evaluator(config.task, eval_cfg)
+    else:
+        evaluator.check_reusable(config.task, eval_cfg)
+        ev = evaluator
     rows = []
     for variant in config.variants:
         tc = variant_config(config.train, variant)

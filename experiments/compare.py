@@ -142,7 +142,8 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
         evaluators: dict | None = None, tracker: str = ""):
     """Trains / loads every method, evaluates each on every (task, granularity) and returns the cells dict
     (see format_table). evaluators: task -> rollout.Evaluator to use (and fill), e.g. to reuse compiled
-    programs across calls (built with the same tracker; without it each task's is freed when done).
+    programs across calls (built with this run's settings, `Evaluator.check_reusable`: the data's cameras
+    and point count, the tracker; without it each task's is freed when done).
     tracker: the simulated tracker's settings (`tracker.parse_config`: '' the default, 'perfect', or
     field=value overrides); stored results under another tracker are refused, not mixed in."""
     import coil_jax
@@ -196,9 +197,7 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
                         ev = rollout.Evaluator(t, eval_cfg)
                         if evaluators is not None:
                             evaluators[t] = ev
-                    if ev.config.tracker != eval_cfg.tracker:
-                        raise ValueError(f"evaluators[{t!r}]: built with tracker {ev.config.tracker}, "
-                                         f"not the requested {eval_cfg.tracker}")
+                    ev.check_reusable(t, eval_cfg, f"evaluators[{t!r}]")
                 kw = {}
                 if m == "ee_path_2d":
                     kw["cond_spec_fn"] = baselines.ee_path_specs

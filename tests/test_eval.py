@@ -414,15 +414,52 @@ def _evaluator(evaluators, task):
     return cache[task]
 
 
+def _oracle(evaluators, task):
+    """(batch, oracle rollout) of `task`'s 3 scenes at seed 0, rolled out once per module: several tests look
+    at the same episodes (read-only)."""
+    cache, _ = evaluators
+    if ("oracle", task) not in cache:
+        ev = _evaluator(evaluators, task)
+        batch = ev.make_batch(seed=0, num_envs=3)
+        cache[("oracle", task)] = batch, ev.run_oracle(batch)
+    return cache[("oracle", task)]
+
+
+def _replay(evaluators):
+    """(Medium specs, closed-loop replay of the oracle's actions) on pick_place's `_oracle` episodes, once per
+    module (read-only)."""
+    cache, _ = evaluators
+    if "replay" not in cache:
+        batch, oracle = _oracle(evaluators, "pick_place")
+        specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "medium", seed=0)
+        cache["replay"] = specs, _evaluator(evaluators, "pick_place").run_policy(
+            batch, _REPLAY, specs, extra=jnp.asarray(oracle["actions"]))
+    return cache["replay"]
+
+
+@pytest.fixture(scope="module")
+def synthetic_pick_place(evaluators, tmp_path_factory):
+    """(data_dir, Evaluator): a synthetic dataset shaped like the small ablation preset's (ablate.ensure_data:
+    64 points) and a pick_place evaluator with its settings, shared by the ablation and comparison pipelines
+    so that their learned policies (one model config) share one compiled rollout."""
+    from coil_jax.data.synthetic import make_synthetic_dataset
+
+    cache, rollout = evaluators
+    data = make_synthetic_dataset(str(tmp_path_factory.mktemp("synthetic") / "data"), num_episodes=8, T=24,
+                                  N=64, M=8)
+    if "pick_place_synthetic" not in cache:
+        cache["pick_place_synthetic"] = rollout.Evaluator("pick_place", rollout.dataset_eval_config(data))
+    return data, cache["pick_place_synthetic"]
+
+
 @pytest.mark.parametrize("task", ["sweeping", "pick_place", "place_beside", "place_front"])
 def test_oracle_succeeds_on_most_episodes(evaluators, task):
     ev = _evaluator(evaluators, task)
-    batch = ev.make_batch(seed=0, num_envs=3)
+    batch, out = _oracle(evaluators, task)
     # held-out assets only
     from franka_scene import assets as A
     kinds = batch.params.asset_kind[batch.params.active]
     assert all(A.KIND_NAMES[k] in A.EVAL_KINDS for k in kinds)
-    out = ev.run_oracle(batch)
     assert out["keypoints"].shape == (3, ev.length, 48, 3)
     assert out["success"].sum() >= 2, (task, out["success"], out["parts"])
     # the diagnostic object_lift is the task object's highest rise, here from the recorded free-joint qpos
@@ -629,10 +666,8 @@ def _pick_place_success_np(ev, batch, m, qpos_frames, e, tol=0.003):
 
 def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking_error(evaluators, tmp_path):
     ev = _evaluator(evaluators, "pick_place")
-    batch = ev.make_batch(seed=0, num_envs=3)
-    oracle = ev.run_oracle(batch)
-    specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "medium")
-    res = ev.run_policy(batch, _REPLAY, specs, extra=jnp.asarray(oracle["actions"]))
+    batch, oracle = _oracle(evaluators, "pick_place")
+    specs, res = _replay(evaluators)
     np.testing.assert_array_equal(res["success"], oracle["success"])
     ok = res["success"]
     assert ok.any()
@@ -702,7 +737,7 @@ def test_place_front_shares_pick_place_scenes_so_only_the_spec_tells_the_tasks_a
     from coil_jax.eval import tasks
 
     pp, pf = _evaluator(evaluators, "pick_place"), _evaluator(evaluators, "place_front")
-    bp, bf = pp.make_batch(seed=0, num_envs=3), pf.make_batch(seed=0, num_envs=3)
+    (bp, op), (bf, of) = _oracle(evaluators, "pick_place"), _oracle(evaluators, "place_front")
     for f in ("qpos", "active", "asset_kind", "surface_points", "geom_size", "seed"):
         np.testing.assert_array_equal(getattr(bp.params, f), getattr(bf.params, f), err_msg=f)
     for k in ("kp_slot", "kp_local"):
@@ -720,19 +755,16 @@ def test_place_front_shares_pick_place_scenes_so_only_the_spec_tells_the_tasks_a
     local = np.einsum("eji,ej->ei", rot, gf[:, :2] - bin_xy)  # R^T (goal - bin)
     np.testing.assert_allclose(local, np.stack([-(hx + tasks.BESIDE_GAP), np.zeros(3)], 1), atol=1e-5)
     assert (gf[:, 2] == 0).all() and (gp[:, 2] > 0.05).all()
-    op, of = pp.run_oracle(bp), pf.run_oracle(bf)
     assert op["success"].all() and of["success"].sum() >= 2
     # the specs share their keypoints and c[0]; their last targets lie apart (bin vs table)
-    sp = eval_specs.make_specs(op["keypoints"], op["length"], op["kp_slot"], "medium", seed=0)
+    sp, rp = _replay(evaluators)  # pick_place's Medium specs and its replay of the oracle's actions
     sf = eval_specs.make_specs(of["keypoints"], of["length"], of["kp_slot"], "medium", seed=0)
     for a, b in zip(sp, sf):
         np.testing.assert_allclose(a.targets[0], b.targets[0], atol=1e-6)
         assert np.linalg.norm(a.targets[-1] - b.targets[-1], axis=-1).mean() > 0.1
     # a spec-blind policy (pick_place's oracle actions replayed) rolls out identically in both tasks, tracker
     # noise included (the rollout keys depend on the batch seed, not on the task), and succeeds only in one
-    acts = jnp.asarray(op["actions"])
-    rp = pp.run_policy(bp, _REPLAY, sp, extra=acts)
-    rf = pf.run_policy(bf, _REPLAY, sf, extra=acts)
+    rf = pf.run_policy(bf, _REPLAY, sf, extra=jnp.asarray(op["actions"]))
     for k in ("qpos", "keypoints", "tracked", "tcp"):
         np.testing.assert_array_equal(rp[k], rf[k], err_msg=k)
     assert rp["success"].all() and not rf["success"].any()
@@ -820,7 +852,7 @@ def _with(cfg, **kw):
 
 # ---------------------------------------------------------------------------------------------- ablation
 @pytest.mark.slow
-def test_ablate_small_pipeline_and_resumability(tmp_path):
+def test_ablate_small_pipeline_and_resumability(tmp_path, synthetic_pick_place):
     from coil_jax.eval.metrics import wilson_interval
     from experiments import ablate
     from experiments.configs import ablate_small
@@ -829,10 +861,18 @@ def test_ablate_small_pipeline_and_resumability(tmp_path):
     cfg.workdir = str(tmp_path / "ablate")
     cfg.variants = ("full", "no_keypoint_noise")  # one architecture: one compiled policy rollout
     cfg.granularities = ("sparse", "dense")
-    cfg.task = "pick_place"  # the pipeline is task-agnostic; these scenes' oracle program is already compiled
+    cfg.task = "pick_place"  # the pipeline is task-agnostic; a shared evaluator of this task (the comparison's)
     cfg.episodes, cfg.num_envs = 3, 3
+    _, ev = synthetic_pick_place
+    # a caller's evaluator serves only runs with its settings: here another episode length or another task
+    with pytest.raises(ValueError, match=r"evaluator: built with other settings than this run's: "
+                                         r"episode_length=None \(this run: 40\)"):
+        ablate.run(_with(cfg, episode_length=40), log=lambda s: None, evaluator=ev)
+    with pytest.raises(ValueError, match="evaluator: built for task 'pick_place', not 'sweeping'"):
+        ablate.run(_with(cfg, task="sweeping"), log=lambda s: None, evaluator=ev)
     logs = []
-    rows = ablate.run(cfg, log=logs.append)
+    rows = ablate.run(cfg, log=logs.append, evaluator=ev)
+    assert ev._policy_cache  # the rollouts ran on the evaluator given
     assert [r["variant"] for r in rows] == ["full", "no_keypoint_noise"]
     for r in rows:
         assert set(r["per_granularity"]) == {"sparse", "dense"}
@@ -884,29 +924,38 @@ def test_evaluator_keeps_only_its_most_recent_policy_programs():
 
 # ---------------------------------------------------------------------------------------------- comparison
 @pytest.mark.slow
-def test_compare_pipeline_table_and_resumability(tmp_path, evaluators):
+def test_compare_pipeline_table_and_resumability(tmp_path, synthetic_pick_place, evaluators, monkeypatch):
     """experiments.compare end to end at its cheapest real settings: all four methods (the learned ones
     trained a few steps here on a synthetic dataset), one task, a sparse and a dense setting, the 3 scenes
-    whose oracle program is already compiled. Two rollout programs are compiled: one shared by the three
-    learned policies (one model config), one for the heuristic."""
+    whose oracle program is already compiled. At most two rollout programs are compiled, none twice: one
+    shared by the three learned policies (one model config; the ablation pipeline's, if it ran first on
+    this evaluator), one for the heuristic."""
     from coil_jax.data import dataset as ds
-    from coil_jax.data.synthetic import make_synthetic_dataset
     from experiments import compare
     from experiments.configs import ablate_small
 
-    data = make_synthetic_dataset(str(tmp_path / "data"), num_episodes=8, T=24, N=64, M=8)
-    ev = _evaluator(evaluators, "pick_place")
-    programs = set(ev._policy_cache)
+    data, ev = synthetic_pick_place
     kw = dict(checkpoint="train", train_config=ablate_small.get_config().train, data_dir=data,
               workdir=str(tmp_path / "cmp"), episodes=3, num_envs=3, tasks=["pick_place"],
-              grans=["sparse_real", "dense_real"], methods=list(compare.METHODS), seed=0,
-              evaluators={"pick_place": ev})
+              grans=["sparse_real", "dense_real"], methods=list(compare.METHODS), seed=0)
+    # an evaluator built with other settings (the default 1,024 points, not the data's 64) is refused
+    with pytest.raises(ValueError, match=r"evaluators\['pick_place'\]: built with other settings than this "
+                                         r"run's: num_points=1024 \(this run: 64\)"):
+        compare.run(log=lambda s: None, **{**kw, "methods": ["heuristic_flow"],
+                                           "evaluators": {"pick_place": _evaluator(evaluators, "pick_place")}})
+    kw["evaluators"] = {"pick_place": ev}
+    builds = []
+    program = ev._policy_program
+    monkeypatch.setattr(ev, "_policy_program", lambda pid, build: program(pid, lambda: (builds.append(pid),
+                                                                                          build())[1]))
     logs = []
     cells = compare.run(log=logs.append, **kw)
     assert sorted(l.split()[1] for l in logs if l.startswith("train ")) == sorted(
         str(tmp_path / "cmp" / m) for m in ("coil", "ee_path_2d", "object_flow_2d"))
     assert sum(l.startswith("evaluate ") for l in logs) == 7
-    assert len(set(ev._policy_cache) - programs) == 2
+    learned = [k for k in ev._policy_cache if k != "heuristic_flow"]
+    assert "heuristic_flow" in ev._policy_cache and len(learned) == 1, list(ev._policy_cache)
+    assert len(builds) == len(set(builds)) and set(builds) <= {"heuristic_flow", learned[0]}, builds
     assert cells[("heuristic_flow", "pick_place", "sparse_real")] is None  # General-Flow: dense only
     for (m, t, g), c in cells.items():
         if c is not None:

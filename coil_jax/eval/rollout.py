@@ -372,6 +372,17 @@ class Evaluator:
         progress = metrics.progress_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask)
         return rec, ok, parts, (te, *progress), ok_by_chunk.T
 
+    def check_reusable(self, task: str, config: EvalConfig, name: str = "evaluator") -> None:
+        """Refuse to serve a run that asks for another task or other settings (cameras, point count,
+        tracker, episode length, ...): a caller's evaluator, passed in to reuse its compiled programs, would
+        otherwise evaluate with settings the run did not ask for. name: how the error names it."""
+        if self.task.name != task:
+            raise ValueError(f"{name}: built for task {self.task.name!r}, not {task!r}")
+        diff = [f"{f.name}={getattr(self.config, f.name)!r} (this run: {getattr(config, f.name)!r})"
+                for f in dataclasses.fields(config) if getattr(self.config, f.name) != getattr(config, f.name)]
+        if diff:
+            raise ValueError(f"{name}: built with other settings than this run's: {'; '.join(diff)}")
+
     def _policy_program(self, pid, build: Callable) -> Callable:
         """The cached jitted rollout under key `pid` (built by `build()` if absent), most recent last."""
         if pid in self._policy_cache:
