@@ -421,12 +421,10 @@ def synthetic_pick_place(evaluators, tmp_path_factory):
     so that their learned policies (one model config) share one compiled rollout."""
     from coil_jax.data.synthetic import make_synthetic_dataset
 
-    cache, rollout = evaluators
+    _, rollout = evaluators
     data = make_synthetic_dataset(str(tmp_path_factory.mktemp("synthetic") / "data"), num_episodes=8, T=24,
                                   N=64, M=8)
-    if "pick_place_synthetic" not in cache:
-        cache["pick_place_synthetic"] = rollout.Evaluator("pick_place", rollout.dataset_eval_config(data))
-    return data, cache["pick_place_synthetic"]
+    return data, rollout.Evaluator("pick_place", rollout.dataset_eval_config(data))
 
 
 @pytest.mark.parametrize("task", ["sweeping", "pick_place", "place_beside", "place_front"])
@@ -927,10 +925,15 @@ def test_compare_pipeline_table_and_resumability(tmp_path, synthetic_pick_place,
         compare.run(log=lambda s: None, **{**kw, "methods": ["heuristic_flow"],
                                            "evaluators": {"pick_place": _evaluator(evaluators, "pick_place")}})
     kw["evaluators"] = {"pick_place": ev}
-    builds = []
-    program = ev._policy_program
-    monkeypatch.setattr(ev, "_policy_program", lambda pid, build: program(pid, lambda: (builds.append(pid),
-                                                                                          build())[1]))
+    builds, program = [], ev._policy_program
+
+    def counted(pid, build):  # records the key of every program built (a cache hit builds nothing)
+        def record_and_build():
+            builds.append(pid)
+            return build()
+        return program(pid, record_and_build)
+
+    monkeypatch.setattr(ev, "_policy_program", counted)
     logs = []
     cells = compare.run(log=logs.append, **kw)
     assert sorted(l.split()[1] for l in logs if l.startswith("train ")) == sorted(
