@@ -351,11 +351,14 @@ class Evaluator:
                     return tasks_lib.update_monitor(td, mn, slot_pos, slot_rot, s0, lb, tcp_pos, tcp_rot,
                                                     _opening(st.data), a[9], g), tcp_pos
 
-                mon, tcp = jax.vmap(mon_one)(state, mon, lab, start, act, info["goal"])
-                state = self._control(state, act)
-                return (state, trk, trk_pts, mon), {"keypoints": kp, "tracked": trk_pts, "visible": visible,
-                                                     "camera": cam, "tcp": tcp, "actions": act,
-                                                     "qpos": state.data.qpos}
+                mon_new, tcp = jax.vmap(mon_one)(state, mon, lab, start, act, info["goal"])
+                new = (self._control(state, act), trk, trk_pts, mon_new)
+                # A length that is not a multiple of n_exec ends inside the last chunk: its steps past the
+                # episode leave everything as it was (their records are cut off below).
+                live = c * cfg.n_exec + i < self.length
+                new = jax.tree_util.tree_map(lambda n, o: jnp.where(live, n, o), new, carry)
+                return new, {"keypoints": kp, "tracked": trk_pts, "visible": visible, "camera": cam, "tcp": tcp,
+                             "actions": act, "qpos": new[0].data.qpos}
 
             (state, trk, trk_pts, mon), rec = jax.lax.scan(step, (state, trk, trk_pts, mon), jnp.arange(cfg.n_exec))
             # Success if the episode ended here: the policy never sees the episode's length and every key is
@@ -364,8 +367,9 @@ class Evaluator:
 
         (state, trk, trk_pts, mon), (rec, ok_by_chunk) = jax.lax.scan(chunk, (state, trk, trk_pts, mon),
                                                                       jnp.arange(n_chunks))
-        # [chunks, n_exec, E, ...] -> [E, chunks * n_exec, ...]
-        rec = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x.reshape((-1,) + x.shape[2:]), 0, 1), rec)
+        # [chunks, n_exec, E, ...] -> [E, length, ...]
+        rec = jax.tree_util.tree_map(
+            lambda x: jnp.moveaxis(x.reshape((-1,) + x.shape[2:])[:self.length], 0, 1), rec)
         ok, parts = self._success(state, mon, lab, info, start)
         te = metrics.tracking_error_batch(spec.targets, rec["keypoints"], spec.step_mask, spec.keypoint_mask,
                                           jnp.ones(rec["keypoints"].shape[:2], bool))
@@ -405,7 +409,7 @@ class Evaluator:
         policy_id: hashable key of the compiled program cache (default id(policy_fn)).
         Returns numpy: success [E], tracking_error [E] (m), progress / progress_hold [E] (metrics.progress),
         success_by_step [E, C] (the success check after each of the C chunks: success had the episode ended at
-        control step success_steps [C] = n_exec, 2 n_exec, ...; the last is `success`), parts, and records
+        control step success_steps [C] = n_exec, 2 n_exec, ..., length; the last is `success`), parts, and records
         keypoints / tracked [E, T, K, 3],
         visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before
         its action, like keypoints; qpos_end [E, nq] after the last), spec_targets [E, H, K, 3] with
@@ -443,7 +447,7 @@ class Evaluator:
         out["scene_fields"] = {k: np.asarray(v) for k, v in batch.scene.fields.items()}
         out["success"] = np.asarray(ok)
         out["success_by_step"] = np.asarray(ok_by_chunk)
-        out["success_steps"] = self.config.n_exec * np.arange(1, ok_by_chunk.shape[1] + 1)
+        out["success_steps"] = np.minimum(self.config.n_exec * np.arange(1, ok_by_chunk.shape[1] + 1), self.length)
         out["tracking_error"] = np.asarray(te)
         out["progress"], out["progress_hold"] = np.asarray(prog), np.asarray(hold)
         out["parts"] = {k: np.asarray(v) for k, v in parts.items()}
