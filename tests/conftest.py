@@ -13,13 +13,6 @@ import coil_jax  # noqa: E402
 coil_jax.enable_compilation_cache()
 
 
-def with_overrides(cfg, **kw):
-    """A copy of the ml_collections config `cfg` with the fields in kw set (the tests' one-line variants)."""
-    c = cfg.copy_and_resolve_references()
-    c.update(kw)
-    return c
-
-
 def _memory_maps() -> int:
     """How many memory maps this process holds (0 where /proc is absent)."""
     try:
