@@ -34,6 +34,8 @@ TASKS=${TASKS:-pick_place}
 EL=${EL:-0}              # evaluation episode length in control steps (0: the task's own; evaluations write to
                          # W/eval_<task>, or W/eval_<task>_L<EL> when EL is set, so two lengths keep both results)
 EXTRA=${EXTRA:-}         # extra training overrides
+CEXTRA=${CEXTRA:-}       # extra collection overrides, e.g. --config.p_tool_use=0.9 (s43: tool use was 14% of the
+                         # data at the default 0.5, and the policy lifted sweeping's held-out brush in 13 of 81 scenes)
 # Per-device batch size (empty: train_gpu.py's 128). With SPEC_MAX=16x12, 512 ran at ~7,100-7,800 samples/s on an
 # H200 in session 37 (9.9% of peak), where 128 had run at ~2,850 on an H100 in s36 (3.6%): at 128 the step is not
 # bound by its FLOPs. Not yet measured with the 32 x 32 range.
@@ -76,9 +78,10 @@ export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-$PWD/runs/xla}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1
 cat "$OUT/gpu.txt"
 if has collect; then
-echo "[$(($(date +%s)-t0))s] collect"
+echo "[$(($(date +%s)-t0))s] collect, overrides: $CEXTRA"
+# shellcheck disable=SC2086
 timeout -k 10 "$TC" python3 -m experiments.collect --config=experiments/configs/collect_gpu.py \
-  --config.num_envs="$NE" --config.num_shards="$NS" --config.out_dir="$W/data" 2>&1 \
+  --config.num_envs="$NE" --config.num_shards="$NS" --config.out_dir="$W/data" $CEXTRA 2>&1 \
   | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/collect.log"
 tail -n 8 "$OUT/collect.log"
 python3 -m experiments.dataset_summary "$W/data" > "$OUT/summary.txt" 2>&1; tail -n 30 "$OUT/summary.txt"

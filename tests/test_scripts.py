@@ -22,7 +22,8 @@ def _run(tmp_path, **env):
     proc = subprocess.run(["bash", str(SCRIPT)], cwd=tmp_path, env=full, capture_output=True, text=True,
                           timeout=60)
     calls = log.read_text().splitlines() if log.exists() else []
-    return proc, [c for c in calls if "experiments.train" in c or "experiments.evaluate" in c]
+    return proc, [c for c in calls if "experiments.train" in c or "experiments.evaluate" in c
+                  or "experiments.collect" in c]
 
 
 def test_spec_max_becomes_the_augmentation_maxima(tmp_path):
@@ -71,3 +72,15 @@ def test_the_evaluation_length_is_passed_on_and_names_its_folder(tmp_path, el, o
     args = calls[0].split()
     assert f"--episode_length={el or 0}" in args and f"--out={tmp_path / 'w' / out_dir}" in args
     assert (tmp_path / "out" / f"{out_dir}.log").exists()
+
+
+def test_collection_overrides_reach_the_collector_only(tmp_path):
+    proc, calls = _run(tmp_path, STAGES="collect,train", CEXTRA="--config.p_tool_use=0.9 --config.seed=3")
+    assert proc.returncode == 0, proc.stderr
+    collect = [c for c in calls if "experiments.collect" in c]
+    train = [c for c in calls if "experiments.train" in c]
+    assert len(collect) == 1 and len(train) == 1
+    args = collect[0].split()
+    assert args[-2:] == ["--config.p_tool_use=0.9", "--config.seed=3"]
+    assert f"--config.out_dir={tmp_path / 'w' / 'data'}" in args
+    assert "p_tool_use" not in train[0]

@@ -353,10 +353,10 @@ class Evaluator:
 
                 mon_new, tcp = jax.vmap(mon_one)(state, mon, lab, start, act, info["goal"])
                 new = (self._control(state, act), trk, trk_pts, mon_new)
-                # A length that is not a multiple of n_exec ends inside the last chunk: its steps past the
-                # episode leave everything as it was (their records are cut off below).
-                live = c * cfg.n_exec + i < self.length
-                new = jax.tree_util.tree_map(lambda n, o: jnp.where(live, n, o), new, carry)
+                if self.length % cfg.n_exec:  # the episode ends inside the last chunk: its steps past the
+                    # episode leave everything as it was (their records are cut off below)
+                    live = c * cfg.n_exec + i < self.length
+                    new = jax.tree_util.tree_map(lambda n, o: jnp.where(live, n, o), new, carry)
                 return new, {"keypoints": kp, "tracked": trk_pts, "visible": visible, "camera": cam, "tcp": tcp,
                              "actions": act, "qpos": new[0].data.qpos}
 
