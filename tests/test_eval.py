@@ -414,6 +414,29 @@ def _evaluator(evaluators, task):
     return cache[task]
 
 
+def _oracle(evaluators, task):
+    """(batch, oracle rollout) of `task`'s 3 scenes at seed 0, rolled out once per module: several tests look
+    at the same episodes (read-only)."""
+    cache, _ = evaluators
+    if ("oracle", task) not in cache:
+        ev = _evaluator(evaluators, task)
+        batch = ev.make_batch(seed=0, num_envs=3)
+        cache[("oracle", task)] = batch, ev.run_oracle(batch)
+    return cache[("oracle", task)]
+
+
+def _replay(evaluators):
+    """(Medium specs, closed-loop replay of the oracle's actions) on pick_place's `_oracle` episodes, once per
+    module (read-only)."""
+    cache, _ = evaluators
+    if "replay" not in cache:
+        batch, oracle = _oracle(evaluators, "pick_place")
+        specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "medium", seed=0)
+        cache["replay"] = specs, _evaluator(evaluators, "pick_place").run_policy(
+            batch, _REPLAY, specs, extra=jnp.asarray(oracle["actions"]))
+    return cache["replay"]
+
+
 @pytest.fixture(scope="module")
 def synthetic_pick_place(evaluators, tmp_path_factory):
     """(data_dir, Evaluator): a synthetic dataset shaped like the small ablation preset's (ablate.ensure_data:
@@ -430,12 +453,11 @@ def synthetic_pick_place(evaluators, tmp_path_factory):
 @pytest.mark.parametrize("task", ["sweeping", "pick_place", "place_beside", "place_front"])
 def test_oracle_succeeds_on_most_episodes(evaluators, task):
     ev = _evaluator(evaluators, task)
-    batch = ev.make_batch(seed=0, num_envs=3)
+    batch, out = _oracle(evaluators, task)
     # held-out assets only
     from franka_scene import assets as A
     kinds = batch.params.asset_kind[batch.params.active]
     assert all(A.KIND_NAMES[k] in A.EVAL_KINDS for k in kinds)
-    out = ev.run_oracle(batch)
     assert out["keypoints"].shape == (3, ev.length, 48, 3)
     assert out["success"].sum() >= 2, (task, out["success"], out["parts"])
     # the diagnostic object_lift is the task object's highest rise, here from the recorded free-joint qpos
@@ -642,10 +664,8 @@ def _pick_place_success_np(ev, batch, m, qpos_frames, e, tol=0.003):
 
 def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking_error(evaluators, tmp_path):
     ev = _evaluator(evaluators, "pick_place")
-    batch = ev.make_batch(seed=0, num_envs=3)
-    oracle = ev.run_oracle(batch)
-    specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "medium")
-    res = ev.run_policy(batch, _REPLAY, specs, extra=jnp.asarray(oracle["actions"]))
+    batch, oracle = _oracle(evaluators, "pick_place")
+    specs, res = _replay(evaluators)
     np.testing.assert_array_equal(res["success"], oracle["success"])
     ok = res["success"]
     assert ok.any()
@@ -715,8 +735,7 @@ def test_policy_rollout_ends_at_a_task_length_inside_the_last_chunk(evaluators):
     the oracle does, not 22 chunks' 176 (the last chunk's steps past the episode change nothing)."""
     ev = _evaluator(evaluators, "sweeping")
     assert ev.length % ev.config.n_exec != 0
-    batch = ev.make_batch(seed=0, num_envs=3)
-    oracle = ev.run_oracle(batch)
+    batch, oracle = _oracle(evaluators, "sweeping")
     specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "sparse")
     res = ev.run_policy(batch, _REPLAY, specs, extra=jnp.asarray(oracle["actions"]))
     assert res["qpos"].shape == (3, ev.length, ev.env.mj_model.nq) and res["keypoints"].shape[1] == ev.length
@@ -733,7 +752,7 @@ def test_place_front_shares_pick_place_scenes_so_only_the_spec_tells_the_tasks_a
     from coil_jax.eval import tasks
 
     pp, pf = _evaluator(evaluators, "pick_place"), _evaluator(evaluators, "place_front")
-    bp, bf = pp.make_batch(seed=0, num_envs=3), pf.make_batch(seed=0, num_envs=3)
+    (bp, op), (bf, of) = _oracle(evaluators, "pick_place"), _oracle(evaluators, "place_front")
     for f in ("qpos", "active", "asset_kind", "surface_points", "geom_size", "seed"):
         np.testing.assert_array_equal(getattr(bp.params, f), getattr(bf.params, f), err_msg=f)
     for k in ("kp_slot", "kp_local"):
@@ -751,19 +770,16 @@ def test_place_front_shares_pick_place_scenes_so_only_the_spec_tells_the_tasks_a
     local = np.einsum("eji,ej->ei", rot, gf[:, :2] - bin_xy)  # R^T (goal - bin)
     np.testing.assert_allclose(local, np.stack([-(hx + tasks.BESIDE_GAP), np.zeros(3)], 1), atol=1e-5)
     assert (gf[:, 2] == 0).all() and (gp[:, 2] > 0.05).all()
-    op, of = pp.run_oracle(bp), pf.run_oracle(bf)
     assert op["success"].all() and of["success"].sum() >= 2
     # the specs share their keypoints and c[0]; their last targets lie apart (bin vs table)
-    sp = eval_specs.make_specs(op["keypoints"], op["length"], op["kp_slot"], "medium", seed=0)
+    sp, rp = _replay(evaluators)  # pick_place's Medium specs and its replay of the oracle's actions
     sf = eval_specs.make_specs(of["keypoints"], of["length"], of["kp_slot"], "medium", seed=0)
     for a, b in zip(sp, sf):
         np.testing.assert_allclose(a.targets[0], b.targets[0], atol=1e-6)
         assert np.linalg.norm(a.targets[-1] - b.targets[-1], axis=-1).mean() > 0.1
     # a spec-blind policy (pick_place's oracle actions replayed) rolls out identically in both tasks, tracker
     # noise included (the rollout keys depend on the batch seed, not on the task), and succeeds only in one
-    acts = jnp.asarray(op["actions"])
-    rp = pp.run_policy(bp, _REPLAY, sp, extra=acts)
-    rf = pf.run_policy(bf, _REPLAY, sf, extra=acts)
+    rf = pf.run_policy(bf, _REPLAY, sf, extra=jnp.asarray(op["actions"]))
     for k in ("qpos", "keypoints", "tracked", "tcp"):
         np.testing.assert_array_equal(rp[k], rf[k], err_msg=k)
     assert rp["success"].all() and not rf["success"].any()
