@@ -739,7 +739,8 @@ def test_policy_rollout_ends_at_a_task_length_inside_the_last_chunk(evaluators):
     specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "sparse")
     res = ev.run_policy(batch, _REPLAY, specs, extra=jnp.asarray(oracle["actions"]))
     assert res["qpos"].shape == (3, ev.length, ev.env.mj_model.nq) and res["keypoints"].shape[1] == ev.length
-    assert res["success_steps"][-1] == ev.length and res["success_steps"][-2] == ev.length // 8 * 8
+    n = ev.config.n_exec
+    assert res["success_steps"][-1] == ev.length and res["success_steps"][-2] == ev.length // n * n
     np.testing.assert_array_equal(res["success"], oracle["success"])
     np.testing.assert_array_equal(res["success_by_step"][:, -1], res["success"])
     # the same actions from the same state: the end state is the oracle's after its 170th action
