@@ -15,7 +15,7 @@
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
 TC=${TC:-240}            # s of collection (the first 2,048-env shard: 130 s on an H100 in s32, over 150 s and 82 s on H200s in s33 and s34;
-                         # s44's H200 had not finished it after 170 s with an empty cache: keep TC >= 240 on a fresh machine)
+                         # s44's H200 had not finished it in a 170 s stage with an empty cache: keep TC >= 240 on a fresh machine)
 NE=${NE:-2048}           # envs per collection shard
 NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
 STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)
@@ -27,7 +27,7 @@ CE=${CE:-2500}           # checkpoint every (a timeout's SIGTERM checkpoints the
                          # taken back loses its disk with them; each save of the 1.35 GB state cost ~2.4 s on the
                          # H200 in s34, 3-4 s on the H100 in s36: 7% of training at CE=1000, ~3% at 2500)
 T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped (its first checkpoint comes after the
-                                  # state and the first step compile: 150-260 s cold in s42-s44; s44 stopped it 241 s
+                                  # state and the first step compile: 150-260 s cold in s42-s43, over 220 s in s44, stopped 241 s
                                   # into training, the first step still compiling, nothing saved)
 TOT=${TOT:-585}          # s since start by which everything ends
 EP=${EP:-100}            # evaluation episodes per granularity
