@@ -11,6 +11,11 @@ each: every spec padded to H_max x K_max) that differ only in a constant (the we
 per copy) so that none is served from jit's cache: the first half compiled one after another
 (compile_concurrently, workers=1), the second half side by side (one thread each); then every program's
 step time, median of `--steps` steps on the same batch.
+
+`--threefry` adds a second table: the compile time of the model's initialisation, the train step and one
+small 3-D random draw in each of JAX's two Threefry layouts, side by side in the same process
+(`jax_threefry_partitionable`, which coil_jax._platform sets to False: on XLA:CPU the partitionable layout
+compiles multi-dimensional draws slowly).
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ import ml_collections
 import numpy as np
 
 from benchmarks.bench_train import _median_time, identity_norm, random_batch
-from coil_jax.policy.model import COILPolicy
+from coil_jax.policy.model import COILPolicy, example_batch
 from coil_jax.train import loop, optim, sharding
 from experiments.configs import train_default, train_gpu
 
@@ -43,12 +48,49 @@ def copies(preset: str, n: int) -> list:
     return out
 
 
+def threefry_rows(preset: str, mesh) -> list[dict]:
+    """Compile seconds of three programs per Threefry layout (persistent cache off: every compile is real)."""
+    c = copies(preset, 1)[0]
+    model = COILPolicy(c.model)
+    B = sharding.global_batch_size(c.per_device_batch_size)
+    host = random_batch(np.random.default_rng(0), B, 1024, 64, 140, c.model.action_horizon)
+    batch = sharding.shard_batch(host, mesh)
+    norm = sharding.replicate(jax.tree.map(jnp.asarray, identity_norm()), mesh)
+    lr = sharding.replicate(jnp.float32(1e-4), mesh)
+    ex = example_batch(c.model, B=2)
+    acts = jnp.zeros((2, c.model.action_horizon, c.model.action_dim), jnp.float32)
+    key = jax.random.PRNGKey(0)
+    before = jax.config.jax_threefry_partitionable
+    rows = []
+    try:
+        for partitionable in (True, False):
+            jax.config.update("jax_threefry_partitionable", partitionable)
+            state = loop.create_train_state(c, c.model, optim.make_optimizer(c), mesh)
+            # fresh jitted functions per layout, so no trace or compile is shared between the rows
+            jobs = {"init": (jax.jit(model.init), (key, ex[0], ex[1], acts, jnp.zeros((2,), jnp.float32))),
+                    "train step": (loop.make_train_step(c, model, optim.make_optimizer(c), mesh),
+                                   (state, batch, norm, lr)),
+                    "normal (2, 8, 10)": (jax.jit(lambda k: jax.random.normal(k, (2, 8, 10))), (key,))}
+            row = {"partitionable": partitionable}
+            for name, (fn, args) in jobs.items():
+                t0 = time.perf_counter()
+                loop.compile_concurrently({name: (fn, args)}, 1)
+                row[name] = time.perf_counter() - t0
+            rows.append(row)
+            print(f"partitionable={partitionable}: " + ", ".join(f"{k} {v:.1f} s" for k, v in row.items()
+                                                                 if k != "partitionable"), flush=True)
+    finally:
+        jax.config.update("jax_threefry_partitionable", before)
+    return rows
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=tuple(PRESETS), default=None, help="default: gpu if a GPU is present")
     p.add_argument("--programs", type=int, default=2, help="programs per row (>= 2)")
     p.add_argument("--steps", type=int, default=10, help="timed steps per program")
     p.add_argument("--out", default=None, help="write the results as JSON here")
+    p.add_argument("--threefry", action="store_true", help="also compare the two Threefry layouts' compiles")
     a = p.parse_args()
     if a.programs < 2:
         p.error(f"--programs: {a.programs}; expected >= 2 (one program has no side by side)")
@@ -97,11 +139,20 @@ def main():
         print(f"{r['variant']:>13} {r['programs']:>8} {r['compile_s']:>10.1f} {r['compile_s'] / r['programs']:>10.1f} "
               f"{np.mean(r['step_ms']):>15.2f}")
     print(f"compile, in turn / side by side: {ratio:.2f}x; step time, side by side / in turn: {step_ratio:.3f}x")
+    result = {"device": device, "num_devices": jax.device_count(), "preset": preset, "global_batch": B,
+              "rows": rows, "compile_speedup_side_by_side": ratio, "step_time_ratio_side_by_side": step_ratio}
+    if a.threefry:
+        tf = threefry_rows(preset, mesh)
+        names = [k for k in tf[0] if k != "partitionable"]
+        print(f"\nThreefry layout, compile s ({device}, preset {preset}):")
+        print(f"{'partitionable':>13} " + " ".join(f"{n:>18}" for n in names))
+        for r in tf:
+            print(f"{str(r['partitionable']):>13} " + " ".join(f"{r[n]:>18.1f}" for n in names))
+        print("partitionable / original: " + ", ".join(f"{n} {tf[0][n] / tf[1][n]:.2f}x" for n in names))
+        result["threefry"] = tf
     if a.out:
         with open(a.out, "w") as f:
-            json.dump({"device": device, "num_devices": jax.device_count(), "preset": preset, "global_batch": B,
-                       "rows": rows, "compile_speedup_side_by_side": ratio,
-                       "step_time_ratio_side_by_side": step_ratio}, f, indent=1)
+            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

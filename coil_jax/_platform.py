@@ -47,6 +47,26 @@ def _configure() -> None:
         _add_xla_flag(_YNN_FLAG + "=")  # no YNN fusion of any type
 
 
+# JAX's partitionable Threefry layout (its default since jax 0.5) is slow to compile on XLA:CPU for random
+# arrays of more than one dimension: jax.random.bits of shape (2, 8, 10) compiled in 3.9 s against 0.3 s for
+# (160,), and the same shapes 0.3 s each in the original layout (jaxlib 0.12.1, this 2-core CPU). Flax's
+# initialisers, the flow noise and the augmentations all draw such arrays: the test_policy.py file compiled
+# in 528 s against 658, its models' initialisation in 13-16 s against 30-36 (side by side, empty caches; the
+# MJX files the same, 801 against 805 s). The original layout gives different (equally good) numbers and
+# the same ones on every backend; it is not auto-partitioned, which costs nothing here: every random array
+# a jitted step draws is either per example (vmapped over keys, partitioned with the batch) or small.
+# JAX_THREEFRY_PARTITIONABLE=true (or any setting of it) keeps the user's choice.
+_THREEFRY_ENV = "JAX_THREEFRY_PARTITIONABLE"
+
+
+def _configure_threefry() -> None:
+    if _THREEFRY_ENV in os.environ:
+        return
+    os.environ[_THREEFRY_ENV] = "false"  # read when jax is imported
+    if "jax" in sys.modules:  # imported before coil_jax: its flag is already read
+        sys.modules["jax"].config.update("jax_threefry_partitionable", False)
+
+
 def _nvidia_present() -> bool:
     return os.path.exists("/proc/driver/nvidia/version") or bool(glob.glob("/dev/nvidia[0-9]*"))
 
@@ -84,4 +104,5 @@ def enable_compilation_cache(path: str | None = None) -> None:
 
 
 _configure()
+_configure_threefry()
 _configure_gl()
