@@ -28,7 +28,7 @@ CE=${CE:-2500}           # checkpoint every (a timeout's SIGTERM checkpoints the
                          # H200 in s34, 3-4 s on the H100 in s36: 7% of training at CE=1000, ~3% at 2500)
 T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped (its first checkpoint comes after the
                                   # state and the first step compile: 150-260 s cold in s42-s43, over 220 s in s44, stopped 241 s
-                                  # into training, the first step still compiling, nothing saved)
+                                  # into training, the first step still compiling, nothing saved; an H100 in s45: 178 s from load to the first step, 39 s warm)
 TOT=${TOT:-585}          # s since start by which everything ends
 EP=${EP:-100}            # evaluation episodes per granularity
 NENV=${NENV:-100}        # evaluation envs per compiled batch

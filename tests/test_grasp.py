@@ -128,11 +128,12 @@ def planner():
                                              jnp.asarray(slot_rot, jnp.float32), lab, jnp.asarray(HOME_ROT),
                                              n_obj=N_OBJ, table_z=0.0, stroke=STROKE, pregrasp_dist=PRE,
                                              preshape_margin=MARGIN)
-        # the planner before the clearance check: the annotated grasp, opened to width + margin
+        # the planner before the clearance check: the annotated grasp, opened to width + margin, at the grasp
+        # region's centre (no random slide along it: what it hits then depends on the case, not on the key)
         return grasp_lib.plan_grasp(jax.random.key(0), slot_pos[0], slot_rot[0], lab["grasp_center"][0],
                                     lab["grasp_axis"][0], lab["grasp_half_length"][0], lab["grasp_close_dir"][0],
                                     lab["grasp_width"][0], jnp.asarray(HOME_ROT), table_z=0.0, stroke=STROKE,
-                                    pregrasp_dist=PRE, preshape_margin=MARGIN)
+                                    slide_frac=0.0, pregrasp_dist=PRE, preshape_margin=MARGIN)
     return jax.jit(plan, static_argnames="obstacles")
 
 
@@ -178,13 +179,13 @@ def test_planned_gripper_clear_of_container_walls(planner, case):
 
 def test_cases_are_hard_for_the_annotated_grasp(planner):
     """The cases above would hit a wall with the annotated grasp opened to width + margin (the old
-    planner) in most cases: the test above checks something."""
-    hits = 0
+    planner) in most cases: the test above checks something. At the grasp region's centre all but the
+    sponge in the tray do (it clears by 2.5 mm there and hits near the region's ends)."""
+    gaps = {}
     for case in CASES:
         slot_pos, slot_rot, lab, walls, _, _ = _scene(*case)
-        g = planner(slot_pos, slot_rot, lab, obstacles=False)
-        hits += _min_gap(g, walls) < 0
-    assert hits == len(CASES), hits
+        gaps[case[:2]] = _min_gap(planner(slot_pos, slot_rot, lab, obstacles=False), walls)
+    assert sum(g < 0 for g in gaps.values()) >= len(CASES) - 1, gaps
 
 
 @pytest.mark.parametrize("seed,neighbour", [(0, "mug"), (1, "cube"), (2, "mug")])
