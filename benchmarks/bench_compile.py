@@ -48,15 +48,11 @@ def copies(preset: str, n: int) -> list:
     return out
 
 
-def threefry_rows(preset: str, mesh) -> list[dict]:
-    """Compile seconds of three programs per Threefry layout (persistent cache off: every compile is real)."""
-    c = copies(preset, 1)[0]
-    model = COILPolicy(c.model)
-    B = sharding.global_batch_size(c.per_device_batch_size)
-    host = random_batch(np.random.default_rng(0), B, 1024, 64, 140, c.model.action_horizon)
-    batch = sharding.shard_batch(host, mesh)
-    norm = sharding.replicate(jax.tree.map(jnp.asarray, identity_norm()), mesh)
-    lr = sharding.replicate(jnp.float32(1e-4), mesh)
+def threefry_rows(c, model, mesh, step_args) -> list[dict]:
+    """Compile seconds of three programs per Threefry layout (persistent cache off: every compile is real).
+
+    c: a padded train config of the preset; step_args: (state, batch, norm, lr) of main's run (a compile needs
+    their shapes and shardings only, so they serve both layouts)."""
     ex = example_batch(c.model, B=2)
     acts = jnp.zeros((2, c.model.action_horizon, c.model.action_dim), jnp.float32)
     key = jax.random.PRNGKey(0)
@@ -65,11 +61,9 @@ def threefry_rows(preset: str, mesh) -> list[dict]:
     try:
         for partitionable in (True, False):
             jax.config.update("jax_threefry_partitionable", partitionable)
-            state = loop.create_train_state(c, c.model, optim.make_optimizer(c), mesh)
             # fresh jitted functions per layout, so no trace or compile is shared between the rows
             jobs = {"init": (jax.jit(model.init), (key, ex[0], ex[1], acts, jnp.zeros((2,), jnp.float32))),
-                    "train step": (loop.make_train_step(c, model, optim.make_optimizer(c), mesh),
-                                   (state, batch, norm, lr)),
+                    "train step": (loop.make_train_step(c, model, optim.make_optimizer(c), mesh), step_args),
                     "normal (2, 8, 10)": (jax.jit(lambda k: jax.random.normal(k, (2, 8, 10))), (key,))}
             row = {"partitionable": partitionable}
             for name, (fn, args) in jobs.items():
@@ -142,7 +136,7 @@ def main():
     result = {"device": device, "num_devices": jax.device_count(), "preset": preset, "global_batch": B,
               "rows": rows, "compile_speedup_side_by_side": ratio, "step_time_ratio_side_by_side": step_ratio}
     if a.threefry:
-        tf = threefry_rows(preset, mesh)
+        tf = threefry_rows(c0, model, mesh, (state, batch, norm, lr))
         names = [k for k in tf[0] if k != "partitionable"]
         print(f"\nThreefry layout, compile s ({device}, preset {preset}):")
         print(f"{'partitionable':>13} " + " ".join(f"{n:>18}" for n in names))

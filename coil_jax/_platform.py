@@ -49,7 +49,7 @@ def _configure() -> None:
 
 # JAX's partitionable Threefry layout (its default since jax 0.5) is slow to compile on XLA:CPU for random
 # arrays of more than one dimension: jax.random.bits of shape (2, 8, 10) compiled in 3.9 s against 0.3 s for
-# (160,), and the same shapes 0.3 s each in the original layout (jaxlib 0.12.1, this 2-core CPU). Flax's
+# (160,), and (2, 8, 10) in 0.3 s in the original layout (jaxlib 0.12.1, this 2-core CPU). Flax's
 # initialisers, the flow noise and the augmentations all draw such arrays: the test_policy.py file compiled
 # in 528 s against 658, its models' initialisation in 13-16 s against 30-36 (side by side, empty caches; the
 # MJX files the same, 801 against 805 s). The original layout gives different (equally good) numbers and

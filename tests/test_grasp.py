@@ -180,7 +180,7 @@ def test_planned_gripper_clear_of_container_walls(planner, case):
 def test_cases_are_hard_for_the_annotated_grasp(planner):
     """The cases above would hit a wall with the annotated grasp opened to width + margin (the old
     planner) in most cases: the test above checks something. At the grasp region's centre all but the
-    sponge in the tray do (it clears by 2.5 mm there and hits near the region's ends)."""
+    sponge in the tray do (it clears by 2.5 mm there, and hits at some of the planner's random slides)."""
     gaps = {}
     for case in CASES:
         slot_pos, slot_rot, lab, walls, _, _ = _scene(*case)
