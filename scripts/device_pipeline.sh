@@ -29,7 +29,9 @@ CE=${CE:-2500}           # checkpoint every (a timeout's SIGTERM checkpoints the
 T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped (its first checkpoint comes after the
                                   # state and the first step compile: 150-260 s cold in s42-s43, over 220 s in s44, stopped 241 s
                                   # into training, the first step still compiling, nothing saved; an H100 in s45: 178 s from load to the first step, 39 s warm)
-TOT=${TOT:-585}          # s since start by which everything ends
+TOT=${TOT:-585}          # s since start by which everything ends (an evaluation's first run compiles for minutes: an H200
+                         # in s46 had not finished pick_place Sparse in the 187 s left after training, empty cache; the
+                         # next call, partly cached, took 177 s; leave >= 250 s for a first evaluation on a fresh machine)
 EP=${EP:-100}            # evaluation episodes per granularity
 NENV=${NENV:-100}        # evaluation envs per compiled batch
 GR=${GR:-}               # evaluation granularity (default: dense_real; medium where SPEC_MAX is not 32x32)
