@@ -10,6 +10,9 @@ compile time of that program (the persistent cache is off unless --cache, so it 
 physics steps per second (E * steps * substeps / wall time, after a warm-up call, block_until_ready),
 and the full / reference ratio. Also the MJX cost drivers per scene: candidate geom pairs, pairs kept
 by max_geom_pairs, contact slots (ncon) and constraint rows (nefc).
+`--impl warp` runs both scenes on MuJoCo Warp's kernels instead of MJX's JAX code (needs warp-lang; the
+ratio is then Warp's); ncon / nefc are then the per-env buffers, and each row adds the contacts and rows
+really used at the end of the timed call.
 Defaults: --batch-sizes=1,8,64 on the CPU, 1,64,512,4096,8192 on a GPU.
 `--profile` adds, per scene at its largest batch, the device time per MJX stage (kinematics, collision,
 constraint assembly, solver, ...; `benchmarks.profile.mjx_stage_scopes`) from a jax.profiler trace of the
@@ -19,6 +22,9 @@ import argparse
 import contextlib
 import json
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 
 import coil_jax  # noqa: E402  (platform flags before jax initialises)
@@ -44,9 +50,23 @@ def cost_drivers(env: Env) -> dict:
     kept = sum(len(v) if (mgp < 0 or set(k.types) & {mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD})
                else min(len(v), mgp) for k, v in groups.items())
     d = env._data0
-    return {"geom_pairs": sum(len(v) for v in groups.values()), "geom_pairs_kept": kept,
-            "max_geom_pairs": mgp, "max_contact_points": mcp,
-            "ncon": int(d._impl.ncon), "nefc": int(d._impl.nefc), "nq": m.nq, "nv": m.nv, "ngeom": m.ngeom}
+    out = {"impl": env.impl, "geom_pairs": sum(len(v) for v in groups.values()), "geom_pairs_kept": kept,
+           "max_geom_pairs": mgp, "max_contact_points": mcp, "nq": m.nq, "nv": m.nv, "ngeom": m.ngeom}
+    if env.impl == "warp":  # buffers per env, filled only by contacts and rows that exist
+        return {**out, "ncon": int(env.config.warp.nconmax), "nefc": int(env.config.warp.njmax)}
+    return {**out, "ncon": int(d._impl.ncon), "nefc": int(d._impl.nefc)}
+
+
+def warp_buffer_use(env: Env, state) -> dict:
+    """impl="warp": the largest contact count (whole batch) and constraint rows (one env) of `state`
+    against their buffers; a full buffer means contacts were dropped (raise config.warp.*)."""
+    if env.impl != "warp":
+        return {}
+    E = int(state.nan.shape[0])
+    nacon = int(np.asarray(state.data._impl.nacon).max())
+    nefc = int(np.asarray(state.data._impl.nefc).max())
+    return {"warp_nacon": nacon, "warp_naconmax": int(env.config.warp.nconmax) * E,
+            "warp_nefc_max": nefc, "warp_njmax": int(env.config.warp.njmax)}
 
 
 def c_active_contacts(env: Env, state, scene) -> int:
@@ -89,10 +109,12 @@ def max_drift_mm(env: Env, before, after, scene) -> float:
     return float(d.max() * 1e3)
 
 
-def scene_config(name: str, overrides: dict | None = None):
+def scene_config(name: str, overrides: dict | None = None, impl: str = "jax"):
     """Env config of a benchmarked scene; overrides apply to the full scene only (the reference stays
-    Playground's). scene_config holds only overrides (SceneConfig checks their names when the Env builds it)."""
+    Playground's), `impl` (MJX's backend) to both. scene_config holds only overrides (SceneConfig checks
+    their names when the Env builds it)."""
     cfg = default_config() if name == "full" else reference_config()
+    cfg.impl = impl
     return apply_overrides(cfg, overrides or {}, open_keys=("scene_config",))
 
 
@@ -110,11 +132,13 @@ def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg, prof
         reps = -(-E // n_distinct)  # tile distinct scenes (the physics cost does not depend on it)
         scene = jax.tree_util.tree_map(lambda x: jnp.concatenate([x[:n_distinct]] * reps)[:E], pool)
         rollout = make_rollout(env, steps)
-        state = env._init(jax.random.split(jax.random.key(0), E), scene)
+        state = env.init(jax.random.split(jax.random.key(0), E), scene)
         t0 = time.perf_counter()
         compiled = rollout.lower(state).compile()
         compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
         state = jax.block_until_ready(compiled(state))  # warm-up; also settles the scene
+        first_call_s = time.perf_counter() - t0  # Warp compiles its kernels (once, cached on disk) here
         settled = state
         run_s = float("inf")
         for _ in range(2):  # best of two timed calls
@@ -123,9 +147,10 @@ def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg, prof
             run_s = min(run_s, time.perf_counter() - t0)
         phys = E * steps * env.n_substeps
         row = {"scene": name, "batch": E, "distinct_scenes": n_distinct, "compile_s": compile_s,
+               "first_call_s": first_call_s,
                "run_s": run_s, "physics_steps": phys, "steps_per_s": phys / run_s,
                "nan_envs": int(np.asarray(out.nan).sum()), "sample_s": sample_s,
-               "max_drift_mm": max_drift_mm(env, settled, out, scene), **drivers}
+               "max_drift_mm": max_drift_mm(env, settled, out, scene), **drivers, **warp_buffer_use(env, out)}
         if E == batch_sizes[0]:
             row["c_active_contacts_env0"] = c_active_contacts(env, state, scene)
         if profile and E == max(batch_sizes):
@@ -144,7 +169,9 @@ def bench_scene(name: str, batch_sizes, steps: int, max_distinct: int, cfg, prof
             print(profiling.format_report(prof, top_scopes=14, top_ops=0), flush=True)
         rows.append(row)
         print(f"[{name}] E={E:5d} compile {compile_s:7.1f} s  {row['steps_per_s']:10.0f} physics steps/s"
-              f"  (nan envs {row['nan_envs']}, max object drift {row['max_drift_mm']:.2f} mm)", flush=True)
+              f"  (nan envs {row['nan_envs']}, max object drift {row['max_drift_mm']:.2f} mm"
+              + (f"; Warp contacts {row['warp_nacon']} / {row['warp_naconmax']}, rows per env "
+                 f"{row['warp_nefc_max']} / {row['warp_njmax']}" if "warp_nacon" in row else "") + ")", flush=True)
     return rows
 
 
@@ -156,6 +183,10 @@ def main(argv=None):
     p.add_argument("--max-distinct", type=int, default=256, help="distinct scenes sampled per batch (tiled)")
     p.add_argument("--out", default="bench_sim.json")
     p.add_argument("--cache", action="store_true", help="use the persistent compilation cache")
+    p.add_argument("--impl", default="jax", choices=("jax", "warp"),
+                   help="MJX backend of every scene: its JAX code or MuJoCo Warp's kernels (warp-lang)")
+    p.add_argument("--set", default="", help="'key=value;...' over every scene's env config, e.g. "
+                   "'warp.nconmax=32;warp.njmax=200' (the variants' overrides come after it)")
     p.add_argument("--variant", action="append", default=[],
                    help="extra full-scene run 'label:key=value;...' over the env config, e.g. "
                    "'condim3:scene_config.pad_condim=3' or 'mcp24:solver.max_contact_points=24' (repeatable)")
@@ -172,18 +203,45 @@ def main(argv=None):
     _report(args, rows, sweep, batches)
 
 
+def _run_alone(args, scene: str, batches, assigns: str, out: str) -> list:
+    """One scene in a child process (its rows). Warp replays CUDA graphs it captures on XLA's stream, and
+    XLA unloading an earlier scene's freed programs mid-capture invalidates the capture (seen on an H200,
+    session 47: the full scene failed after the reference in one process), so with Warp each scene runs
+    alone."""
+    cmd = [sys.executable, "-m", "benchmarks.bench_sim", "--impl", args.impl, "--scenes", scene,
+           "--batch-sizes", ",".join(map(str, batches)), "--steps", str(args.steps),
+           "--max-distinct", str(args.max_distinct), "--out", out] + (["--set", assigns] if assigns else [])
+    cmd += ["--cache"] * args.cache + ["--profile"] * args.profile
+    subprocess.run(cmd, check=True)
+    with open(out) as f:
+        return json.load(f)["rows"]
+
+
 def _run(args):
     backend = jax.default_backend()
     batches = [int(b) for b in (args.batch_sizes or (CPU_BATCHES if backend == "cpu" else GPU_BATCHES)).split(",")]
+    common = parse_variant(f"set:{args.set}")[1] if args.set else {}
+    vbatches = [int(b) for b in args.variant_batch_sizes.split(",")] if args.variant_batch_sizes else batches
+    if args.impl == "warp" and len(args.scenes.split(",")) + len(args.variant) > 1:
+        rows, sweep = [], []
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in args.scenes.split(","):
+                rows += _run_alone(args, name, batches, args.set, f"{tmp}/{name}.json")
+            for i, text in enumerate(args.variant):
+                label, overrides = parse_variant(text)
+                assigns = ";".join(x for x in (args.set, text.partition(":")[2]) if x)
+                for r in _run_alone(args, "full", vbatches, assigns, f"{tmp}/variant{i}.json"):
+                    sweep.append({**r, "scene": f"full[{label}]", "overrides": overrides})
+        return rows, sweep, batches
     rows = []
     for name in args.scenes.split(","):
-        rows += bench_scene(name, batches, args.steps, args.max_distinct, scene_config(name), args.profile)
+        rows += bench_scene(name, batches, args.steps, args.max_distinct, scene_config(name, common, args.impl),
+                            args.profile)
     sweep = []
-    vbatches = [int(b) for b in args.variant_batch_sizes.split(",")] if args.variant_batch_sizes else batches
     for text in args.variant:
         label, overrides = parse_variant(text)
         for r in bench_scene(f"full[{label}]", vbatches, args.steps, args.max_distinct,
-                             scene_config("full", overrides), args.profile):
+                             scene_config("full", {**common, **overrides}, args.impl), args.profile):
             r["overrides"] = overrides
             sweep.append(r)
     return rows, sweep, batches
@@ -193,7 +251,8 @@ def _report(args, rows, sweep, batches):
     backend = jax.default_backend()
     by = {(r["scene"], r["batch"]): r for r in rows}
     print(f"\ndevice: {jax.devices()[0].device_kind} ({backend}), jax {jax.__version__}, "
-          f"mujoco {mujoco.__version__}, steps {args.steps} x {Env(reference_config()).n_substeps} substeps")
+          f"mujoco {mujoco.__version__}, MJX impl {args.impl}, steps {args.steps} x "
+          f"{Env(reference_config()).n_substeps} substeps")
     print(f"{'E':>6} | {'ref steps/s':>12} {'ref compile':>11} | {'full steps/s':>12} {'full compile':>12} | "
           f"{'full/ref':>8}")
     for E in batches:
@@ -228,9 +287,10 @@ def _report(args, rows, sweep, batches):
     rows += sweep
     meta = {"device": str(jax.devices()[0].device_kind), "backend": backend, "jax": jax.__version__,
             "mujoco": mujoco.__version__, "host": platform.node(), "steps": args.steps,
-            "persistent_cache": args.cache and not args.profile}
+            "persistent_cache": args.cache and not args.profile, "impl": args.impl,
+            "set": parse_variant(f"set:{args.set}")[1] if args.set else {}}
     with open(args.out, "w") as f:
-        json.dump({"meta": meta, "rows": rows}, f, indent=1)
+        json.dump({"meta": meta, "rows": rows}, f, indent=1, default=str)
     print(f"wrote {args.out}")
 
 

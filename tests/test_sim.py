@@ -273,3 +273,35 @@ def test_nan_in_one_env_is_flagged_and_isolated(full_setup):
     assert bool(bad2.nan[0]) and not bool(bad2.nan[1])
     np.testing.assert_array_equal(np.asarray(bad2.data.qpos[0]), np.asarray(state.data.qpos[0]))
     np.testing.assert_array_equal(np.asarray(bad2.data.qpos[1]), np.asarray(clean2.data.qpos[1]))
+
+
+def test_impl_is_checked():
+    cfg = reference_config()
+    cfg.impl = "bullet"
+    with pytest.raises(ValueError, match=r"config.impl='bullet' not in \('jax', 'warp'\)"):
+        Env(cfg)
+
+
+def test_warp_matches_jax(full_setup):
+    """impl="warp" (MuJoCo Warp's kernels, here on the CPU) on the same E distinct scenes as the JAX env:
+    the same settled state and 5 control steps of a moving arm within JOINT_TOL / OBJECT_TOL; the
+    batch-shared contact buffer is sized nconmax x E and holds every contact (none dropped)."""
+    pytest.importorskip("warp", reason="MuJoCo Warp needs warp-lang: pip install 'coil-jax[warp]'")
+    env, scene, state = full_setup
+    cfg = default_config()
+    cfg.impl = "warp"
+    wenv = Env(cfg)
+    wstate = wenv.reset(jax.random.split(jax.random.key(0), E), scene)
+    assert wstate.data._impl.contact__dist.shape[-1] == cfg.warp.nconmax * E
+    adr = _slot_adr(env)
+    q0 = np.asarray(wstate.data.qpos)
+    for k in range(5):
+        ctrl = jnp.tile(jnp.asarray(env.home_ctrl), (E, 1)).at[:, [0, 1, 3]].add(0.01 * (k + 1))
+        state, wstate = env.step(state, ctrl), wenv.step(wstate, ctrl)
+        q, wq = np.asarray(state.data.qpos), np.asarray(wstate.data.qpos)
+        assert np.abs(q[:, :7] - wq[:, :7]).max() < JOINT_TOL, f"ctrl step {k}"
+        obj = max(np.abs(q[:, a:a + 3] - wq[:, a:a + 3]).max() for a in adr)
+        assert obj < OBJECT_TOL, f"ctrl step {k}: object error {obj:.2e} m"
+    assert not bool(wstate.nan.any()) and np.all(np.asarray(wstate.step) == 5)
+    assert int(np.asarray(wstate.data._impl.nacon).max()) < cfg.warp.nconmax * E
+    assert np.all(np.asarray(wstate.data.qpos[:, 0]) - q0[:, 0] > 0.03)  # the arm really moved

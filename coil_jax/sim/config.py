@@ -12,6 +12,7 @@ INTEGRATORS = ("euler", "implicitfast", "rk4")
 SOLVERS = ("newton", "cg")
 CONES = ("pyramidal", "elliptic")
 JACOBIANS = ("auto", "dense", "sparse")
+IMPLS = ("jax", "warp")  # MJX's backends that run on the device: its JAX code, or MuJoCo Warp's kernels
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -22,6 +23,15 @@ def default_config() -> ml_collections.ConfigDict:
     c.sim_dt = 0.005  # s per physics step; substeps = ctrl_dt / sim_dt (must divide exactly)
     # Passed to franka_scene.scene.build_scene_model(scene_config) when scene == "full"; None = its defaults.
     c.scene_config = ml_collections.ConfigDict()  # fields of franka_scene.scene.SceneConfig to override
+
+    # MJX implementation. "jax": MJX's JAX backend (CPU, GPU; the default, what the tests and the collector
+    # run). "warp": MuJoCo Warp's kernels through MJX (NVIDIA GPUs; also the CPU, slowly, for checking);
+    # needs `pip install 'coil-jax[warp]'` (warp-lang). Warp keeps only the contacts and constraint rows
+    # that exist, in buffers sized by c.warp; JAX allocates every candidate's (max_contact_points below).
+    c.impl = "jax"
+    c.warp = ml_collections.ConfigDict()
+    c.warp.nconmax = 64  # contacts per env: Warp's contact buffer holds nconmax x batch size
+    c.warp.njmax = 400  # constraint rows per env
 
     c.solver = ml_collections.ConfigDict()
     c.solver.integrator = "implicitfast"

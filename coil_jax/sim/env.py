@@ -16,6 +16,11 @@ under config.nan_qvel_limit / nan_qacc_limit. A failing env gets `nan = True` (s
 good `data` (the state before the failing step) from then on: it is frozen, while the other envs of the
 batch continue bit-identically (everything is elementwise over the batch axis). `EnvState.data` therefore
 only ever holds states that passed the check.
+
+Backends (config.impl): "jax" runs MJX's JAX code; "warp" runs MuJoCo Warp's kernels through MJX on the
+same `mjx.Model` / `mjx.Data` API. Warp stores the contacts of all envs in one buffer shared by the batch
+(config.warp.nconmax per env), so its data template depends on the batch size: `reset` sizes it from the
+number of keys; a caller of the pure `init_one` passes `num_envs` (the size of the vmap it runs in).
 """
 from __future__ import annotations
 
@@ -105,6 +110,15 @@ def apply_solver(mj_model: mujoco.MjModel, config: ml_collections.ConfigDict) ->
     return mj_model
 
 
+def _warp_model(mj_model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of the compiled model for MuJoCo Warp, which rejects a disabled mid-phase (the template
+    disables it for MuJoCo C, whose compile-time bounding-volume trees the per-env geometry makes stale;
+    Warp bounds each env's geoms from its own geom_aabb / geom_rbound rows)."""
+    m = copy.deepcopy(mj_model)
+    m.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_MIDPHASE)
+    return m
+
+
 class Env:
     """The batched environment over one structural template (config.scene: "full" or "reference")."""
 
@@ -140,17 +154,49 @@ class Env:
         apply_solver(self.mj_model, config)
         if self.mj_model.nu != NU:
             raise ValueError(f"the scene has {self.mj_model.nu} actuators, expected {NU}")
-        self.mjx_model = mjx.put_model(self.mj_model)
-        self._data0 = mjx.make_data(self.mj_model)
-        self._init = jax.jit(jax.vmap(self.init_one))
+        self.impl = config.get("impl", "jax")  # configs saved before `impl` existed mean MJX's JAX code
+        if self.impl not in config_lib.IMPLS:
+            raise ValueError(f"config.impl={self.impl!r} not in {config_lib.IMPLS}")
+        if self.impl == "warp":
+            self._warp_mj_model = _warp_model(self.mj_model)
+            self.mjx_model = mjx.put_model(self._warp_mj_model, impl="warp")
+        else:
+            self.mjx_model = mjx.put_model(self.mj_model)
+        self._templates: dict[int, mjx.Data] = {}
+        self._data0 = self.data_template(1)
+        self._inits: dict[int, Any] = {}
         self.step = jax.jit(jax.vmap(self.step_one))
+
+    def data_template(self, num_envs: int = 1) -> mjx.Data:
+        """The un-batched mjx.Data every env starts from. For impl="warp" it holds the batch's shared
+        contact buffer, config.warp.nconmax x num_envs contacts; for "jax" num_envs changes nothing."""
+        key = num_envs if self.impl == "warp" else 1
+        if key not in self._templates:
+            if self.impl == "warp":
+                w = self.config.warp
+                if int(num_envs) < 1 or int(w.nconmax) < 1 or int(w.njmax) < 1:
+                    raise ValueError(f"impl='warp' needs num_envs, config.warp.nconmax and config.warp.njmax "
+                                     f">= 1, got {num_envs}, {w.nconmax}, {w.njmax}")
+                self._templates[key] = mjx.make_data(self._warp_mj_model, impl="warp",
+                                                     naconmax=int(w.nconmax) * int(num_envs), njmax=int(w.njmax))
+            else:
+                self._templates[key] = mjx.make_data(self.mj_model)
+        return self._templates[key]
+
+    def init(self, rng: jax.Array, scene: Scene) -> EnvState:
+        """Batched `init_one` (jitted): rng [E] keys, scene [E] -> EnvState [E] before settling."""
+        E = int(rng.shape[0])
+        key = E if self.impl == "warp" else 1
+        if key not in self._inits:
+            self._inits[key] = jax.jit(jax.vmap(lambda k, s: self.init_one(k, s, num_envs=E)))
+        return self._inits[key](rng, scene)
 
     def reset(self, rng: jax.Array, scene: Scene) -> EnvState:
         """Batched reset: rng [E] keys (jax.random.split), scene [E] -> settled EnvState [E].
 
         Same result as vmap(reset_one) but settles with the compiled `step` program (one compile less).
         """
-        state = self._init(rng, scene)
+        state = self.init(rng, scene)
         for _ in range(self.n_settle_ctrl):
             state = self.step(state, state.data.ctrl)
         return state.replace(step=jnp.zeros_like(state.step))
@@ -193,7 +239,10 @@ class Env:
     # ------------------------------------------------------------------ device side: pure functions
     def model_for(self, scene: Scene) -> mjx.Model:
         """The closed-over template with one env's randomised rows written in (traceable)."""
-        return batch_model.merge_fields(self.mjx_model, self.rows, scene.fields)
+        fields = scene.fields
+        if self.impl == "warp" and "geom_aabb" in fields:  # MuJoCo's [rows, 6] is Warp's [rows, 2, 3]
+            fields = {**fields, "geom_aabb": fields["geom_aabb"].reshape(fields["geom_aabb"].shape[:-1] + (2, 3))}
+        return batch_model.merge_fields(self.mjx_model, self.rows, fields)
 
     def _physics(self, model: mjx.Model, data: mjx.Data, n: int) -> mjx.Data:
         # lax.scan keeps one copy of mjx.step in the program whatever n is.
@@ -210,11 +259,12 @@ class Env:
                    & (jnp.max(jnp.abs(data.qacc)) < self.config.nan_qacc_limit))
         return ~(finite & bounded)
 
-    def init_one(self, rng: jax.Array, scene: Scene) -> EnvState:
+    def init_one(self, rng: jax.Array, scene: Scene, num_envs: int = 1) -> EnvState:
         """One env before settling: scene.qpos, zero velocity, ctrl = home (the arm's held target).
 
         rng: PRNG key; adds config.init_joint_noise (rad, uniform +-, default 0) to the arm's home pose,
-        which is then also the held target. scene: un-batched Scene.
+        which is then also the held target. scene: un-batched Scene. num_envs: the size of the vmap this
+        runs in (sizes impl="warp"'s shared contact buffer; see `data_template`).
         """
         qpos = scene.qpos
         if qpos.shape != (self.mj_model.nq,):
@@ -226,16 +276,16 @@ class Env:
             dq = jax.random.uniform(rng, (7,), minval=-noise, maxval=noise)
             qpos = qpos.at[:7].add(dq)
             ctrl = ctrl.at[:7].set(qpos[:7])
-        data = self._data0.replace(qpos=qpos.astype(self._data0.qpos.dtype),
-                                   qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl)
+        data0 = self.data_template(num_envs)
+        data = data0.replace(qpos=qpos.astype(data0.qpos.dtype), qvel=jnp.zeros_like(data0.qvel), ctrl=ctrl)
         return EnvState(data=data, scene=scene, nan=jnp.zeros((), bool), step=jnp.zeros((), jnp.int32))
 
-    def reset_one(self, rng: jax.Array, scene: Scene) -> EnvState:
+    def reset_one(self, rng: jax.Array, scene: Scene, num_envs: int = 1) -> EnvState:
         """One env: `init_one`, then settle: n_settle_ctrl control steps holding home (settle_time s).
 
         Pure (jit/vmap it yourself); the result is valid: objects at rest on their supports.
         """
-        state = self.init_one(rng, scene)
+        state = self.init_one(rng, scene, num_envs)
 
         def body(st, _):
             return self.step_one(st, st.data.ctrl), None
@@ -252,5 +302,6 @@ class Env:
         data = self._physics(model, state.data.replace(ctrl=ctrl.astype(state.data.ctrl.dtype)),
                              self.n_substeps)
         nan = state.nan | self._diverged(data)
-        data = jax.tree_util.tree_map(lambda old, new: jnp.where(nan, old, new), state.data, data)
+        # Data.where keeps Warp's batch-shared buffers whole (for JAX it is a where over every leaf)
+        data = data.where(nan, state.data)
         return state.replace(data=data, nan=nan, step=state.step + jnp.where(nan, 0, 1).astype(jnp.int32))
