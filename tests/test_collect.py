@@ -151,6 +151,10 @@ def test_scene_workers_sample_the_same_scenes(col):
     meta = {"schema_version": 1, "dims": {}, "seed": 0, "config": {"num_envs": 8, "scene_workers": 0}}
     assert ds._resume_mismatch(meta, {**meta, "config": {"num_envs": 8, "scene_workers": 8}}) is None
     assert ds._resume_mismatch(meta, {**meta, "config": {"num_envs": 16, "scene_workers": 0}}) == "config.num_envs"
+    # a dataset written before sim.impl existed was simulated by MJX's JAX code: it resumes under "jax" only
+    before = {**meta, "config": {"sim": {"ctrl_dt": 0.05}}}
+    assert ds._resume_mismatch(before, {**meta, "config": {"sim": {"ctrl_dt": 0.05, "impl": "jax"}}}) is None
+    assert ds._resume_mismatch(before, {**meta, "config": {"sim": {"ctrl_dt": 0.05, "impl": "warp"}}}) == "config.sim"
 
 
 def test_scene_distribution_comes_from_the_config():

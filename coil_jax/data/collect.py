@@ -103,6 +103,8 @@ def default_config() -> ml_collections.ConfigDict:
     # 5 Newton iterations it diverged (NaN) in every env and ran 10x slower on CPU. None = the sim default.
     c.sim.cone = None
     c.sim.impratio = None
+    # Physics backend (coil_jax.sim config.impl): "jax", or "warp" (MuJoCo Warp; pip install '.[warp]')
+    c.sim.impl = "jax"
     return c
 
 
@@ -176,6 +178,7 @@ class Collector:
             env_cfg.solver.cone = cfg.sim.cone
         if cfg.sim.get("impratio") is not None:
             env_cfg.solver.impratio = float(cfg.sim.impratio)
+        env_cfg.impl = cfg.sim.get("impl", "jax")  # configs saved before `impl` existed mean "jax"
         env_cfg.scene_config.camera_width = cfg.camera_width
         env_cfg.scene_config.camera_height = cfg.camera_height
         env_cfg.scene_config.menagerie_dir = cfg.get("menagerie_dir", "")

@@ -460,12 +460,25 @@ _RESUME_KEYS = ("schema_version", "dims", "config", "seed")
 _GROWABLE_CONFIG_KEYS = ("num_shards", "out_dir", "scene_workers")
 
 
+# Config keys added after datasets were written, with the value that reproduces those datasets: a dataset
+# without the key resumes under that value.
+_ADDED_CONFIG_DEFAULTS = {("sim", "impl"): "jax"}
+
+
+def _with_added_defaults(config: Mapping) -> dict:
+    config = dict(config)
+    for (node, leaf), value in _ADDED_CONFIG_DEFAULTS.items():
+        if isinstance(config.get(node), Mapping) and leaf not in config[node]:
+            config[node] = {**config[node], leaf: value}
+    return config
+
+
 def _resume_mismatch(old: Mapping, new: Mapping) -> str | None:
     """The first field (dotted, e.g. 'config.num_envs') whose mismatch forbids resuming, or None."""
     for key in _RESUME_KEYS:
         if key != "config" and old[key] != new[key]:
             return key
-    a, b = old["config"], new["config"]
+    a, b = _with_added_defaults(old["config"]), _with_added_defaults(new["config"])
     changed = [k for k in sorted(set(a) | set(b)) if k not in _GROWABLE_CONFIG_KEYS
                and (k not in a or k not in b or a[k] != b[k])]  # a key only one side has differs too
     return f"config.{changed[0]}" if changed else None

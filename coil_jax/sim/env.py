@@ -25,6 +25,7 @@ number of keys; a caller of the pure `init_one` passes `num_envs` (the size of t
 from __future__ import annotations
 
 import copy
+import functools
 from typing import Any
 
 import jax
@@ -157,11 +158,13 @@ class Env:
         self.impl = config.get("impl", "jax")  # configs saved before `impl` existed mean MJX's JAX code
         if self.impl not in config_lib.IMPLS:
             raise ValueError(f"config.impl={self.impl!r} not in {config_lib.IMPLS}")
+        # mjx_model: MJX's JAX layout, what model_for gives every reader (ray casting, geometry); physics runs
+        # on _physics_model, the same for "jax" and a Warp copy (Warp's own field layouts) for "warp"
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._physics_model = self.mjx_model
         if self.impl == "warp":
             self._warp_mj_model = _warp_model(self.mj_model)
-            self.mjx_model = mjx.put_model(self._warp_mj_model, impl="warp")
-        else:
-            self.mjx_model = mjx.put_model(self.mj_model)
+            self._physics_model = mjx.put_model(self._warp_mj_model, impl="warp")
         self._templates: dict[int, mjx.Data] = {}
         self._data0 = self.data_template(1)
         self._inits: dict[int, Any] = {}
@@ -185,10 +188,9 @@ class Env:
 
     def init(self, rng: jax.Array, scene: Scene) -> EnvState:
         """Batched `init_one` (jitted): rng [E] keys, scene [E] -> EnvState [E] before settling."""
-        E = int(rng.shape[0])
-        key = E if self.impl == "warp" else 1
+        key = int(rng.shape[0]) if self.impl == "warp" else 1  # JAX's template is the same for every E
         if key not in self._inits:
-            self._inits[key] = jax.jit(jax.vmap(lambda k, s: self.init_one(k, s, num_envs=E)))
+            self._inits[key] = jax.jit(jax.vmap(functools.partial(self.init_one, num_envs=key)))
         return self._inits[key](rng, scene)
 
     def reset(self, rng: jax.Array, scene: Scene) -> EnvState:
@@ -238,11 +240,18 @@ class Env:
 
     # ------------------------------------------------------------------ device side: pure functions
     def model_for(self, scene: Scene) -> mjx.Model:
-        """The closed-over template with one env's randomised rows written in (traceable)."""
+        """The closed-over template with one env's randomised rows written in (traceable), in MJX's JAX
+        layout whatever config.impl: for mjx.ray and geometry reads (it works with either backend's Data)."""
+        return batch_model.merge_fields(self.mjx_model, self.rows, scene.fields)
+
+    def _physics_model_for(self, scene: Scene) -> mjx.Model:
+        """model_for on the backend's model (Warp's has its own layouts)."""
+        if self.impl != "warp":
+            return self.model_for(scene)
         fields = scene.fields
-        if self.impl == "warp" and "geom_aabb" in fields:  # MuJoCo's [rows, 6] is Warp's [rows, 2, 3]
+        if "geom_aabb" in fields:  # MuJoCo's [rows, 6] is Warp's [rows, 2, 3]
             fields = {**fields, "geom_aabb": fields["geom_aabb"].reshape(fields["geom_aabb"].shape[:-1] + (2, 3))}
-        return batch_model.merge_fields(self.mjx_model, self.rows, fields)
+        return batch_model.merge_fields(self._physics_model, self.rows, fields)
 
     def _physics(self, model: mjx.Model, data: mjx.Data, n: int) -> mjx.Data:
         # lax.scan keeps one copy of mjx.step in the program whatever n is.
@@ -298,7 +307,7 @@ class Env:
         if ctrl.shape != (NU,):
             raise ValueError(f"step_one: ctrl must have shape [{NU}], got {list(ctrl.shape)} "
                              "(use Env.step for a batch)")
-        model = self.model_for(state.scene)
+        model = self._physics_model_for(state.scene)
         data = self._physics(model, state.data.replace(ctrl=ctrl.astype(state.data.ctrl.dtype)),
                              self.n_substeps)
         nan = state.nan | self._diverged(data)
