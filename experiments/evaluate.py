@@ -37,6 +37,8 @@ _VIDEO_CAMERA = flags.DEFINE_string("video_camera", "overview", "camera of the v
 _TRACKER = flags.DEFINE_string("tracker", "", tracker_lib.FLAG_HELP)
 _LENGTH = flags.DEFINE_integer("episode_length", 0, "control steps per episode (0: the task's own length, "
                                "coil_jax.eval.tasks.TASK_DEFS); the oracle's specs are unaffected past its plan")
+_IMPL = flags.DEFINE_enum("impl", "jax", ["jax", "warp"], "physics backend: MJX's JAX code or MuJoCo Warp "
+                          "(pip install '.[warp]')")
 
 
 def random_policy(seed: int = 0, preset: str = "tiny"):
@@ -112,7 +114,7 @@ def save_video(path: str, record: dict, env_index: int, fps: float | None = None
 
 
 def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview",
-        tracker="", episode_length=0):
+        tracker="", episode_length=0, impl="jax"):
     import coil_jax
     from coil_jax.eval import rollout
 
@@ -123,7 +125,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
                          f"length, got {episode_length}")
     policy = load(checkpoint, seed)
     # the cameras it was trained with
-    cfg = rollout.policy_eval_config(policy, tracker=trk, episode_length=int(episode_length) or None)
+    cfg = rollout.policy_eval_config(policy, tracker=trk, episode_length=int(episode_length) or None, impl=impl)
     print(f"observation: {cfg.camera_width} x {cfg.camera_height} cameras, {cfg.num_points} points, "
           f"ctrl_dt {cfg.ctrl_dt} s ({'from the checkpoint' if policy.config.get('observation') else 'defaults'}); "
           f"tracker {tracker_lib.describe(trk)}")
@@ -162,7 +164,7 @@ def main(argv):
             raise ValueError(f"--granularity: expected one of {sorted(GRANULARITIES)} or 'all', got {g!r}")
     videos = [v for v in _VIDEOS.value.split(",") if v.strip()]
     run(_CKPT.value, _TASK.value, grans, _EPISODES.value, _NUM_ENVS.value, _SEED.value, _OUT.value, videos,
-        _VIDEO_CAMERA.value, _TRACKER.value, _LENGTH.value)
+        _VIDEO_CAMERA.value, _TRACKER.value, _LENGTH.value, _IMPL.value)
 
 
 if __name__ == "__main__":

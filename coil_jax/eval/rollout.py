@@ -53,6 +53,7 @@ class EvalConfig:
     ctrl_dt: float = 0.05
     settle_time: float = 0.6
     episode_length: int | None = None  # None: the task's default (TaskDef.length)
+    impl: str = "jax"  # physics backend (coil_jax.sim config.impl): "jax" or "warp" (MuJoCo Warp)
 
 
 def eval_config(observation=None, **overrides) -> EvalConfig:
@@ -129,6 +130,7 @@ class Evaluator:
         env_cfg.settle_time = config.settle_time
         env_cfg.scene_config.camera_width = config.camera_width
         env_cfg.scene_config.camera_height = config.camera_height
+        env_cfg.impl = config.impl
         self.env = sim.Env(env_cfg)
         mj = self.env.mj_model
         from coil_jax.data import collect as collect_lib
