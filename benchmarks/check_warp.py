@@ -1,0 +1,76 @@
+"""MuJoCo Warp against MJX's JAX code on the same scenes (needs warp-lang: pip install '.[warp]').
+
+    python -m benchmarks.check_warp [--envs=64] [--steps=5] [--tasks=pick_place] [--out=check_warp.json]
+
+Env: `--envs` full scenes reset and stepped `--steps` control steps with a moving arm target on both backends;
+prints the largest joint (rad) and object-position (m) difference per step. Tasks: each task's oracle on its
+3 seed-0 evaluation scenes on both backends; prints the successes and the keypoints' distance (m).
+"""
+import argparse
+import json
+import time
+
+import coil_jax  # noqa: E402  (platform flags before jax initialises)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from coil_jax.sim import Env, default_config  # noqa: E402
+
+
+def check_env(num_envs: int, steps: int) -> list:
+    envs = {}
+    for impl in ("jax", "warp"):
+        c = default_config()
+        c.impl = impl
+        envs[impl] = Env(c)
+    scene = envs["jax"].sample_scenes(0, num_envs)
+    st = {k: e.reset(jax.random.split(jax.random.key(0), num_envs), scene) for k, e in envs.items()}
+    adr = np.asarray(envs["jax"].layout.slot_qpos_adr)
+    rows = []
+    for k in range(steps):
+        ctrl = jnp.tile(jnp.asarray(envs["jax"].home_ctrl), (num_envs, 1)).at[:, [0, 1, 3]].add(0.01 * (k + 1))
+        st = {i: envs[i].step(s, ctrl) for i, s in st.items()}
+        q, w = np.asarray(st["jax"].data.qpos), np.asarray(st["warp"].data.qpos)
+        rows.append({"step": k, "joint_err_rad": float(np.abs(q[:, :7] - w[:, :7]).max()),
+                     "object_err_m": float(max(np.abs(q[:, a:a + 3] - w[:, a:a + 3]).max() for a in adr)),
+                     "nan_jax": int(st["jax"].nan.sum()), "nan_warp": int(st["warp"].nan.sum())})
+        print(rows[-1], flush=True)
+    return rows
+
+
+def check_oracle(task: str) -> dict:
+    from coil_jax.eval.rollout import Evaluator, eval_config
+
+    out = {}
+    for impl in ("warp", "jax"):
+        t0 = time.perf_counter()
+        ev = Evaluator(task, eval_config(impl=impl))
+        r = ev.run_oracle(ev.make_batch(seed=0, num_envs=3))
+        out[impl] = {"success": np.asarray(r["success"]).tolist(), "s": time.perf_counter() - t0,
+                     "keypoints": np.asarray(r["keypoints"])}
+    d = np.linalg.norm(out["warp"].pop("keypoints") - out["jax"].pop("keypoints"), axis=-1)
+    row = {"task": task, **{f"{k}_success": v["success"] for k, v in out.items()},
+           **{f"{k}_s": v["s"] for k, v in out.items()},
+           "keypoint_err_median_m": float(np.median(d)), "keypoint_err_max_m": float(d.max())}
+    print(row, flush=True)
+    return row
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--envs", type=int, default=64)
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--tasks", default="", help="comma list of evaluation tasks whose oracle to compare")
+    p.add_argument("--out", default="check_warp.json")
+    args = p.parse_args(argv)
+    coil_jax.enable_compilation_cache()
+    res = {"device": str(jax.devices()[0].device_kind), "env": check_env(args.envs, args.steps) if args.envs else [],
+           "oracle": [check_oracle(t) for t in args.tasks.split(",") if t]}
+    with open(args.out, "w") as f:
+        json.dump(res, f, indent=1)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
