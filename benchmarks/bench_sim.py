@@ -110,9 +110,9 @@ def max_drift_mm(env: Env, before, after, scene) -> float:
 
 
 def scene_config(name: str, overrides: dict | None = None, impl: str = "jax"):
-    """Env config of a benchmarked scene; overrides apply to the full scene only (the reference stays
-    Playground's), `impl` (MJX's backend) to both. scene_config holds only overrides (SceneConfig checks
-    their names when the Env builds it)."""
+    """Env config of a benchmarked scene with `overrides` (a variant's reach the full scene only, so the
+    reference stays Playground's; --set's reach both) and `impl` (MJX's backend). scene_config holds only
+    overrides (SceneConfig checks their names when the Env builds it)."""
     cfg = default_config() if name == "full" else reference_config()
     cfg.impl = impl
     return apply_overrides(cfg, overrides or {}, open_keys=("scene_config",))
@@ -195,6 +195,7 @@ def main(argv=None):
     p.add_argument("--variant-batch-sizes", default=None, help="batch sizes of the --variant runs (default: all; "
                    "each must also be in --batch-sizes, for the ratio)")
     args = p.parse_args(argv)
+    args.set_overrides = parse_variant(f"set:{args.set}")[1] if args.set else {}
     if args.cache and not args.profile:
         coil_jax.enable_compilation_cache()
     from benchmarks.profile import mjx_stage_scopes
@@ -220,7 +221,7 @@ def _run_alone(args, scene: str, batches, assigns: str, out: str) -> list:
 def _run(args):
     backend = jax.default_backend()
     batches = [int(b) for b in (args.batch_sizes or (CPU_BATCHES if backend == "cpu" else GPU_BATCHES)).split(",")]
-    common = parse_variant(f"set:{args.set}")[1] if args.set else {}
+    common = args.set_overrides
     vbatches = [int(b) for b in args.variant_batch_sizes.split(",")] if args.variant_batch_sizes else batches
     if args.impl == "warp" and len(args.scenes.split(",")) + len(args.variant) > 1:
         rows, sweep = [], []
@@ -288,7 +289,7 @@ def _report(args, rows, sweep, batches):
     meta = {"device": str(jax.devices()[0].device_kind), "backend": backend, "jax": jax.__version__,
             "mujoco": mujoco.__version__, "host": platform.node(), "steps": args.steps,
             "persistent_cache": args.cache and not args.profile, "impl": args.impl,
-            "set": parse_variant(f"set:{args.set}")[1] if args.set else {}}
+            "set": args.set_overrides}
     with open(args.out, "w") as f:
         json.dump({"meta": meta, "rows": rows}, f, indent=1, default=str)
     print(f"wrote {args.out}")

@@ -283,8 +283,8 @@ def test_impl_is_checked():
 
 
 def test_warp_matches_jax(full_setup):
-    """impl="warp" (MuJoCo Warp's kernels, here on the CPU) on the same E distinct scenes as the JAX env:
-    the same settled state and 5 control steps of a moving arm within JOINT_TOL / OBJECT_TOL; the
+    """impl="warp" (MuJoCo Warp's kernels, here on the CPU) on the same E distinct scenes as the JAX env,
+    each reset by its own backend: 5 control steps of a moving arm agree within JOINT_TOL / OBJECT_TOL; the
     batch-shared contact buffer is sized nconmax x E and holds every contact (none dropped)."""
     pytest.importorskip("warp", reason="MuJoCo Warp needs warp-lang: pip install 'coil-jax[warp]'")
     env, scene, state = full_setup
