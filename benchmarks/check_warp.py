@@ -2,7 +2,7 @@
 collector's grasps against MuJoCo C.
 
     python -m benchmarks.check_warp [--envs=64] [--steps=5] [--tasks=pick_place] [--collect=16]
-                                    [--impls=jax,warp] [--out=check_warp.json]
+                                    [--impls=jax,warp] [--ctrl-interp=linear] [--out=check_warp.json]
 
 Env: `--envs` full scenes reset and stepped `--steps` control steps with a moving arm target on both backends;
 prints the largest joint (rad) and object-position (m) difference per step. Tasks: each task's oracle on its
@@ -63,7 +63,7 @@ def check_oracle(task: str) -> dict:
     return row
 
 
-def check_collect(num_envs: int, impls: list) -> dict:
+def check_collect(num_envs: int, impls: list, ctrl_interp: str = "linear") -> dict:
     from coil_jax.data import collect, replay
     from coil_jax.data import primitives as prim
 
@@ -72,6 +72,7 @@ def check_collect(num_envs: int, impls: list) -> dict:
         cfg = collect.default_config()
         cfg.num_envs = num_envs
         cfg.sim.impl = impl
+        cfg.sim.ctrl_interp = ctrl_interp
         c = collect.Collector(cfg)
         col = col or c
         o = c.run_shard(0, prefetch_next=False)
@@ -92,6 +93,8 @@ def check_collect(num_envs: int, impls: list) -> dict:
         c_free = replay.hold_check(col.cfg, r_free["slot_pos"], r_free["tcp_pose"], g)
         row = {"env": int(e), **{f"{k}_held": bool(o["why"]["held"][e]) for k, o in outs.items()},
                "mujoco_c_held": c_hold["held"], "mujoco_c_hold_dev_m": round(c_hold["hold_dev"], 4),
+               # share of the episode's substeps with any arm joint at its torque limit (C, as collected)
+               "mujoco_c_arm_saturated": round(float(r["saturated"][:, :, :7].any(-1).mean()), 4),
                "mujoco_c_unclamped_arm_held": c_free["held"],
                "mujoco_c_unclamped_arm_hold_dev_m": round(c_free["hold_dev"], 4),
                f"{impls[0]}_hold_dev_m": round(replay.hold_check(col.cfg, ref["slot_pos"][e], ref["tcp_pose"][e],
@@ -110,12 +113,13 @@ def main(argv=None):
     p.add_argument("--tasks", default="", help="comma list of evaluation tasks whose oracle to compare")
     p.add_argument("--collect", type=int, default=0, help="envs of the collection shard to compare (0: none)")
     p.add_argument("--impls", default="jax,warp", help="backends the collection runs on (the first is replayed in C)")
+    p.add_argument("--ctrl-interp", default="linear", help="the collection's config.sim.ctrl_interp")
     p.add_argument("--out", default="check_warp.json")
     args = p.parse_args(argv)
     coil_jax.enable_compilation_cache()
     res = {"device": str(jax.devices()[0].device_kind), "env": check_env(args.envs, args.steps) if args.envs else [],
            "oracle": [check_oracle(t) for t in args.tasks.split(",") if t],
-           "collect": check_collect(args.collect, args.impls.split(",")) if args.collect else {}}
+           "collect": check_collect(args.collect, args.impls.split(","), args.ctrl_interp) if args.collect else {}}
     with open(args.out, "w") as f:
         json.dump(res, f, indent=1)
     print(f"wrote {args.out}")

@@ -417,27 +417,38 @@ def test_hold_check_recomputes_the_collectors_held_flag(col, shard0):
         replay.hold_check(col.cfg, shard0["slot_pos"][0, :10], shard0["tcp_pose"][0, :10], 0)
 
 
-def test_mujoco_c_replay_follows_the_recorded_approach(col, shard0):
-    """The recorded actions replayed in MuJoCo C on the episode's scene drive the arm along the trajectory MJX
-    recorded until the open fingers reach the grasp pose (before contact dynamics can differ): TCP within 3 mm,
-    the objects where they were (2 mm)."""
+def test_mujoco_c_replay_follows_the_recorded_episode(col, shard0):
+    """The recorded actions replayed in MuJoCo C on each random 6-DoF episode's scene reproduce what MJX
+    recorded: the TCP within 1 mm over the whole episode, the grasped body within 1 mm until the release
+    (after it, a dropped object's bounce is chaotic), the same `held` verdict with the same drift (1 mm),
+    and the arm at a torque limit in under 1% of the substeps. With the targets ramped across the substeps
+    (sim config.ctrl_interp) the arm stays inside its limits; a held step saturated joint 2 from the
+    pregrasp on and C then dropped grasps MJX kept (docs/RESULTS.md, section 3)."""
     from coil_jax.data import replay
 
     params = col.sample(0)
-    t_grasp = int(prim.key_times(col.cfg.phases, prim.RANDOM_6DOF)[prim.K_GRASP])
-    e = int(_random_6dof_envs(shard0)[0])
-    r = replay.replay_in_mujoco(col, params, e, shard0["actions"][e])
-    assert r["tcp_pose"].shape == shard0["tcp_pose"][e].shape and r["slot_pos"].shape == shard0["slot_pos"][e].shape
-    np.testing.assert_allclose(r["tcp_pose"][:t_grasp, :3], shard0["tcp_pose"][e, :t_grasp, :3], atol=3e-3)
-    np.testing.assert_allclose(r["slot_pos"][:t_grasp], shard0["slot_pos"][e, :t_grasp], atol=2e-3)
+    t_rel = int(prim.key_times(col.cfg.phases, prim.RANDOM_6DOF)[prim.K6_MOVE])
+    for e in _random_6dof_envs(shard0):
+        g = int(shard0["grasp_slot"][e])
+        r = replay.replay_in_mujoco(col, params, int(e), shard0["actions"][e])
+        assert r["tcp_pose"].shape == shard0["tcp_pose"][e].shape
+        assert r["slot_pos"].shape == shard0["slot_pos"][e].shape
+        assert r["saturated"].shape == (col.T, col.env.n_substeps, col.env.mj_model.nu)
+        np.testing.assert_allclose(r["tcp_pose"][:, :3], shard0["tcp_pose"][e, :, :3], atol=1e-3)
+        np.testing.assert_allclose(r["slot_pos"][:t_rel + 1, g], shard0["slot_pos"][e, :t_rel + 1, g], atol=1e-3)
+        c_hold = replay.hold_check(col.cfg, r["slot_pos"], r["tcp_pose"], g)
+        j_hold = replay.hold_check(col.cfg, shard0["slot_pos"][e], shard0["tcp_pose"][e], g)
+        assert c_hold["held"] == j_hold["held"] and abs(c_hold["hold_dev"] - j_hold["hold_dev"]) < 1e-3
+        assert r["saturated"][:, :, :7].any(-1).mean() < 0.01
+    e = int(e)  # the last replayed episode (r) from here on
     with pytest.raises(ValueError, match="actions"):
         replay.replay_in_mujoco(col, params, e, shard0["actions"][e, :, :7])
     with pytest.raises(ValueError, match="unclamped"):
         replay.replay_in_mujoco(col, params, e, shard0["actions"][e], unclamped=[8])
-    # lifting the arm's torque limits leaves the (unsaturated) approach's start unchanged, and the model's own
-    # limits untouched
+    # lifting the arm's torque limits changes little in an arm that stays inside them, and leaves the
+    # model's own limits untouched
     r_free = replay.replay_in_mujoco(col, params, e, shard0["actions"][e], unclamped=range(7))
-    np.testing.assert_allclose(r_free["tcp_pose"][:3, :3], r["tcp_pose"][:3, :3], atol=1e-3)
+    np.testing.assert_allclose(r_free["tcp_pose"][:, :3], r["tcp_pose"][:, :3], atol=1e-3)
     assert col.env.mj_model.actuator_forcelimited.all()
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from coil_jax.sim import Env, batch_model, default_config, reference_config
+from coil_jax.sim.config import substep_ctrl
 
 E = 2
 
@@ -81,6 +82,27 @@ def test_apply_solver_writes_config_and_names_bad_fields():
     cfg.solver.cone = "round"
     with pytest.raises(ValueError, match=r"config.solver.cone='round' not in"):
         apply_solver(reference.build_reference_model(), cfg)
+
+
+def test_substep_ctrl_ramps_or_holds():
+    """linear: substep i of n gets prev + (i+1)/n (target - prev), ending on the target; hold: the target
+    throughout; numpy and jax give the same; a bad name or a saved config without the key behave as named."""
+    cfg = default_config()
+    n = round(cfg.ctrl_dt / cfg.sim_dt)
+    prev, target = np.linspace(-1, 1, 8), np.linspace(2, 0, 8)
+    want = np.stack([prev + (i + 1) / n * (target - prev) for i in range(n)])
+    got = substep_ctrl(cfg, prev, target)
+    assert isinstance(got, np.ndarray) and got.shape == (n, 8)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(substep_ctrl(cfg, jnp.asarray(prev, jnp.float32),
+                                                       jnp.asarray(target, jnp.float32))), want, atol=1e-6)
+    cfg.ctrl_interp = "hold"
+    np.testing.assert_array_equal(substep_ctrl(cfg, prev, target), np.tile(target, (n, 1)))
+    del cfg["ctrl_interp"]  # configs saved before the option held the targets
+    np.testing.assert_array_equal(substep_ctrl(cfg, prev, target), np.tile(target, (n, 1)))
+    cfg.ctrl_interp = "cubic"
+    with pytest.raises(ValueError, match=r"config.ctrl_interp='cubic' not in \('linear', 'hold'\)"):
+        substep_ctrl(cfg, prev, target)
 
 
 def test_rbound_aabb_match_mujoco_compiler():
@@ -212,9 +234,10 @@ def test_mjx_matches_mujoco_c(setup):
         d.qvel[:] = np.asarray(state.data.qvel[i])
         d.qacc_warmstart[:] = np.asarray(state.data.qacc_warmstart[i])
         d.time = float(state.data.time[i])
+        d.ctrl[:] = np.asarray(state.data.ctrl[i])
         for k, c in enumerate(ctrls):
-            d.ctrl[:] = c
-            for _ in range(env.n_substeps):
+            for cs in substep_ctrl(env.config, d.ctrl.copy(), c.astype(np.float64)):
+                d.ctrl[:] = cs
                 mujoco.mj_step(m, d)
             q_mjx = mjx_q[k][i]
             joint_err = np.abs(q_mjx[:7] - d.qpos[:7]).max()

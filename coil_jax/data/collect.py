@@ -98,6 +98,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.sim = ml_collections.ConfigDict()
     c.sim.ctrl_dt = 0.05
     c.sim.settle_time = 0.6
+    c.sim.ctrl_interp = "linear"  # targets ramped across each control step's substeps (coil_jax.sim config)
     # Friction cone: with pyramidal cones a grasped object creeps out of the pads (~4 mm/s for a 0.5 kg box);
     # an elliptic cone with impratio 10 cuts that ~50x (franka_scene.robot.SIM_OPTIONS), but with the sim's
     # 5 Newton iterations it diverged (NaN) in every env and ran 10x slower on CPU. None = the sim default.
@@ -178,6 +179,7 @@ class Collector:
         env_cfg = sim.default_config()
         env_cfg.ctrl_dt = cfg.sim.ctrl_dt
         env_cfg.settle_time = cfg.sim.settle_time
+        env_cfg.ctrl_interp = cfg.sim.get("ctrl_interp", "hold")  # configs saved before it held the targets
         for key, cast in (("cone", str), ("impratio", float), ("iterations", int), ("ls_iterations", int)):
             if cfg.sim.get(key) is not None:  # configs saved before a key existed keep the sim default
                 env_cfg.solver[key] = cast(cfg.sim[key])

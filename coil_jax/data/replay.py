@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from coil_jax.data import primitives as prim
+from coil_jax.sim.config import substep_ctrl
 from franka_scene.assets import quat_to_mat
 
 
@@ -32,7 +33,8 @@ def replay_in_mujoco(col, params, env_index: int, actions: np.ndarray, unclamped
     indices whose force limit is lifted (MJX's JAX `implicitfast` keeps a clamped actuator's damping
     derivative, MuJoCo C drops it: lifting the arm's limits shows what that difference does to a grasp).
     -> {"slot_pos" [T, S, 3], "tcp_pose" [T, 7] (xyz, quat wxyz), "qpos" [T, nq]}: base frame, each frame
-    before its action, like the collector's outputs.
+    before its action, like the collector's outputs; "saturated" [T, n_substeps, nu] bool: actuator force
+    at (or, for an unclamped actuator, past) its forcerange limit after each substep.
     """
     actions = np.asarray(actions, np.float32)
     if actions.ndim != 2 or actions.shape[1] != 10:
@@ -51,7 +53,7 @@ def replay_in_mujoco(col, params, env_index: int, actions: np.ndarray, unclamped
         mujoco.mj_step(m, d)
     if "_replay_ctrl" not in col.__dict__:
         col._replay_ctrl = jax.jit(lambda c, a: col.controller(_Ctrl(c), a))
-    out = {"slot_pos": [], "tcp_pose": [], "qpos": []}
+    out, saturated = {"slot_pos": [], "tcp_pose": [], "qpos": []}, []
     base, slots = col.base_body, col.slot_body
     for a in actions:
         R_base = d.xmat[base].reshape(3, 3)
@@ -60,10 +62,13 @@ def replay_in_mujoco(col, params, env_index: int, actions: np.ndarray, unclamped
         mujoco.mju_mat2Quat(q, (R_base.T @ d.site_xmat[col.tcp_site].reshape(3, 3)).ravel())
         out["tcp_pose"].append(np.concatenate([R_base.T @ (d.site_xpos[col.tcp_site] - d.xpos[base]), q]))
         out["qpos"].append(d.qpos.copy())
-        d.ctrl[:] = np.asarray(col._replay_ctrl(jnp.asarray(d.ctrl, jnp.float32), jnp.asarray(a)))
-        for _ in range(env.n_substeps):
+        target = np.asarray(col._replay_ctrl(jnp.asarray(d.ctrl, jnp.float32), jnp.asarray(a)), np.float64)
+        for c in substep_ctrl(env.config, d.ctrl.copy(), target):  # Env.step's targets per substep
+            d.ctrl[:] = c
             mujoco.mj_step(m, d)
-    return {k: np.asarray(v, np.float32) for k, v in out.items()}
+            saturated.append(np.abs(d.actuator_force) >= m.actuator_forcerange[:, 1] - 1e-6)
+    out = {k: np.asarray(v, np.float32) for k, v in out.items()}
+    return {**out, "saturated": np.asarray(saturated).reshape(len(actions), env.n_substeps, m.nu)}
 
 
 def hold_check(cfg, slot_pos: np.ndarray, tcp_pose: np.ndarray, grasp_slot: int) -> dict:

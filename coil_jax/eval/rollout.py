@@ -52,6 +52,7 @@ class EvalConfig:
     tracker: tracker_lib.TrackerConfig = tracker_lib.TrackerConfig()
     ctrl_dt: float = 0.05
     settle_time: float = 0.6
+    ctrl_interp: str = "linear"  # targets across a control step's substeps (coil_jax.sim config.ctrl_interp)
     episode_length: int | None = None  # None: the task's default (TaskDef.length)
     impl: str = "jax"  # physics backend (coil_jax.sim config.impl): "jax" or "warp" (MuJoCo Warp)
 
@@ -128,6 +129,7 @@ class Evaluator:
         env_cfg = sim.default_config()
         env_cfg.ctrl_dt = config.ctrl_dt
         env_cfg.settle_time = config.settle_time
+        env_cfg.ctrl_interp = config.ctrl_interp
         env_cfg.scene_config.camera_width = config.camera_width
         env_cfg.scene_config.camera_height = config.camera_height
         env_cfg.impl = config.impl
@@ -498,8 +500,10 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
     for i in range(n_batches):
         bseed = int(seed) * 1000 + i
         batch = ev.make_batch(bseed, num_envs)
-        # The oracle's tracks depend on the control rate, settling and episode length (not on the cameras).
-        tag = f"{ev.config.ctrl_dt:g}_{ev.config.settle_time:g}_{ev.length}"
+        # The oracle's tracks depend on the physics (control rate and ramp, settling, backend) and the
+        # episode length, not on the cameras.
+        c = ev.config
+        tag = f"{c.ctrl_dt:g}_{c.settle_time:g}_{c.ctrl_interp}_{c.impl}_{ev.length}"
         path = None if cache_dir is None else os.path.join(
             cache_dir, f"oracle_{ev.task.name}_{bseed}_{num_envs}_{tag}.npz")
         oracle = None

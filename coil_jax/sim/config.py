@@ -5,13 +5,16 @@
 solver settings (timestep 0.005, 5 Newton iterations, 8 line-search iterations, implicitfast, Euler
 damping off), so the two scenes differ only in their geometry when benchmarked.
 """
+import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 # Integrator / solver / cone names accepted in the config, mapped to mujoco enums in `apply_solver`.
 INTEGRATORS = ("euler", "implicitfast", "rk4")
 SOLVERS = ("newton", "cg")
 CONES = ("pyramidal", "elliptic")
 JACOBIANS = ("auto", "dense", "sparse")
+CTRL_INTERPS = ("linear", "hold")  # targets across a control step's substeps (default_config's ctrl_interp)
 IMPLS = ("jax", "warp")  # MJX's backends that run on the device: its JAX code, or MuJoCo Warp's kernels
 
 
@@ -21,6 +24,13 @@ def default_config() -> ml_collections.ConfigDict:
     c.scene = "full"  # "full" (franka_scene.scene) or "reference" (franka_scene.reference)
     c.ctrl_dt = 0.05  # s per env.step (control rate 20 Hz)
     c.sim_dt = 0.005  # s per physics step; substeps = ctrl_dt / sim_dt (must divide exactly)
+    # How a control step's targets reach the substeps (CTRL_INTERPS). "linear" ramps from the previous
+    # targets to the new ones across the substeps, like the Franka's 1 kHz controller interpolating a 20 Hz
+    # command: a held step of up to QD_MAX * ctrl_dt (0.13 rad) at kp 4,500 asks for ~590 N.m, far past the
+    # 87 N.m limit, and a torque-clamped actuator is integrated differently by MJX's JAX code (it keeps
+    # the damping derivative) than by MuJoCo C and Warp (docs/RESULTS.md, section 3). "hold": the step's
+    # targets from its first substep on (configs saved before this option existed).
+    c.ctrl_interp = "linear"
     # Passed to franka_scene.scene.build_scene_model(scene_config) when scene == "full"; None = its defaults.
     c.scene_config = ml_collections.ConfigDict()  # fields of franka_scene.scene.SceneConfig to override
 
@@ -83,6 +93,24 @@ def n_substeps(config: ml_collections.ConfigDict) -> int:
         raise ValueError(f"config.ctrl_dt={config.ctrl_dt} must be a positive whole multiple of "
                          f"config.sim_dt={config.sim_dt}")
     return n
+
+
+def substep_ctrl(config: ml_collections.ConfigDict, prev, target):
+    """Actuator targets of each physics substep of one control step -> [n_substeps, *target.shape].
+
+    prev: the targets held before the step (data.ctrl); target: the step's new targets. "linear" reaches
+    `target` at the last substep; "hold" applies it from the first. numpy in, numpy out (the MuJoCo C
+    replays); jax arrays give jax arrays (the MJX step), so both engines share this one rule.
+    """
+    interp = config.get("ctrl_interp", "hold")  # configs saved before the option held the targets
+    if interp not in CTRL_INTERPS:
+        raise ValueError(f"config.ctrl_interp={interp!r} not in {CTRL_INTERPS}")
+    xp = np if isinstance(target, np.ndarray) and isinstance(prev, np.ndarray) else jnp
+    n = n_substeps(config)
+    if interp == "hold":
+        return xp.broadcast_to(target, (n,) + tuple(target.shape))
+    frac = xp.arange(1, n + 1, dtype=target.dtype) / n
+    return prev + frac.reshape((n,) + (1,) * target.ndim) * (target - prev)
 
 
 def n_settle_steps(config: ml_collections.ConfigDict) -> int:

@@ -4,6 +4,7 @@
     scene = env.sample_scenes(seed=0, num_envs=64)   # host numpy sampling -> Scene (device arrays [E, ...])
     state = env.reset(jax.random.split(key, 64), scene)   # jitted vmap; settles the scene on device
     state = env.step(state, ctrl)            # ctrl [E, 8]; jitted vmap; ctrl_dt / sim_dt physics substeps
+                                             # ramping from the previous targets (config.ctrl_interp)
 
 `reset_one` / `step_one` are the un-batched pure functions (jit/vmap them yourself). The per-env scene
 (`Scene`: initial qpos + the randomised model rows, see batch_model) is an *argument*, and it is carried
@@ -253,12 +254,15 @@ class Env:
             fields = {**fields, "geom_aabb": fields["geom_aabb"].reshape(fields["geom_aabb"].shape[:-1] + (2, 3))}
         return batch_model.merge_fields(self._physics_model, self.rows, fields)
 
-    def _physics(self, model: mjx.Model, data: mjx.Data, n: int) -> mjx.Data:
-        # lax.scan keeps one copy of mjx.step in the program whatever n is.
-        def body(d, _):
-            return mjx.step(model, d), None
+    def _physics(self, model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+        """n_substeps physics steps towards the control step's targets ctrl [NU] (config.ctrl_interp)."""
+        ctrls = config_lib.substep_ctrl(self.config, data.ctrl, ctrl.astype(data.ctrl.dtype))
 
-        data, _ = jax.lax.scan(body, data, None, length=n)
+        # lax.scan keeps one copy of mjx.step in the program whatever the number of substeps.
+        def body(d, c):
+            return mjx.step(model, d.replace(ctrl=c)), None
+
+        data, _ = jax.lax.scan(body, data, ctrls)
         return data
 
     def _diverged(self, data: mjx.Data) -> jax.Array:
@@ -303,13 +307,13 @@ class Env:
         return state.replace(step=jnp.zeros_like(state.step))
 
     def step_one(self, state: EnvState, ctrl: jax.Array) -> EnvState:
-        """One env, one control step: ctrl [8] (joint targets rad, gripper opening m) held for n_substeps."""
+        """One env, one control step: ctrl [8] (joint targets rad, gripper opening m) reached over n_substeps
+        physics steps from the previous targets (config.ctrl_interp: ramped, or held from the first)."""
         if ctrl.shape != (NU,):
             raise ValueError(f"step_one: ctrl must have shape [{NU}], got {list(ctrl.shape)} "
                              "(use Env.step for a batch)")
         model = self._physics_model_for(state.scene)
-        data = self._physics(model, state.data.replace(ctrl=ctrl.astype(state.data.ctrl.dtype)),
-                             self.n_substeps)
+        data = self._physics(model, state.data, ctrl)
         nan = state.nan | self._diverged(data)
         # Data.where keeps Warp's batch-shared buffers whole (for JAX it is a where over every leaf)
         data = data.where(nan, state.data)
