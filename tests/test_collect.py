@@ -203,7 +203,8 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
                    "num_points": col.cfg.num_points, "crop_low": list(col.cfg.crop_low),
                    "crop_high": list(col.cfg.crop_high), "point_roi": col.cfg.point_roi,
                    "roi_cells": list(col.cfg.roi_cells), "roi_rays": col.cfg.roi_rays,
-                   "visibility_tol": col.cfg.visibility_tol, "ctrl_dt": col.cfg.sim.ctrl_dt}
+                   "visibility_tol": col.cfg.visibility_tol, "ctrl_dt": col.cfg.sim.ctrl_dt,
+                   "ctrl_interp": col.cfg.sim.ctrl_interp}
     from coil_jax.eval import rollout
 
     ec = rollout.eval_config(obs, n_exec=4)
@@ -211,10 +212,17 @@ def test_written_shards_validate(col, made, shard0, tmp_path):
         (col.cfg.camera_width, col.cfg.camera_height, col.cfg.num_points, col.cfg.sim.ctrl_dt, 4)
     assert ec.crop_low == tuple(col.cfg.crop_low) and ec.point_roi == col.cfg.point_roi
     assert ec.roi_cells == tuple(col.cfg.roi_cells) and ec.roi_rays == col.cfg.roi_rays
+    assert ec.ctrl_interp == col.cfg.sim.ctrl_interp == "linear"
     # a dataset written before roi_cells existed was cast over the 16 x 9 grid of that time
     old = {k: v for k, v in d.metadata["config"].items() if k not in ("roi_cells", "roi_rays")}
     legacy = ds.observation_settings({**d.metadata, "config": old})
     assert legacy["roi_cells"] == [16, 9] and "roi_rays" not in legacy
+    # data collected before ctrl_interp existed held each step's targets: evaluate in that physics
+    old_sim = {k: v for k, v in d.metadata["config"]["sim"].items() if k != "ctrl_interp"}
+    assert ds.observation_settings({**d.metadata, "config": {**old, "sim": old_sim}})["ctrl_interp"] == "hold"
+    # and so does a checkpoint whose recorded observation settings predate it
+    assert rollout.eval_config({k: v for k, v in obs.items() if k != "ctrl_interp"}).ctrl_interp == "hold"
+    assert rollout.eval_config(None).ctrl_interp == "linear"
     # the written episode replays in MuJoCo (skipped without an OpenGL context)
     from coil_jax.data import render
 
@@ -453,7 +461,8 @@ def test_mujoco_c_replay_follows_the_recorded_episode(col, shard0):
 
 
 def test_sim_solver_overrides_reach_the_env():
-    """cfg.sim's solver keys (None = the sim default) set the env's MuJoCo options."""
+    """cfg.sim's solver keys (None = the sim default) set the env's MuJoCo options; cfg.sim.ctrl_interp its
+    substep targets."""
     import mujoco
 
     from coil_jax import sim
@@ -463,6 +472,11 @@ def test_sim_solver_overrides_reach_the_env():
     assert (default.iterations, default.ls_iterations) == (sim.default_config().solver.iterations,
                                                           sim.default_config().solver.ls_iterations)
     c.sim.iterations, c.sim.ls_iterations, c.sim.cone, c.sim.impratio = 7, 3, "elliptic", 2.5
-    opt = collect.Collector(c).env.mj_model.opt
+    c.sim.ctrl_interp = "hold"
+    env = collect.Collector(c).env
+    opt = env.mj_model.opt
     assert (opt.iterations, opt.ls_iterations, opt.impratio) == (7, 3, 2.5)
     assert opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    assert env.config.ctrl_interp == "hold" and sim.default_config().ctrl_interp == "linear"
+    del c.sim["ctrl_interp"]  # a config saved before the option: the targets were held
+    assert collect.Collector(c).env.config.ctrl_interp == "hold"

@@ -491,14 +491,17 @@ OBSERVATION_KEYS = ("camera_width", "camera_height", "num_points", "crop_low", "
 
 
 def observation_settings(metadata: Mapping) -> dict:
-    """The observation settings of a dataset's metadata: OBSERVATION_KEYS found in metadata['config'] and
-    'ctrl_dt' (s); keys the metadata lacks (e.g. synthetic datasets) are left out."""
+    """The observation settings of a dataset's metadata: OBSERVATION_KEYS found in metadata['config'],
+    'ctrl_dt' (s) and the physics' 'ctrl_interp' (coil_jax.sim config; "hold" for data collected before the
+    option); keys the metadata lacks (e.g. synthetic datasets) are left out."""
     cfg = metadata.get("config") or {}
     out = {k: (list(cfg[k]) if isinstance(cfg[k], (list, tuple)) else cfg[k]) for k in OBSERVATION_KEYS if k in cfg}
     if out.get("point_roi") and "roi_cells" not in cfg:
         out["roi_cells"] = [16, 9]  # collected before the ROI grid was a setting (session 11): its fixed grid
     if "ctrl_dt" in metadata:
         out["ctrl_dt"] = float(metadata["ctrl_dt"])
+    if isinstance(cfg.get("sim"), Mapping):  # a collector's config: its physics is what the policy acted in
+        out["ctrl_interp"] = str(cfg["sim"].get("ctrl_interp", "hold"))
     return out
 
 

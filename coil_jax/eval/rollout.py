@@ -60,12 +60,17 @@ class EvalConfig:
 def eval_config(observation=None, **overrides) -> EvalConfig:
     """EvalConfig with the observation settings a policy was trained with.
 
-    observation: a mapping with any of coil_jax.data.dataset.OBSERVATION_KEYS and 'ctrl_dt' (the trainer
-    stores the dataset's as `config.observation` in the checkpoint's config.json; `dataset.observation_settings`
-    reads them from a dataset), or None for the defaults. overrides: further EvalConfig fields.
+    observation: a mapping with any of coil_jax.data.dataset.OBSERVATION_KEYS, 'ctrl_dt' and 'ctrl_interp'
+    (the trainer stores the dataset's as `config.observation` in the checkpoint's config.json;
+    `dataset.observation_settings` reads them from a dataset; a 'ctrl_dt' without 'ctrl_interp' was recorded
+    before the option and means "hold"), or None for the defaults. overrides: further EvalConfig fields.
     """
     fields = {f.name for f in dataclasses.fields(EvalConfig)}
-    kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in dict(observation or {}).items()
+    observation = dict(observation or {})
+    if "ctrl_dt" in observation and "ctrl_interp" not in observation:
+        # recorded from collected data before ctrl_interp existed: that data held each step's targets
+        observation["ctrl_interp"] = "hold"
+    kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in observation.items()
           if k in fields}
     kw.update(overrides)
     return EvalConfig(**kw)
