@@ -6,6 +6,10 @@ A robot backend (real arm, or a simulator) implements:
     command(action [10])                one control step of the action space (docs/ARCHITECTURE.md):
                                         [x, y, z, r6, g], absolute TCP target in the base frame, g in [0, 1]
 
+A real FR3 backend should reach each command over the control period, interpolating to its 1 kHz loop, as the
+simulated data did (`coil_jax.sim` config `ctrl_interp="linear"` ramps the joint targets across the physics
+substeps); a target applied as a step saturates the arm's torque limits.
+
 The loop never imports a robot; it only needs these three members. For a simulator-backed robot
 (`SimRobot`, to be wired on `coil_jax.sim.Env` + `coil_jax.control` IK): `observe` renders depth per camera
 (intrinsics/extrinsics from `franka_scene.cameras`, as arrays) and reads proprio from the state; `command` maps
