@@ -91,7 +91,8 @@ def test_qpos_and_scene_rows_replay_the_episode_in_mujoco(col, shard0):
     from the metadata alone: forward kinematics at frame t gives the slot poses and the TCP recorded at t.
 
     Up to one physics substep: mj_step computes positions (xpos, site_xpos: the recorded keypoints, TCP and
-    slot poses) before it integrates qpos, so those lag qpos by sim_dt = 5 ms (~0.3 mm at arm speed)."""
+    slot poses) before it integrates qpos, so those lag qpos by sim_dt = 5 ms of motion (a tenth of a control
+    step's; the tolerance allows twice that, as the ramped targets' speed peaks late in a step)."""
     import mujoco
 
     from coil_jax.data import render
@@ -108,8 +109,13 @@ def test_qpos_and_scene_rows_replay_the_episode_in_mujoco(col, shard0):
             d.qpos[:] = out["qpos"][e, t]
             mujoco.mj_kinematics(m, d)
             base = d.xpos[col.base_body]
-            np.testing.assert_allclose(d.xpos[col.slot_body] - base, out["slot_pos"][e, t], atol=2e-3)
-            np.testing.assert_allclose(d.site_xpos[col.tcp_site] - base, out["tcp_pose"][e, t, :3], atol=2e-3)
+            # the lag: one substep of motion, bounded by twice the last control step's share
+            p = max(t - 1, 0)
+            moved = max(np.linalg.norm(out["slot_pos"][e, t] - out["slot_pos"][e, p], axis=-1).max(),
+                        np.linalg.norm(out["tcp_pose"][e, t, :3] - out["tcp_pose"][e, p, :3]))
+            tol = 1e-3 + 2 * moved / col.env.n_substeps
+            np.testing.assert_allclose(d.xpos[col.slot_body] - base, out["slot_pos"][e, t], atol=tol)
+            np.testing.assert_allclose(d.site_xpos[col.tcp_site] - base, out["tcp_pose"][e, t, :3], atol=tol)
 
 
 def test_shard_is_deterministic(col, shard0):

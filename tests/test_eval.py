@@ -708,7 +708,7 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
     err = np.linalg.norm(res["tracked"] - res["keypoints"], axis=-1)[vis]
     assert 0.001 < err.mean() < 0.02
     # the records replay in MuJoCo: qpos[:, t] is frame t's state (the TCP recorded at t, up to the one physics
-    # substep by which MuJoCo's positions lag qpos after mj_step), the scene rows
+    # substep of motion by which MuJoCo's positions lag qpos after mj_step), the scene rows
     # rebuild each env's model; and the video of an episode renders (skipped without an OpenGL context)
     import mujoco
 
@@ -719,7 +719,10 @@ def test_policy_rollout_replaying_the_oracle_reproduces_success_and_low_tracking
         for t in (0, ev.length // 2, ev.length - 1):
             d.qpos[:] = res["qpos"][e, t]
             mujoco.mj_kinematics(m, d)
-            np.testing.assert_allclose(d.site_xpos[ev.tcp_site] - d.xpos[ev.base_body], res["tcp"][e, t], atol=2e-3)
+            # the lag: one substep of the arm's motion, bounded by twice the last control step's share
+            lag = np.linalg.norm(res["tcp"][e, t] - res["tcp"][e, max(t - 1, 0)]) / ev.env.n_substeps
+            np.testing.assert_allclose(d.site_xpos[ev.tcp_site] - d.xpos[ev.base_body], res["tcp"][e, t],
+                                       atol=1e-3 + 2 * lag)
     if render.gl_error() is None:
         import imageio.v3 as iio
 
