@@ -10,7 +10,8 @@ prints the largest joint (rad) and object-position (m) difference per step. Task
 Collect: one `--collect`-env shard of the default collection on each of `--impls`, and every random 6-DoF
 episode of the first impl's shard replayed in MuJoCo C (`coil_jax.data.replay`), as collected and without the
 arm's torque limits; prints each episode's `held` check (the grasped body still in the gripper from lift to
-release) per engine.
+release) per engine and the share of C's substeps with an arm joint at its torque limit. `--ctrl-interp` sets
+the collection's sim.ctrl_interp ("linear": targets ramped across the substeps, the default; "hold").
 """
 import argparse
 import json
