@@ -437,7 +437,7 @@ def test_mujoco_c_replay_follows_the_recorded_episode(col, shard0):
     (after it, a dropped object's bounce is chaotic), the same `held` verdict with the same drift (1 mm),
     and the arm at a torque limit in under 1% of the substeps. With the targets ramped across the substeps
     (sim config.ctrl_interp) the arm stays inside its limits; a held step saturated joint 2 from the
-    pregrasp on and C then dropped grasps MJX kept (docs/RESULTS.md, section 3)."""
+    pregrasp on and C then dropped grasps MJX kept (docs/RESULTS.md, section 5, bench-collect)."""
     from coil_jax.data import replay
 
     params = col.sample(0)

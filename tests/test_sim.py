@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from coil_jax.sim import Env, batch_model, default_config, reference_config
-from coil_jax.sim.config import substep_ctrl
+from coil_jax.sim.config import n_substeps, substep_ctrl
 
 E = 2
 
@@ -88,7 +88,7 @@ def test_substep_ctrl_ramps_or_holds():
     """linear: substep i of n gets prev + (i+1)/n (target - prev), ending on the target; hold: the target
     throughout; numpy and jax give the same; a bad name or a saved config without the key behave as named."""
     cfg = default_config()
-    n = round(cfg.ctrl_dt / cfg.sim_dt)
+    n = n_substeps(cfg)
     prev, target = np.linspace(-1, 1, 8), np.linspace(2, 0, 8)
     want = np.stack([prev + (i + 1) / n * (target - prev) for i in range(n)])
     got = substep_ctrl(cfg, prev, target)

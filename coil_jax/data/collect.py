@@ -179,7 +179,7 @@ class Collector:
         env_cfg = sim.default_config()
         env_cfg.ctrl_dt = cfg.sim.ctrl_dt
         env_cfg.settle_time = cfg.sim.settle_time
-        env_cfg.ctrl_interp = cfg.sim.get("ctrl_interp", "hold")  # configs saved before it held the targets
+        env_cfg.ctrl_interp = cfg.sim.get("ctrl_interp", sim.config.LEGACY_CTRL_INTERP)
         for key, cast in (("cone", str), ("impratio", float), ("iterations", int), ("ls_iterations", int)):
             if cfg.sim.get(key) is not None:  # configs saved before a key existed keep the sim default
                 env_cfg.solver[key] = cast(cfg.sim[key])

@@ -501,6 +501,7 @@ def observation_settings(metadata: Mapping) -> dict:
     if "ctrl_dt" in metadata:
         out["ctrl_dt"] = float(metadata["ctrl_dt"])
     if isinstance(cfg.get("sim"), Mapping):  # a collector's config: its physics is what the policy acted in
+        # "hold" = coil_jax.sim.config.LEGACY_CTRL_INTERP (not imported: this module stays free of jax)
         out["ctrl_interp"] = str(cfg["sim"].get("ctrl_interp", "hold"))
     return out
 

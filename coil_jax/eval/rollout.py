@@ -69,7 +69,9 @@ def eval_config(observation=None, **overrides) -> EvalConfig:
     observation = dict(observation or {})
     if "ctrl_dt" in observation and "ctrl_interp" not in observation:
         # recorded from collected data before ctrl_interp existed: that data held each step's targets
-        observation["ctrl_interp"] = "hold"
+        from coil_jax.sim.config import LEGACY_CTRL_INTERP
+
+        observation["ctrl_interp"] = LEGACY_CTRL_INTERP
     kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in observation.items()
           if k in fields}
     kw.update(overrides)

@@ -15,6 +15,7 @@ SOLVERS = ("newton", "cg")
 CONES = ("pyramidal", "elliptic")
 JACOBIANS = ("auto", "dense", "sparse")
 CTRL_INTERPS = ("linear", "hold")  # targets across a control step's substeps (default_config's ctrl_interp)
+LEGACY_CTRL_INTERP = "hold"  # what a config, dataset or checkpoint saved before ctrl_interp existed ran
 IMPLS = ("jax", "warp")  # MJX's backends that run on the device: its JAX code, or MuJoCo Warp's kernels
 
 
@@ -28,7 +29,7 @@ def default_config() -> ml_collections.ConfigDict:
     # targets to the new ones across the substeps, like the Franka's 1 kHz controller interpolating a 20 Hz
     # command: a held step of up to QD_MAX * ctrl_dt (0.13 rad) at kp 4,500 asks for ~590 N.m, far past the
     # 87 N.m limit, and a torque-clamped actuator is integrated differently by MJX's JAX code (it keeps
-    # the damping derivative) than by MuJoCo C and Warp (docs/RESULTS.md, section 3). "hold": the step's
+    # the damping derivative) than by MuJoCo C and Warp (docs/RESULTS.md, section 5, bench-collect). "hold": the step's
     # targets from its first substep on (configs saved before this option existed).
     c.ctrl_interp = "linear"
     # Passed to franka_scene.scene.build_scene_model(scene_config) when scene == "full"; None = its defaults.
@@ -102,7 +103,7 @@ def substep_ctrl(config: ml_collections.ConfigDict, prev, target):
     `target` at the last substep; "hold" applies it from the first. numpy in, numpy out (the MuJoCo C
     replays); jax arrays give jax arrays (the MJX step), so both engines share this one rule.
     """
-    interp = config.get("ctrl_interp", "hold")  # configs saved before the option held the targets
+    interp = config.get("ctrl_interp", LEGACY_CTRL_INTERP)
     if interp not in CTRL_INTERPS:
         raise ValueError(f"config.ctrl_interp={interp!r} not in {CTRL_INTERPS}")
     xp = np if isinstance(target, np.ndarray) and isinstance(prev, np.ndarray) else jnp
