@@ -21,16 +21,7 @@ import time
 import coil_jax
 import numpy as np
 
-from benchmarks.common import apply_overrides, parse_variant
-
-
-def _load_config(path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("cfg", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
+from benchmarks.common import apply_overrides, load_config_file, parse_variant
 
 
 def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: dict | None = None,
@@ -43,7 +34,7 @@ def bench_one(E: int, config_path: str, repeats: int, overrides: dict, variant: 
 
     from coil_jax.data import collect
 
-    cfg = _load_config(config_path)
+    cfg = load_config_file(config_path)
     cfg.num_envs = E
     apply_overrides(cfg, {**overrides, **(variant or {})})
     n_dev = len(jax.local_devices())

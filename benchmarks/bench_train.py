@@ -14,6 +14,7 @@ Inference: `coil_jax.infer` at batch 1 for the Sparse (5 keypoints x 5 steps), M
 (32 x 32) specs with 16 Euler steps, median wall time of repeated calls (host checks and padding included,
 as a deployment loop sees it), with the model's loops rolled and unrolled (`unroll_loops`), side by side.
 
+`--config=experiments/configs/train_gpu_short.py` benches another training config (every row starts from it).
 Variants, side by side in one run: `--variant 'label:key=value;...'` (training config, `model.` keys for the
 model, e.g. 'cudnn:model.attention_impl=cudnn' or 'b256:per_device_batch_size=256;model.remat=True') and
 `--infer-variant 'label:key=value;...'` (model config of the infer rows). `--profile` adds, per training
@@ -31,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import profile as profiling
-from benchmarks.common import apply_overrides, parse_variant
+from benchmarks.common import apply_overrides, load_config_file, parse_variant
 from benchmarks.flops import model_flops
 from coil_jax.policy import inference
 from coil_jax.policy.config import model_config
@@ -212,6 +213,8 @@ def _print_profile(title: str, rep: dict) -> None:
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", choices=("cpu", "gpu"), default=None, help="default: gpu if a GPU is present")
+    p.add_argument("--config", default=None, help="training config file of every row (default: the preset's, "
+                   "train_gpu.py or train_default.py), e.g. experiments/configs/train_gpu_short.py")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch", type=int, default=None, help="per-device batch (default: the preset config's)")
     p.add_argument("--infer-model", default=None, help="model preset for infer latency (default: 'default')")
@@ -232,6 +235,8 @@ def main():
     backend = jax.default_backend()
     preset = a.preset or ("gpu" if backend == "gpu" else "cpu")
     base = train_gpu.get_config if preset == "gpu" else train_default.get_config
+    if a.config:
+        base = lambda: load_config_file(a.config)  # noqa: E731
     steps = a.steps or (20 if preset == "gpu" else 3)
     repeats = a.repeats or (50 if preset == "gpu" else 5)
     device = jax.devices()[0].device_kind

@@ -1,5 +1,6 @@
 """Shared benchmark helpers: `--variant 'label:key=value;...'` parsing and applying overrides to a config."""
 import ast
+import importlib.util
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -34,3 +35,13 @@ def apply_overrides(cfg, overrides: dict, open_keys=()):
             raise KeyError(f"--variant key {key!r} is not in the config")
         parent[leaf] = value
     return cfg
+
+
+def load_config_file(path: str):
+    """get_config() of an ml_collections config file (e.g. experiments/configs/train_gpu_short.py)."""
+    spec = importlib.util.spec_from_file_location("cfg", path)
+    if spec is None:
+        raise FileNotFoundError(f"--config {path!r}: not a Python config file")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config()

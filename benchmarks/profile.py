@@ -99,7 +99,7 @@ def scope_of(op_name: str, depth: int = 3) -> str:
 
 
 def _device_events(xspace_path: str):
-    """(kernel name, hlo_op, duration_ns) of every device-side event in a trace."""
+    """(kernel name, hlo_op, duration_ns, start_ns) of every device-side event in a trace."""
     from jax.profiler import ProfileData
 
     warnings.filterwarnings("ignore", message="builtin type event_stats", category=DeprecationWarning)
@@ -113,15 +113,42 @@ def _device_events(xspace_path: str):
                     continue  # derived lines (XLA Modules / Ops) would double count
                 for e in line.events:
                     stats = dict(e.stats)
-                    events.append((e.name, str(stats.get("hlo_op", e.name)), float(e.duration_ns)))
+                    events.append((e.name, str(stats.get("hlo_op", e.name)), float(e.duration_ns),
+                                   float(e.start_ns)))
     else:  # CPU: XLA thunks on the host threads
         for plane in pd.planes:
             for line in plane.lines:
                 for e in line.events:
                     stats = dict(e.stats)
                     if "hlo_op" in stats:
-                        events.append((e.name, str(stats["hlo_op"]), float(e.duration_ns)))
+                        events.append((e.name, str(stats["hlo_op"]), float(e.duration_ns), float(e.start_ns)))
     return events
+
+
+def idle_gaps(events, calls: int, top: int = 10, min_gap_ns: float = 0.0) -> dict:
+    """Where the device waits: events (name, hlo_op, duration_ns, start_ns) of `calls` calls -> the timeline's
+    span from the first kernel's start to the last one's end, the time no kernel ran in it (on any stream:
+    the complement of the union of the kernels' intervals), both per call, and the `top` longest idle gaps
+    with the instruction before and after each. Between the profiled calls the host waits for the result
+    (block_until_ready), so those gaps are counted too and show as the longest ones; busy = span - idle.
+    A device idle much of a call's span is bound by launches or the host, not by its arithmetic."""
+    if not events:
+        return {"span_ms": 0.0, "idle_ms": 0.0, "idle_share": 0.0, "gaps": []}
+    ev = sorted((e[3], e[3] + e[2], e[1]) for e in events)
+    gaps, idle, end, last = [], 0.0, ev[0][1], ev[0][2]
+    for start, stop, op in ev[1:]:
+        if start > end:
+            g = start - end
+            idle += g
+            if g >= min_gap_ns:
+                gaps.append((g, last, op))
+        if stop > end:
+            end, last = stop, op
+    span = end - ev[0][0]
+    gaps.sort(key=lambda g: -g[0])
+    ms = lambda ns: ns / 1e6 / calls  # noqa: E731
+    return {"span_ms": ms(span), "idle_ms": ms(idle), "idle_share": idle / span if span > 0 else 0.0,
+            "gaps": [{"us": g / 1e3, "after": a, "before": b} for g, a, b in gaps[:top]]}
 
 
 def device_time_breakdown(call, hlo_text: str, calls: int = 5, logdir: str | None = None,
@@ -147,7 +174,7 @@ def device_time_breakdown(call, hlo_text: str, calls: int = 5, logdir: str | Non
             shutil.rmtree(logdir, ignore_errors=True)
     names = hlo_op_names(hlo_text)
     by_scope, by_op, count = collections.Counter(), collections.Counter(), collections.Counter()
-    for _, hlo_op, dur in events:
+    for _, hlo_op, dur, _ in events:
         if hlo_op.split(".")[0] in _CONTAINERS:
             continue
         op_name = names.get(hlo_op, hlo_op)
@@ -175,16 +202,22 @@ def device_time_breakdown(call, hlo_text: str, calls: int = 5, logdir: str | Non
             "scope_kinds": [{"scope": s, "ms": ms(t), "share": t / total if total else 0.0}
                             for s, t in by_kind.most_common()],
             "ops": [{"hlo_op": o, "op_name": n, "ms": ms(t), "launches_per_call": count[o] / calls}
-                    for (o, n), t in by_op.most_common(40)]}
+                    for (o, n), t in by_op.most_common(40)],
+            "timeline": idle_gaps(events, calls)}
 
 
 def format_report(r: dict, top_scopes: int = 25, top_ops: int = 15) -> str:
     lines = [f"wall {r['wall_ms']:.2f} ms/call, device busy {r['device_busy_ms']:.2f} ms/call "
              f"({100 * r['device_busy_ms'] / max(r['wall_ms'], 1e-9):.0f}%), "
-             f"{r['kernels_per_call']:.0f} kernels/call",
-             "| scope (layers folded) | ms/call | share |", "|---|---|---|"]
+             f"{r['kernels_per_call']:.0f} kernels/call"]
     if r.get("warning"):
-        lines.insert(1, "WARNING: " + r["warning"])
+        lines.append("WARNING: " + r["warning"])
+    tl = r.get("timeline")
+    if tl:
+        lines.append(f"device timeline {tl['span_ms']:.2f} ms/call, idle {tl['idle_ms']:.2f} ms/call "
+                     f"({100 * tl['idle_share']:.0f}%, the waits between profiled calls included); longest gaps: "
+                     + ", ".join(f"{g['us']:.0f} us after {g['after']}" for g in tl["gaps"][:5]))
+    lines += ["| scope (layers folded) | ms/call | share |", "|---|---|---|"]
     lines += [f"| {s['scope']} | {s['ms']:.3f} | {100 * s['share']:.1f}% |" for s in r["scope_kinds"][:top_scopes]]
     lines += ["| HLO instruction | ms/call | launches | op_name |", "|---|---|---|---|"]
     lines += [f"| {o['hlo_op']} | {o['ms']:.3f} | {o['launches_per_call']:.0f} | {o['op_name'][-90:]} |"

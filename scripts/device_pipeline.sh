@@ -12,18 +12,23 @@
 # Across calls on a machine that stays warm: W under the repository (an ignored path such as runs/device
 # is kept there between calls) and STAGES=train,eval in the second call resumes training from W's last
 # checkpoint (same STEPS: the LR schedule's length) and evaluates it.
+#
+# s46's run, the best pick_place so far: call 1 `STAGES=collect,train TC=240 T_TRAIN_END=570 TOT=580
+# CEXTRA=--config.p_tool_use=0.9`, call 2 `STAGES=train,eval T_TRAIN_END=310 TOT=592 TASKS=pick_place GR=sparse`,
+# both with W=$PWD/runs/device (train_gpu_short.py is its training config).
 set -uo pipefail
 : "${OUT:?set OUT to the output folder}"
 TC=${TC:-240}            # s of collection (the first 2,048-env shard: 130 s on an H100 in s32, over 150 s and 82 s on H200s in s33 and s34;
                          # s44's H200 had not finished it in a 170 s stage with an empty cache: keep TC >= 240 on a fresh machine)
 NE=${NE:-2048}           # envs per collection shard
 NS=${NS:-40}             # shards asked for (timeout usually stops earlier)
-STEPS=${STEPS:-2500}     # training steps (the LR schedule's length)
-WU=${WU:-200}            # warm-up steps
+# Training schedule; each empty = the training config's (TCFG below; train_gpu_short.py: 4000, 300, 0, 2500).
+STEPS=${STEPS:-}         # training steps (the LR schedule's length)
+WU=${WU:-}               # warm-up steps
 VE=${VE:-0}              # validation every (0: none; the first compiles its programs for over a minute, and
                          # the run's last step validates too: s41's H100 ran ~80 s past its last step's save,
                          # most likely validating, until T_TRAIN_END)
-CE=${CE:-2500}           # checkpoint every (a timeout's SIGTERM checkpoints the last step anyway, and a machine
+CE=${CE:-}               # checkpoint every (a timeout's SIGTERM checkpoints the last step anyway, and a machine
                          # taken back loses its disk with them; each save of the 1.35 GB state cost ~2.4 s on the
                          # H200 in s34, 3-4 s on the H100 in s36: 7% of training at CE=1000, ~3% at 2500)
 T_TRAIN_END=${T_TRAIN_END:-450}   # s since start by which training is stopped (its first checkpoint comes after the
@@ -34,36 +39,46 @@ TOT=${TOT:-585}          # s since start by which everything ends (an evaluation
                          # next call, partly cached, took 177 s; leave >= 250 s for a first evaluation on a fresh machine)
 EP=${EP:-100}            # evaluation episodes per granularity
 NENV=${NENV:-100}        # evaluation envs per compiled batch
-GR=${GR:-}               # evaluation granularity (default: dense_real; medium where SPEC_MAX is not 32x32)
+GR=${GR:-}               # evaluation granularity (default: medium; dense_real where the specs reach 32 x 32)
 TASKS=${TASKS:-pick_place}
 EL=${EL:-0}              # evaluation episode length in control steps (0: the task's own; evaluations write to
                          # W/eval_<task>, or W/eval_<task>_L<EL> when EL is set, so two lengths keep both results)
 EXTRA=${EXTRA:-}         # extra training overrides
 CEXTRA=${CEXTRA:-}       # extra collection overrides, e.g. --config.p_tool_use=0.9 (s43: tool use was 14% of the
                          # data at the default 0.5, and the policy lifted sweeping's held-out brush in 13 of 81 scenes)
-# Per-device batch size (empty: train_gpu.py's 128). With SPEC_MAX=16x12, 512 ran at ~7,100-7,800 samples/s on an
+# The training config: train_gpu_short.py is the recipe of sessions 40-50 (specs up to 16 x 12, one padded program,
+# batch 512, a 4,000-step schedule); experiments/configs/train_gpu.py is the full-range GPU preset (specs up to
+# 32 x 32 in four size buckets, batch 128), which the overrides below adapt to a short call.
+TCFG=${TCFG:-experiments/configs/train_gpu_short.py}
+# Per-device batch size (empty: the config's). With specs up to 16 x 12, 512 ran at ~7,100-7,800 samples/s on an
 # H200 in session 37 (9.9% of peak), where 128 had run at ~2,850 on an H100 in s36 (3.6%): at 128 the step is not
-# bound by its FLOPs. Not yet measured with the 32 x 32 range.
+# bound by its FLOPs.
 BS=${BS:-}
 [ -n "$BS" ] && EXTRA="--config.per_device_batch_size=$BS $EXTRA"
-# One compiled training program (every spec padded to H_max x K_max) and no up-front compile: on the H200 in
-# session 34 this started training in 80 s (data 13.5 s, sampler 5.3 s, state 14.9 s from the cache, first step
-# 46.5 s) and then ran ~12 steps/s, while train_gpu.py's four size buckets plus initialisation and validation,
-# compiled side by side (config.precompile), had not finished compiling after 280 s. The buckets' faster steps (an
-# H100: 2,300 samples/s in s32's loop against 1,373 padded in s6's bench) pay for their compiles in
-# longer runs; FAST_START=0 keeps train_gpu.py as it is.
+[ -n "$STEPS" ] && EXTRA="--config.num_steps=$STEPS $EXTRA"
+[ -n "$WU" ] && EXTRA="--config.optim.warmup_steps=$WU $EXTRA"
+[ -n "$CE" ] && EXTRA="--config.checkpoint_every=$CE $EXTRA"
+# FAST_START=1: one compiled training program (every spec padded to H_max x K_max) and no up-front compile (what
+# train_gpu_short.py sets anyway): on the H200 in session 34 this started training in 80 s (data 13.5 s, sampler
+# 5.3 s, state 14.9 s from the cache, first step 46.5 s) and then ran ~12 steps/s, while train_gpu.py's four size
+# buckets plus initialisation and validation, compiled side by side (config.precompile), had not finished
+# compiling after 280 s. The buckets' faster steps pay for their compiles in longer runs; FAST_START=0 keeps the
+# config's buckets.
 FAST_START=${FAST_START:-1}
 [ "$FAST_START" = 1 ] && EXTRA="--config.augment.h_buckets=() --config.augment.k_buckets=() --config.precompile=False $EXTRA"
-# Training specs up to H x K (augment.h_max x augment.k_max; 32x32 = train_gpu.py's whole range). 16x12 covers
-# Sparse (5 x 5) and Medium (8 x 12), not Dense: with one padded program the GPU preset's step then counts 12.6
-# against 52.7 model GFLOP per sample (jaxpr count, session 35); on the 2-core CPU, side by side at batch 4, a
-# step took 1.24 s against 2.70-3.24 s (2.2-2.6x; benchmarks/results/bench_train_cpu_s35_spec_max.json), not yet
-# timed on a GPU. Such a policy is evaluated at GR=medium unless GR says otherwise (the evaluator refuses specs
-# beyond its training, so Dense would fail the call's last stage).
-SPEC_MAX=${SPEC_MAX:-32x32}
-[[ "$SPEC_MAX" =~ ^([0-9]+)x([0-9]+)$ ]] || { echo "SPEC_MAX must be HxK, e.g. 16x12; got '$SPEC_MAX'" >&2; exit 2; }
-[ "$SPEC_MAX" != 32x32 ] && EXTRA="--config.augment.h_max=${BASH_REMATCH[1]} --config.augment.k_max=${BASH_REMATCH[2]} $EXTRA"
-[ -z "$GR" ] && { [ "$SPEC_MAX" = 32x32 ] && GR=dense_real || GR=medium; }
+# Training specs up to H x K (augment.h_max x augment.k_max; empty: the config's, 16 x 12 in train_gpu_short.py and
+# 32 x 32 in train_gpu.py). 16x12 covers Sparse (5 x 5) and Medium (8 x 12), not Dense: with one padded program the
+# step then counts 12.6 against 52.7 model GFLOP per sample (jaxpr count, session 35). Such a policy is evaluated at
+# GR=medium unless GR says otherwise (the evaluator refuses specs beyond its training, so Dense would fail the
+# call's last stage).
+SPEC_MAX=${SPEC_MAX:-}
+if [ -n "$SPEC_MAX" ]; then
+  [[ "$SPEC_MAX" =~ ^([0-9]+)x([0-9]+)$ ]] || { echo "SPEC_MAX must be HxK, e.g. 16x12; got '$SPEC_MAX'" >&2; exit 2; }
+  EXTRA="--config.augment.h_max=${BASH_REMATCH[1]} --config.augment.k_max=${BASH_REMATCH[2]} $EXTRA"
+fi
+if [ -z "$GR" ]; then
+  if [ "$SPEC_MAX" = 32x32 ] || { [ -z "$SPEC_MAX" ] && [[ "$TCFG" == */train_gpu.py ]]; }; then GR=dense_real; else GR=medium; fi
+fi
 W=${W:-/tmp/coil}
 STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval run (comma-separated)
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
@@ -94,9 +109,8 @@ fi
 if has train; then
 echo "[$(($(date +%s)-t0))s] train, overrides: $EXTRA" | tee "$OUT/train.log"
 # shellcheck disable=SC2086
-timeout -k 10 "$(left "$T_TRAIN_END")" python3 -m experiments.train --config=experiments/configs/train_gpu.py \
-  --config.data_dir="$W/data" --config.workdir="$W/run" --config.num_steps="$STEPS" \
-  --config.optim.warmup_steps="$WU" --config.val_every="$VE" --config.checkpoint_every="$CE" \
+timeout -k 10 "$(left "$T_TRAIN_END")" python3 -m experiments.train --config="$TCFG" \
+  --config.data_dir="$W/data" --config.workdir="$W/run" --config.val_every="$VE" \
   --config.progress_bar=False $EXTRA >> "$OUT/train.log" 2>&1
 tail -n 25 "$OUT/train.log"
 ls "$W/run/checkpoints" 2>&1 | tee -a "$OUT/train.log"

@@ -47,13 +47,40 @@ def test_breakdown_of_a_cpu_program_accounts_its_scopes():
 def test_command_buffer_traces_are_flagged(monkeypatch):
     """On a GPU, kernels replayed by XLA command buffers carry the buffer's name, not their HLO op: the
     breakdown must say so (and how to get a real one) instead of reporting one opaque scope."""
-    events = [("k0", "command_buffer_7", 9e6), ("k1", "fusion.1", 1e6)]
+    events = [("k0", "command_buffer_7", 9e6, 0.0), ("k1", "fusion.1", 1e6, 9.5e6)]
     monkeypatch.setattr(profile, "_device_events", lambda path: events)
     monkeypatch.setattr(profile.glob, "glob", lambda *a, **k: ["/dev/null"])
     monkeypatch.setattr(profile.os.path, "getmtime", lambda p: 0.0)
     rep = profile.device_time_breakdown(lambda: jnp.zeros(()), "", calls=1)
     assert "--xla_gpu_enable_command_buffer=" in rep["warning"] and "90%" in rep["warning"]
     assert profile.format_report(rep).splitlines()[1].startswith("WARNING")
+
+
+def test_idle_gaps_match_the_complement_of_the_kernel_intervals():
+    """The device's idle time in the profiled span: overlapping kernels on two streams count once; checked
+    against a boolean timeline of 1 ns cells built with numpy."""
+    rng = np.random.default_rng(0)
+    starts = np.sort(rng.integers(0, 20_000, 60)).astype(float)
+    durs = rng.integers(1, 400, 60).astype(float)
+    events = [(f"k{i}", f"op{i}", d, s) for i, (s, d) in enumerate(zip(starts, durs))]
+    rng.shuffle(events)  # two streams interleave in the trace: order must not matter
+    tl = profile.idle_gaps(events, calls=2, top=3)
+    lo, hi = int(starts.min()), int((starts + durs).max())
+    busy = np.zeros(hi - lo, bool)
+    for s, d in zip(starts, durs):
+        busy[int(s) - lo:int(s + d) - lo] = True
+    assert np.isclose(tl["span_ms"], (hi - lo) / 1e6 / 2)
+    assert np.isclose(tl["idle_ms"], (~busy).sum() / 1e6 / 2)
+    # the longest gap: the longest run of idle cells, and the instructions on either side of it
+    idle = np.flatnonzero(np.diff(np.concatenate([[0], (~busy).astype(int), [0]])))
+    first, stop = idle[0::2], idle[1::2]  # idle runs [first, stop) in cells
+    i = int(np.argmax(stop - first))
+    g = tl["gaps"][0]
+    assert np.isclose(g["us"], (stop[i] - first[i]) / 1e3)
+    assert g["before"] in {e[1] for e in events if e[3] == lo + stop[i]}
+    assert g["after"] in {e[1] for e in events if e[3] + e[2] == lo + first[i]}
+    assert len(tl["gaps"]) == 3 and tl["gaps"][0]["us"] >= tl["gaps"][1]["us"] >= tl["gaps"][2]["us"]
+    assert profile.idle_gaps([], calls=1)["idle_ms"] == 0.0
 
 
 def test_variant_overrides_reach_nested_model_keys():

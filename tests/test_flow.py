@@ -19,6 +19,29 @@ def test_tau_is_beta_1p5_1():
     assert abs((tau < 0.5).mean() - 0.5 ** 1.5) < 1e-2
 
 
+@pytest.mark.parametrize("a,b", [(1.5, 1.0), (1.0, 1.5), (1.0, 1.0), (2.0, 3.0)])
+def test_tau_follows_the_beta_cdf_and_the_closed_forms_have_no_loop(a, b):
+    """Every branch of sample_tau against the Beta(a, b) CDF (float64 quadrature of the density): the
+    Kolmogorov-Smirnov distance of 20,000 draws stays below its 0.1% critical value (1.95 / sqrt(n)). With a or
+    b = 1 the sampler lowers for a GPU without a while loop (jax.random.beta's rejection loop waits for the host
+    at every trip there)."""
+    from jax import export
+    from math import lgamma
+
+    n = 20_000
+    tau = np.sort(np.asarray(flow.sample_tau(jax.random.PRNGKey(3), (n,), a, b), np.float64))
+    grid = np.linspace(0.0, 1.0, 200_001)
+    x = 0.5 * (grid[1:] + grid[:-1])
+    dens = np.exp((a - 1) * np.log(x) + (b - 1) * np.log1p(-x) + lgamma(a + b) - lgamma(a) - lgamma(b))
+    cdf = np.interp(tau, grid, np.concatenate([[0.0], np.cumsum(dens) * (grid[1] - grid[0])]))
+    emp_hi, emp_lo = np.arange(1, n + 1) / n, np.arange(n) / n
+    ks = max(np.max(emp_hi - cdf), np.max(cdf - emp_lo))
+    assert ks < 1.95 / np.sqrt(n), (a, b, ks)
+    lowered = export.export(jax.jit(lambda k: flow.sample_tau(k, (8,), a, b)), platforms=["cuda"])(
+        jax.random.PRNGKey(0)).mlir_module()
+    assert ("stablehlo.while" in lowered) == (a != 1.0 and b != 1.0)
+
+
 def test_exact_velocity_has_zero_loss():
     # For a point-mass target A^1 = a, the true field is v(x, tau) = (a - x) / (1 - tau): the paper's convention
     # A^tau = (1 - tau) A^0 + tau A^1 with target A^1 - A^0. Any sign/direction mix-up gives a large loss.

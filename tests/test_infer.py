@@ -223,6 +223,26 @@ def test_unrolled_loops_give_the_same_actions(policy):
     np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
+def test_unrolled_infer_lowers_for_a_gpu_without_loops(policy):
+    """With the GPU's unrolled loops the whole `infer` program, lowered for CUDA, holds no while loop (XLA runs
+    one trip by trip from the host, each trip a wait; the normalised step positions' cumulative sum was one
+    until session 51)."""
+    from jax import export
+
+    from coil_jax.policy import inference
+
+    config, params = policy
+    unrolled = config_from_json(config_to_json(config))
+    unrolled.unroll_loops = True
+    bundle = make_bundle(params.model, unrolled, _norm_stats(config))
+    fn = make_infer(unrolled)
+    obs, spec = _inputs(config, N=64, H=4, K=3)
+    o, s, batched = inference.prepare_inputs(unrolled, obs, spec)
+    keys = inference._per_sample_keys(jnp.asarray(jax.random.PRNGKey(0)), o.points.shape[0], batched)
+    lowered = export.export(fn._core, platforms=["cuda"])(bundle, o, s, keys).mlir_module()
+    assert lowered.count("stablehlo.while") == 0
+
+
 def test_relative_action_positions_are_decoded_to_absolute(policy):
     """The same network output decoded with action_positions="relative" is the absolute chunk shifted by
     the current TCP position (raw proprio[8:11]); rotations and gripper are untouched."""

@@ -266,6 +266,19 @@ def test_normalized_positions_and_encodings():
     np.testing.assert_allclose(layers.normalized_step_positions(mask),
                                [[0, 0.5, 1, 0, 0], [0, 0, 1 / 3, 2 / 3, 1]], atol=1e-7)
     np.testing.assert_allclose(layers.absolute_step_positions(mask), [[0, 1, 2, 0, 0], [0, 0, 1, 2, 3]])
+    # random masks up to the largest spec against numpy's cumulative sum, and no loop in the program for a GPU
+    # (jnp.cumsum lowers to a while loop there, which splits a step's CUDA graph)
+    from jax import export
+
+    big = np.random.default_rng(0).random((16, 64)) < 0.6
+    idx = np.cumsum(big, -1) - 1.0
+    np.testing.assert_array_equal(layers.absolute_step_positions(jnp.asarray(big)), np.where(big, idx, 0.0))
+    n = big.sum(-1, keepdims=True)
+    np.testing.assert_allclose(layers.normalized_step_positions(jnp.asarray(big)),
+                               np.where(big, idx / np.maximum(n - 1, 1), 0.0), atol=1e-7)
+    lowered = export.export(jax.jit(layers.normalized_step_positions), platforms=["cuda"])(
+        jax.ShapeDtypeStruct((2, 64), jnp.bool_)).mlir_module()
+    assert "stablehlo.while" not in lowered
     # float64 reference: the sinusoidal encoding against numpy.
     with jax.enable_x64(True):
         s = jnp.asarray(np.linspace(0.0, 1.0, 33), jnp.float64)

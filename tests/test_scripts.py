@@ -44,6 +44,21 @@ def test_the_default_spec_range_adds_no_maxima(tmp_path):
     assert len(train) == 1 and "h_max" not in train[0] and "k_max" not in train[0]
 
 
+def test_the_default_training_config_is_the_short_recipe_with_its_own_schedule(tmp_path):
+    """TCFG defaults to train_gpu_short.py, whose schedule (steps, warm-up, checkpoints) is left to the config
+    unless STEPS / WU / CE name one; another config file is passed on as given."""
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    proc, train = _run(tmp_path / "a")
+    args = train[0].split()
+    assert "--config=experiments/configs/train_gpu_short.py" in args
+    assert not any(a.startswith(("--config.num_steps", "--config.optim.warmup_steps", "--config.checkpoint_every"))
+                   for a in args)
+    proc, train = _run(tmp_path / "b", TCFG="experiments/configs/train_gpu.py", STEPS="4000", WU="300", CE="2500")
+    args = train[0].split()
+    assert "--config=experiments/configs/train_gpu.py" in args
+    assert {"--config.num_steps=4000", "--config.optim.warmup_steps=300", "--config.checkpoint_every=2500"} <= set(args)
+
+
 @pytest.mark.parametrize("bad", ["16", "16x", "x12", "16 x 12", "a6x12"])
 def test_a_malformed_spec_max_stops_before_anything_runs(tmp_path, bad):
     proc, train = _run(tmp_path, SPEC_MAX=bad)
@@ -52,13 +67,16 @@ def test_a_malformed_spec_max_stops_before_anything_runs(tmp_path, bad):
     assert train == [] and not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("spec_max, gr, expected", [
-    ("32x32", None, "dense_real"),   # the whole range: the script's Dense default
-    ("16x12", None, "medium"),       # Dense would be refused by the evaluator: Medium instead
-    ("16x12", "sparse", "sparse"),   # a granularity the user names is kept
+@pytest.mark.parametrize("spec_max, tcfg, gr, expected", [
+    ("32x32", None, None, "dense_real"),   # the whole range: the script's Dense default
+    ("16x12", None, None, "medium"),       # Dense would be refused by the evaluator: Medium instead
+    ("16x12", None, "sparse", "sparse"),   # a granularity the user names is kept
+    (None, None, None, "medium"),          # the short recipe's own range, 16 x 12
+    (None, "experiments/configs/train_gpu.py", None, "dense_real"),  # the full GPU preset's, 32 x 32
 ])
-def test_the_evaluation_granularity_follows_the_spec_range(tmp_path, spec_max, gr, expected):
-    env = {"SPEC_MAX": spec_max, "STAGES": "eval", **({"GR": gr} if gr else {})}
+def test_the_evaluation_granularity_follows_the_spec_range(tmp_path, spec_max, tcfg, gr, expected):
+    env = {"STAGES": "eval", **({"SPEC_MAX": spec_max} if spec_max else {}), **({"TCFG": tcfg} if tcfg else {}),
+           **({"GR": gr} if gr else {})}
     proc, calls = _run(tmp_path, **env)
     assert proc.returncode == 0, proc.stderr
     assert len(calls) == 1 and "experiments.evaluate" in calls[0]

@@ -22,7 +22,7 @@ import pytest
 
 from coil_jax.data.dataset import Dataset, ShardedArray
 from coil_jax.data.synthetic import GRASP_HEIGHT, make_synthetic_dataset
-from coil_jax.train import augment, checkpoints, loop, normalize, optim, validate
+from coil_jax.train import augment, checkpoints, loop, normalize, optim, sharding, validate
 from coil_jax.train.sampler import Sampler
 from franka_scene import assets
 
@@ -409,6 +409,55 @@ def test_every_ablation_variant_of_the_gpu_preset_has_valid_size_buckets():
     for v in ablate.PAPER:
         aug = ablate.variant_config(train_gpu.get_config(), v).augment
         assert len(augment.size_buckets(aug)) == (1 if v == "no_flow_randomization" else 4), v
+
+
+def test_short_gpu_config_is_the_pipeline_recipe_in_one_padded_program():
+    """train_gpu_short.py: the device pipeline's recipe; one compiled step, specs the evaluator's Sparse and
+    Medium fit, a model config that validates and a trained range the model takes."""
+    from coil_jax.eval.specs import GRANULARITIES
+    from coil_jax.policy.config import check_spec_size, validate
+    from coil_jax.train.loop import resolve_config
+    from experiments.configs import train_gpu, train_gpu_short
+
+    c, base = train_gpu_short.get_config(), train_gpu.get_config()
+    assert len(augment.size_buckets(c.augment)) == 1 and not c.precompile
+    assert (c.augment.h_max, c.augment.k_max) == (16, 12) and c.per_device_batch_size == 512
+    assert c.model.embed_dim == base.model.embed_dim and c.model.dtype == "bfloat16"
+    validate(c.model)
+    c.augment.workspace_lo, c.augment.workspace_hi = (0.0, -0.5, 0.0), (1.0, 0.5, 0.6)
+    r = resolve_config(c, {})
+    assert (r.model.trained_h_max, r.model.trained_k_max) == (16, 12)
+    # the evaluator's Sparse (5 x 5) and Medium (8 keypoints x 12 steps) fit the trained range; Dense does not
+    for name in ("sparse", "medium"):
+        k, h = GRANULARITIES[name]
+        check_spec_size(r.model, h, k, name)
+    with pytest.raises(ValueError, match="trained on"):
+        check_spec_size(r.model, *GRANULARITIES["dense"][::-1], "dense")
+
+
+@pytest.mark.parametrize("tau_beta", [(1.5, 1.0), (1.0, 1.5)])
+def test_train_step_lowers_for_a_gpu_without_loops(tau_beta):
+    """On a GPU XLA runs a while loop trip by trip from the host, outside the step's CUDA graph: an H100 ran
+    the short GPU config's step 11% faster with loops captured too (session 51). The step, lowered for CUDA
+    with the GPU's unrolled loops, holds none: no cumulative sum, no rejection-sampled flow time."""
+    from jax import export
+
+    from benchmarks.bench_train import identity_norm, random_batch
+    from coil_jax.policy.model import COILPolicy
+
+    c = tiny_config("unused", **{"augment.workspace_lo": (0, -0.5, 0), "augment.workspace_hi": (1, 0.5, 0.6),
+                                 "model.unroll_loops": True, "model.tau_beta_a": tau_beta[0],
+                                 "model.tau_beta_b": tau_beta[1], "augment.h_buckets": (),
+                                 "augment.k_buckets": ()})
+    mesh = sharding.make_mesh()
+    tx = optim.make_optimizer(c)
+    state = jax.eval_shape(lambda: loop.create_train_state(c, c.model, tx, mesh))
+    shapes = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), t)  # noqa: E731
+    batch = shapes(random_batch(np.random.default_rng(0), 2, 48, 6, 16, c.model.action_horizon))
+    step = loop.make_train_step(c, COILPolicy(c.model), tx, mesh)
+    lowered = export.export(step, platforms=["cuda"])(state, batch, shapes(identity_norm()),
+                                                     jax.ShapeDtypeStruct((), jnp.float32)).mlir_module()
+    assert lowered.count("stablehlo.while") == 0
 
 
 def test_training_with_size_buckets_resumes_exactly(data_dir, tmp_path):

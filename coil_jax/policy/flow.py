@@ -12,6 +12,16 @@ from coil_jax.policy.config import unroll_loops
 
 
 def sample_tau(rng, shape, a: float = 1.5, b: float = 1.0):
+    """tau ~ Beta(a, b) [shape] float32.
+
+    With a or b equal to 1 (the paper's Beta(1.5, 1), pi0's Beta(1, 1.5)) by inverting the CDF, u^(1/a) or
+    1 - (1 - u)^(1/b): jax.random.beta samples gammas by rejection, a while loop that on a GPU waits for the
+    host at every trip and splits the train step's CUDA graph. Other (a, b) take jax.random.beta.
+    """
+    a, b = float(a), float(b)
+    if a == 1.0 or b == 1.0:
+        u = jax.random.uniform(rng, shape, jnp.float32)
+        return u ** (1.0 / a) if b == 1.0 else 1.0 - (1.0 - u) ** (1.0 / b)
     return jax.random.beta(rng, a, b, shape, dtype=jnp.float32)
 
 

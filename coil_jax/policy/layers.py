@@ -19,21 +19,29 @@ def mish(x):
     return x * jnp.tanh(nn.softplus(x))
 
 
+def _valid_index(step_mask):
+    """Index of each step among the valid ones: [B, H] bool -> [B, H] float32 (exact: sums of 0 / 1).
+
+    A log-depth associative scan, not jnp.cumsum: on a GPU XLA runs cumsum as a while loop, whose every trip
+    waits for the host and splits the step's CUDA graph (session 51: loops cost an H100 ~11% of a train step).
+    """
+    return jax.lax.associative_scan(jnp.add, step_mask.astype(jnp.float32), axis=-1) - 1.0
+
+
 def normalized_step_positions(step_mask):
     """Step j of H valid steps -> j / (H - 1) in [0, 1].
 
     step_mask: [B, H] bool (valid steps need not be a prefix). Returns [B, H] float32; padded steps get 0.
     """
     m = step_mask.astype(jnp.float32)
-    j = jnp.cumsum(m, axis=-1) - 1.0  # index among valid steps
+    j = _valid_index(step_mask)
     n = jnp.sum(m, axis=-1, keepdims=True)
     return jnp.where(step_mask, j / jnp.maximum(n - 1.0, 1.0), 0.0)
 
 
 def absolute_step_positions(step_mask):
     """Ablation "absolute": the raw integer index j of each valid step. [B, H] -> [B, H] float32."""
-    m = step_mask.astype(jnp.float32)
-    return jnp.where(step_mask, jnp.cumsum(m, axis=-1) - 1.0, 0.0)
+    return jnp.where(step_mask, _valid_index(step_mask), 0.0)
 
 
 def nerf_encoding(s, num_freqs: int):
