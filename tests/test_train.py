@@ -437,9 +437,9 @@ def test_short_gpu_config_is_the_pipeline_recipe_in_one_padded_program():
 
 @pytest.mark.parametrize("tau_beta", [(1.5, 1.0), (1.0, 1.5)])
 def test_train_step_lowers_for_a_gpu_without_loops(tau_beta):
-    """On a GPU XLA runs a while loop trip by trip from the host, outside the step's CUDA graph: an H100 ran
-    the short GPU config's step 11% faster with loops captured too (session 51). The step, lowered for CUDA
-    with the GPU's unrolled loops, holds none: no cumulative sum, no rejection-sampled flow time."""
+    """On a GPU XLA runs a while loop trip by trip from the host, outside the step's CUDA graph: on an H100 the
+    short GPU config's step without its three loops ran 1.27x the samples/s (session 51). The step, lowered for
+    CUDA with the GPU's unrolled loops, holds none: no cumulative sum, no rejection-sampled flow time."""
     from jax import export
 
     from benchmarks.bench_train import identity_norm, random_batch

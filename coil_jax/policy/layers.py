@@ -23,7 +23,8 @@ def _valid_index(step_mask):
     """Index of each step among the valid ones: [B, H] bool -> [B, H] float32 (exact: sums of 0 / 1).
 
     A log-depth associative scan, not jnp.cumsum: on a GPU XLA runs cumsum as a while loop, whose every trip
-    waits for the host and splits the step's CUDA graph (session 51: loops cost an H100 ~11% of a train step).
+    waits for the host and splits the step's CUDA graph (session 51, an H100: the train step without its loops ran
+    1.27x the samples/s).
     """
     return jax.lax.associative_scan(jnp.add, step_mask.astype(jnp.float32), axis=-1) - 1.0
 
