@@ -125,7 +125,7 @@ def _device_events(xspace_path: str):
     return events
 
 
-def idle_gaps(events, calls: int, top: int = 10, min_gap_ns: float = 0.0) -> dict:
+def idle_gaps(events, calls: int, top: int = 10) -> dict:
     """Where the device waits: events (name, hlo_op, duration_ns, start_ns) of `calls` calls -> the timeline's
     span from the first kernel's start to the last one's end, the time no kernel ran in it (on any stream:
     the complement of the union of the kernels' intervals), both per call, and the `top` longest idle gaps
@@ -140,8 +140,7 @@ def idle_gaps(events, calls: int, top: int = 10, min_gap_ns: float = 0.0) -> dic
         if start > end:
             g = start - end
             idle += g
-            if g >= min_gap_ns:
-                gaps.append((g, last, op))
+            gaps.append((g, last, op))
         if stop > end:
             end, last = stop, op
     span = end - ev[0][0]
