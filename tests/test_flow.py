@@ -171,9 +171,9 @@ def _primitives(jaxpr):
     return names
 
 
-def test_sampler_runs_encoder_once_and_head_per_step(tiny, monkeypatch):
+def test_sampler_runs_encoder_and_head_conditioning_once_and_convolutions_per_step(tiny, monkeypatch):
     config, model, params, (obs, spec, _) = tiny
-    calls = {"encode": 0, "velocity": 0}
+    calls = {"encode": 0, "head_conditioning": 0, "velocity_from_conditioning": 0, "velocity": 0}
     for name in calls:
         orig = getattr(COILPolicy, name)
 
@@ -184,7 +184,8 @@ def test_sampler_runs_encoder_once_and_head_per_step(tiny, monkeypatch):
         monkeypatch.setattr(COILPolicy, name, counted)
     jaxpr = jax.make_jaxpr(lambda p, o, s, r: flow.sample(model, p, o, s, r, num_steps=16))(
         params, obs, spec, jax.random.PRNGKey(0)).jaxpr
-    assert calls == {"encode": 1, "velocity": 1}  # one trace each: encode outside, the head in the loop body
+    # One trace each: encode and the head's conditioning of all 16 steps outside, its convolutions in the loop body.
+    assert calls == {"encode": 1, "head_conditioning": 1, "velocity_from_conditioning": 1, "velocity": 0}
     # The Euler loop is the top-level loop whose body holds the UNet's convolutions (matmuls: unet.Conv1d);
     # the encoder (kNN top_k, the FPS loop, attention softmax) must not be inside it.
     inner = lambda e: [n for sub in jax.extend.core.jaxprs_in_params(e.params) for n in _primitives(sub)]  # noqa: E731
@@ -192,5 +193,27 @@ def test_sampler_runs_encoder_once_and_head_per_step(tiny, monkeypatch):
     assert len(euler) == 1
     body = inner(euler[0])
     assert "top_k" not in body and "while" not in body and "scan" not in body and "reduce_max" not in body
+    # One matmul per convolution (3D kernels) and none of the Dense layers (time MLP, FiLM: 2D kernels).
+    head = jax.tree.leaves(params["params"]["head"])
+    assert body.count("dot_general") == sum(w.ndim == 3 for w in head)
     outside = [n for e in jaxpr.eqns if e is not euler[0] for n in [e.primitive.name] + inner(e)]
     assert outside.count("top_k") == 1  # the encoder ran once, before the loop
+
+
+@pytest.mark.parametrize("unroll", [False, True])
+def test_sampler_matches_an_euler_loop_over_the_velocity(tiny, unroll):
+    """sample_from_noise (films of all steps in one pass, then the loop) equals x += dt velocity(cond, x, i dt)
+    stepped here, rolled or unrolled."""
+    config, _, params, (obs, spec, _) = tiny
+    c = config.copy_and_resolve_references()
+    c.unroll_loops = unroll
+    model = COILPolicy(c)
+    n, B = 4, obs.points.shape[0]
+    x0 = jax.random.normal(jax.random.PRNGKey(6), (B, c.action_horizon, c.action_dim))
+    got = jax.jit(lambda p, o, s, x: flow.sample_from_noise(model, p, o, s, x, n))(params, obs, spec, x0)
+    cond = model.apply(params, obs, spec, method="encode")
+    velocity = jax.jit(lambda x, tau: model.apply(params, cond, x, tau, method="velocity"))
+    x = np.asarray(x0)
+    for i in range(n):
+        x = x + (1.0 / n) * np.asarray(velocity(jnp.asarray(x), jnp.full((B,), i / n, jnp.float32)))
+    np.testing.assert_allclose(np.asarray(got), x, rtol=1e-5, atol=1e-5)

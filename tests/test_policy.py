@@ -194,6 +194,60 @@ def test_bad_batch_shapes_raise(setup):
         model.apply(params, cond, x[:, :4], tau, method="velocity")
     with pytest.raises(ValueError, match="tau"):
         model.apply(params, cond, x, tau[:1], method="velocity")
+    with pytest.raises(ValueError, match="tau"):
+        model.apply(params, cond, tau[:1], method="head_conditioning")
+    with pytest.raises(ValueError, match="noisy_actions"):
+        model.apply(params, {"a": cond}, x[:1], method="velocity_from_conditioning")
+    with pytest.raises(ValueError, match="films"):
+        model.apply(params, {"a": cond, "b": cond[:1]}, x, method="velocity_from_conditioning")
+
+
+def test_head_is_denoise_of_conditioning():
+    """The head's two phases compose to its __call__, in the UNet and through COILPolicy's methods."""
+    from coil_jax.policy.unet import ConditionalUnet1D
+
+    config = model_config("tiny")
+    obs, spec, _ = example_batch(config, B=2, N=64, H=4, K=3)
+    params = init_params(config, jax.random.PRNGKey(0), (obs, spec))
+    model = COILPolicy(config)
+    x, tau = _noise_tau(jax.random.PRNGKey(2))
+    cond = jax.random.normal(jax.random.PRNGKey(3), (2, 3 * config.embed_dim))
+    whole, split = jax.jit(lambda p: (
+        model.apply(p, cond, x, tau, method="velocity"),
+        model.apply(p, model.apply(p, cond, tau, method="head_conditioning"), x,
+                    method="velocity_from_conditioning")))(params)
+    np.testing.assert_allclose(split, whole, rtol=1e-6, atol=1e-6)
+    head = ConditionalUnet1D(config.action_dim, tuple(config.unet_down_dims), config.unet_kernel_size,
+                             config.unet_n_groups, config.time_embed_dim)
+    hp = {"params": params["params"]["head"]}
+    films = head.apply(hp, tau, cond, method="conditioning")
+    np.testing.assert_allclose(jax.jit(head.apply)(hp, x, tau, cond), whole, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(head.apply(hp, x, films, method="denoise"), whole, rtol=1e-6, atol=1e-6)
+
+
+def test_head_parameter_names_and_shapes_follow_down_dims():
+    """Checkpoints address the head's parameters by these paths: per level i the blocks down{i}_res0/1, pool and
+    upsample between levels, up{i}_res0/1 on the way back; a residual 1x1 conv exactly where the width changes."""
+    from coil_jax.policy.unet import ConditionalUnet1D
+
+    dims, A, C, E, k = (8, 16, 32), 3, 5, 8, 3
+    head = ConditionalUnet1D(A, dims, k, n_groups=2, time_embed_dim=E)
+    p = jax.jit(head.init)(jax.random.PRNGKey(0), jnp.zeros((1, 8, A)), jnp.zeros((1,)), jnp.zeros((1, C)))["params"]
+    n = len(dims)
+    blocks = {}  # residual block -> (input width, output width)
+    for i, f in enumerate(dims):
+        blocks[f"down{i}_res0"], blocks[f"down{i}_res1"] = ((A if i == 0 else dims[i - 1]), f), (f, f)
+    blocks["mid_res0"] = blocks["mid_res1"] = (dims[-1], dims[-1])
+    for i in range(n - 1):
+        blocks[f"up{i}_res0"], blocks[f"up{i}_res1"] = (dims[i + 1] + dims[i], dims[i]), (dims[i], dims[i])
+    others = {"time_fc0", "time_fc1", "final_block", "final_conv"}
+    others |= {f"{kind}{i}_{what}" for i in range(n - 1) for kind, what in (("down", "pool"), ("up", "upsample"))}
+    assert set(p) == set(blocks) | others
+    for name, (w, f) in blocks.items():
+        assert set(p[name]) == {"block0", "film", "block1"} | ({"residual"} if w != f else set()), name
+        assert p[name]["block0"]["conv"]["kernel"].shape == (k, w, f), name
+        assert p[name]["film"]["kernel"].shape == (E + C, 2 * f), name
+    assert p["time_fc0"]["kernel"].shape == (E, 4 * E) and p["final_conv"]["kernel"].shape == (1, dims[0], A)
 
 
 def test_bfloat16_compute_keeps_float32_params():

@@ -3,7 +3,8 @@
     A^tau = (1 - tau) A^0 + tau A^1,   A^0 ~ N(0, I),   target velocity A^1 - A^0,   tau ~ Beta(1.5, 1.0).
 
 Sampling integrates dA/dtau = v(A, tau) with Euler steps of 1/num_steps from tau = 0 to 1. The encoder
-(transformer) runs once per call; only the head runs inside the loop.
+(transformer) and the head's conditioning on (tau, cond) run once per call; only the head's convolutions run
+inside the loop.
 """
 import jax
 import jax.numpy as jnp
@@ -50,18 +51,26 @@ def flow_matching_loss(velocity_fn, actions, rng, action_mask=None, tau_beta=(1.
     return loss, {"tau_mean": jnp.mean(tau), "target_sq": jnp.mean(target ** 2)}
 
 
-def euler_integrate(velocity_fn, x0, num_steps: int, unroll: bool = False):
+def euler_times(num_steps: int, dtype=jnp.float32):
+    """The Euler steps' flow times tau_i = i / num_steps, i < num_steps: [num_steps] of dtype."""
+    return jnp.arange(num_steps, dtype=dtype) * (1.0 / num_steps)
+
+
+def euler_integrate(velocity_fn, x0, num_steps: int, unroll: bool = False, per_step=None):
     """x(1) from x(0) = x0 by Euler steps: x += dt v(x, tau), tau = i dt, dt = 1/num_steps.
 
     velocity_fn(x [B, ...], tau [B]) -> [B, ...]. Works in x0's dtype (float64 when x64 is enabled).
     unroll: one straight-line program instead of a loop (same result; lets XLA fuse across steps).
+    per_step: a pytree of arrays with a leading [num_steps] axis, computed before the loop (e.g. what the
+    velocity needs of tau_i, `euler_times`); then velocity_fn(x, tau, leaf[i] of each leaf) at step i.
     """
     dt = 1.0 / num_steps
     B = x0.shape[0]
+    steps = (euler_times(num_steps, x0.dtype), () if per_step is None else (per_step,))
 
     def body(i, x):
-        tau = jnp.full((B,), i * dt, x.dtype)
-        return x + dt * velocity_fn(x, tau).astype(x.dtype)
+        tau_i, extra = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), steps)
+        return x + dt * velocity_fn(x, jnp.full((B,), tau_i, x.dtype), *extra).astype(x.dtype)
 
     return jax.lax.fori_loop(0, num_steps, body, x0, unroll=bool(unroll))
 
@@ -86,8 +95,17 @@ def sample(model, params, obs, spec, rng, num_steps: int | None = None):
 
 
 def sample_from_noise(model, params, obs, spec, x0, num_steps: int | None = None):
-    """As `sample`, from given A^0 = x0 [B, Ta, A] (lets `infer` draw per-sample noise)."""
+    """As `sample`, from given A^0 = x0 [B, Ta, A] (lets `infer` draw per-sample noise).
+
+    The head's conditioning (flow-time MLP, FiLM) of all num_steps flow times runs before the loop as one
+    batched pass of [num_steps * B] rows; the loop runs only the head's convolutions (at batch 1 on a GPU the
+    head is bound by its number of kernels, and those layers would otherwise run at every step).
+    """
     num_steps = model.config.num_sampling_steps if num_steps is None else num_steps
     cond = model.apply(params, obs, spec, False, method="encode")
-    return euler_integrate(lambda x, tau: model.apply(params, cond, x, tau, method="velocity"), x0, num_steps,
-                           unroll_loops(model.config))
+    B = cond.shape[0]
+    taus = jnp.repeat(euler_times(num_steps, x0.dtype), B)  # row s * B + b: step s, sample b
+    films = model.apply(params, jnp.tile(cond, (num_steps, 1)), taus, method="head_conditioning")
+    films = jax.tree.map(lambda a: a.reshape((num_steps, B) + a.shape[1:]), films)
+    return euler_integrate(lambda x, tau, f: model.apply(params, f, x, method="velocity_from_conditioning"), x0,
+                           num_steps, unroll_loops(model.config), per_step=films)

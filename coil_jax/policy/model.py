@@ -85,7 +85,8 @@ def _keypoint_centroid(keypoints, targets, step_mask, kp_mask, mode: str):
 
 
 class COILPolicy(nn.Module):
-    """COIL policy. encode(obs, spec, train) -> cond [B, C]; velocity(cond, A^tau [B,Ta,A], tau [B]) -> [B,Ta,A]."""
+    """COIL policy. encode(obs, spec, train) -> cond [B, C]; velocity(cond, A^tau [B,Ta,A], tau [B]) -> [B,Ta,A]
+    (= velocity_from_conditioning(head_conditioning(cond, tau), A^tau): the head's two phases)."""
     config: ml_collections.ConfigDict
 
     def setup(self):
@@ -195,15 +196,35 @@ class COILPolicy(nn.Module):
         prop = self.proprio_encoder(obs.proprio.astype(_dtype(c))).astype(jnp.float32)
         return jnp.concatenate(pooled + [prop], axis=-1)
 
+    def _check_head_inputs(self, B, noisy_actions=None, tau=None):
+        c = self.config
+        expected = (B, c.action_horizon, c.action_dim)
+        if noisy_actions is not None and noisy_actions.shape != expected:
+            raise ValueError(f"noisy_actions: expected shape [B, Ta, A] = {expected}, got {noisy_actions.shape}")
+        if tau is not None and tau.shape != (B,):
+            raise ValueError(f"tau: expected shape [B] = ({B},), got {tau.shape}")
+
     def velocity(self, cond, noisy_actions, tau):
         """cond [B, C], noisy_actions A^tau [B, Ta, A], tau [B] -> predicted velocity [B, Ta, A] float32."""
-        c = self.config
-        expected = (cond.shape[0], c.action_horizon, c.action_dim)
-        if noisy_actions.shape != expected:
-            raise ValueError(f"noisy_actions: expected shape [B, Ta, A] = {expected}, got {noisy_actions.shape}")
-        if tau.shape != (cond.shape[0],):
-            raise ValueError(f"tau: expected shape [B] = ({cond.shape[0]},), got {tau.shape}")
+        self._check_head_inputs(cond.shape[0], noisy_actions, tau)
         return self.head(noisy_actions, tau, cond)
+
+    def head_conditioning(self, cond, tau):
+        """cond [B, C], tau [B] -> films: the head's FiLM scales and biases at (tau, cond), a dict of [B, 2F] arrays.
+
+        velocity_from_conditioning(head_conditioning(cond, tau), A^tau) == velocity(cond, A^tau, tau); the split
+        lets a sampler compute the films of all its steps in one batched pass.
+        """
+        self._check_head_inputs(cond.shape[0], tau=tau)
+        return self.head.conditioning(tau, cond)
+
+    def velocity_from_conditioning(self, films, noisy_actions):
+        """films (`head_conditioning`, batch B), noisy_actions A^tau [B, Ta, A] -> velocity [B, Ta, A] float32."""
+        sizes = {x.shape[0] for x in jax.tree.leaves(films)}
+        if len(sizes) != 1:
+            raise ValueError(f"films: expected one batch size B over its arrays, got {sorted(sizes)}")
+        self._check_head_inputs(sizes.pop(), noisy_actions)
+        return self.head.denoise(noisy_actions, films)
 
     def __call__(self, obs, spec, noisy_actions, tau, train: bool = False):
         return self.velocity(self.encode(obs, spec, train), noisy_actions, tau)

@@ -2,7 +2,11 @@
 
 Layout is feature-last: x [B, T, C]. Every residual block is Conv1d-GroupNorm-Mish x2 with FiLM
 (per-channel scale and bias) from the global condition = [flow-time embedding, policy condition].
+The head runs in two phases, `ConditionalUnet1D.conditioning` (all that depends on the condition only: the
+flow-time MLP, the FiLM Dense layers) and `.denoise` (the convolutions), so that a sampler runs the first once
+for all its Euler steps.
 """
+import functools
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -79,27 +83,47 @@ class Conv1dBlock(nn.Module):
 
 
 class ConditionalResidualBlock1D(nn.Module):
+    """Conv1dBlock -> FiLM (per-channel scale and bias of the global condition) -> Conv1dBlock, plus the input
+    (through a 1x1 conv where the width changes). Two phases: modulation(g [B, Dc]) -> film [B, 2 * features]
+    depends on the condition only (a sampler computes it once for all its steps); __call__(x [B, T, Cin], film)
+    -> [B, T, features]."""
     features: int
     kernel_size: int
     n_groups: int
     dtype: Dtype = jnp.float32
     conv_impl: str = "matmul"
 
-    @nn.compact
-    def __call__(self, x, cond):
-        """x: [B, T, Cin], cond: [B, Dc] -> [B, T, features]."""
-        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl, name="block0")(x)
-        film = nn.Dense(2 * self.features, dtype=self.dtype, name="film")(mish(cond))
+    def setup(self):
+        conv_block = lambda: Conv1dBlock(  # noqa: E731
+            self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl)
+        self.block0 = conv_block()
+        self.film = nn.Dense(2 * self.features, dtype=self.dtype)
+        self.block1 = conv_block()
+        # Called only where Cin != features; an uncalled submodule gets no parameters.
+        self.residual = Conv1d(self.features, 1, dtype=self.dtype, impl=self.conv_impl)
+
+    def modulation(self, g):
+        """g: [B, Dc] -> [B, 2 * features] (scale, bias)."""
+        return self.film(mish(g))
+
+    def __call__(self, x, film):
+        """x: [B, T, Cin], film: [B, 2 * features] (`modulation`) -> [B, T, features]."""
+        h = self.block0(x)
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
-        h = scale * h + bias
-        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl, name="block1")(h)
-        res = x if x.shape[-1] == self.features else Conv1d(
-            self.features, 1, dtype=self.dtype, impl=self.conv_impl, name="residual")(x)
+        h = self.block1(scale * h + bias)
+        res = x if x.shape[-1] == self.features else self.residual(x)
         return h + res
 
 
 class ConditionalUnet1D(nn.Module):
-    """Velocity of an action chunk. __call__(x [B, T, A], tau [B], cond [B, C]) -> [B, T, A] (float32)."""
+    """Velocity of an action chunk. __call__(x [B, T, A], tau [B], cond [B, C]) -> [B, T, A] (float32)
+    = denoise(x, conditioning(tau, cond)).
+
+    conditioning(tau, cond) -> films, {residual block name: [B, 2F]}: the flow-time MLP and every block's FiLM
+    Dense, all of what depends on (tau, cond) only, so a sampler runs it once for all its Euler steps;
+    denoise(x, films) -> [B, T, A] float32: the convolution path. Submodule names (time_fc0, down0_res0,
+    down0_pool, mid_res0, up0_upsample, final_block, final_conv, ...) are the parameter paths.
+    """
     out_dim: int
     down_dims: Sequence[int] = (256, 512, 1024)
     kernel_size: int = 5
@@ -108,38 +132,53 @@ class ConditionalUnet1D(nn.Module):
     dtype: Dtype = jnp.float32
     conv_impl: str = "matmul"
 
-    @nn.compact
-    def __call__(self, x, tau, cond):
-        t = time_embedding(tau, self.time_embed_dim)
-        t = nn.Dense(4 * self.time_embed_dim, dtype=self.dtype, name="time_fc0")(t)
-        t = nn.Dense(self.time_embed_dim, dtype=self.dtype, name="time_fc1")(mish(t))
-        g = jnp.concatenate([t, cond.astype(t.dtype)], axis=-1)
+    def _res_blocks(self):
+        """(name, features) of the residual blocks, in the order denoise runs them."""
+        n, mid = len(self.down_dims), self.down_dims[-1]
+        down = [(f"down{i}_res{j}", f) for i, f in enumerate(self.down_dims) for j in (0, 1)]
+        up = [(f"up{i}_res{j}", self.down_dims[i]) for i in reversed(range(n - 1)) for j in (0, 1)]
+        return down + [("mid_res0", mid), ("mid_res1", mid)] + up
 
-        block = lambda f, name: ConditionalResidualBlock1D(  # noqa: E731
-            f, self.kernel_size, self.n_groups, self.dtype, self.conv_impl, name=name)
+    def setup(self):
+        self.time_fc0 = nn.Dense(4 * self.time_embed_dim, dtype=self.dtype)
+        self.time_fc1 = nn.Dense(self.time_embed_dim, dtype=self.dtype)
+        # setattr: setup names a submodule after its attribute, and these names are computed.
+        for name, f in self._res_blocks():
+            setattr(self, name, ConditionalResidualBlock1D(f, self.kernel_size, self.n_groups, self.dtype,
+                                                           self.conv_impl))
+        conv = functools.partial(Conv1d, dtype=self.dtype, impl=self.conv_impl)
+        for i, f in enumerate(self.down_dims[:-1]):
+            setattr(self, f"down{i}_pool", conv(f, 3, strides=2, padding=(1, 1)))  # stride 2 halves T
+            # Back to the resolution of level i (= nn.ConvTranspose(.., (4,), strides=(2,), padding="SAME")).
+            setattr(self, f"up{i}_upsample", conv(self.down_dims[i + 1], 4, padding=(2, 2), input_dilation=2))
+        self.final_block = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype,
+                                       self.conv_impl)
+        self.final_conv = conv(self.out_dim, 1)
+
+    def conditioning(self, tau, cond):
+        """tau [B], cond [B, C] -> {residual block name: FiLM [B, 2F]}."""
+        t = time_embedding(tau, self.time_embed_dim)
+        t = self.time_fc1(mish(self.time_fc0(t)))
+        g = jnp.concatenate([t, cond.astype(t.dtype)], axis=-1)
+        return {name: getattr(self, name).modulation(g) for name, _ in self._res_blocks()}
+
+    def denoise(self, x, films):
+        """x [B, T, A], films (`conditioning`) -> [B, T, A] float32."""
+        block = lambda name, h: getattr(self, name)(h, films[name])  # noqa: E731
         h = x.astype(self.dtype)
         skips = []
         n = len(self.down_dims)
-        for i, f in enumerate(self.down_dims):
-            h = block(f, f"down{i}_res0")(h, g)
-            h = block(f, f"down{i}_res1")(h, g)
+        for i in range(n):
+            h = block(f"down{i}_res1", block(f"down{i}_res0", h))
             skips.append(h)
-            if i < n - 1:  # stride-2 conv halves T
-                h = Conv1d(f, 3, strides=2, padding=(1, 1), dtype=self.dtype, impl=self.conv_impl,
-                           name=f"down{i}_pool")(h)
-        mid = self.down_dims[-1]
-        h = block(mid, "mid_res0")(h, g)
-        h = block(mid, "mid_res1")(h, g)
+            if i < n - 1:
+                h = getattr(self, f"down{i}_pool")(h)
+        h = block("mid_res1", block("mid_res0", h))
         for i in reversed(range(n - 1)):
-            f = self.down_dims[i]
-            # Upsample back to the resolution of level i, then merge its skip
-            # (= nn.ConvTranspose(.., (4,), strides=(2,), padding="SAME")).
-            h = Conv1d(self.down_dims[i + 1], 4, padding=(2, 2), input_dilation=2, dtype=self.dtype,
-                       impl=self.conv_impl, name=f"up{i}_upsample")(h)
-            h = jnp.concatenate([h, skips[i]], axis=-1)
-            h = block(f, f"up{i}_res0")(h, g)
-            h = block(f, f"up{i}_res1")(h, g)
-        h = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, self.conv_impl,
-                        name="final_block")(h)
-        out = Conv1d(self.out_dim, 1, dtype=self.dtype, impl=self.conv_impl, name="final_conv")(h)
+            h = jnp.concatenate([getattr(self, f"up{i}_upsample")(h), skips[i]], axis=-1)  # merge level i's skip
+            h = block(f"up{i}_res1", block(f"up{i}_res0", h))
+        out = self.final_conv(self.final_block(h))
         return out.astype(jnp.float32)
+
+    def __call__(self, x, tau, cond):
+        return self.denoise(x, self.conditioning(tau, cond))
