@@ -14,6 +14,11 @@ rollouts: the policy never sees the episode's length, so a shorter episode is a 
 `--checkpoint=random` evaluates an untrained tiny policy (pipeline smoke test). `--tracker=perfect` replaces
 the simulated tracker's noise with the true keypoint positions (or `--tracker=sigma_visible=0.01,...` sets
 fields of coil_jax.eval.tracker.TrackerConfig); the JSON records the tracker used.
+`--prepare_only` does everything but the policy's rollouts, beside a training run that is still going: it rolls
+out the oracle into <out>/oracle_cache and compiles the closed-loop rollout for the run's architecture (from
+the config.json and norm_stats.json its checkpoint directory holds from the start; weights are not needed) into
+the persistent compilation cache, so the same command without the flag, once a checkpoint exists, neither rolls
+out the oracle nor compiles (scripts/device_pipeline.sh runs it during training).
 """
 from __future__ import annotations
 
@@ -37,6 +42,8 @@ _VIDEO_CAMERA = flags.DEFINE_string("video_camera", "overview", "camera of the v
 _TRACKER = flags.DEFINE_string("tracker", "", tracker_lib.FLAG_HELP)
 _LENGTH = flags.DEFINE_integer("episode_length", 0, "control steps per episode (0: the task's own length, "
                                "coil_jax.eval.tasks.TASK_DEFS); the oracle's specs are unaffected past its plan")
+_PREPARE = flags.DEFINE_bool("prepare_only", False, "roll out the oracle and compile the policy's rollout, then "
+                              "exit (no checkpoint needed yet: the run's config.json and norm_stats.json)")
 _IMPL = flags.DEFINE_enum("impl", "jax", ["jax", "warp"], "physics backend: MJX's JAX code or MuJoCo Warp "
                           "(pip install '.[warp]')")
 
@@ -48,10 +55,17 @@ def random_policy(seed: int = 0, preset: str = "tiny"):
     return make(seed, preset)
 
 
-def load(checkpoint: str, seed: int = 0):
-    from coil_jax.policy.inference import load_policy_or_random
+def load(checkpoint: str, seed: int = 0, architecture_only: bool = False):
+    """The policy to evaluate; with architecture_only, a checkpoint directory with no checkpoint yet (a
+    training run's first minutes) gives its architecture with untrained weights (`--prepare_only`)."""
+    from coil_jax.policy.inference import load_policy_or_random, untrained_policy
 
-    return load_policy_or_random(checkpoint, seed)
+    try:
+        return load_policy_or_random(checkpoint, seed)
+    except FileNotFoundError:
+        if not architecture_only:
+            raise
+        return untrained_policy(checkpoint, seed)
 
 
 def format_table(rows: list[dict], title: str = "") -> str:
@@ -114,7 +128,10 @@ def save_video(path: str, record: dict, env_index: int, fps: float | None = None
 
 
 def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview",
-        tracker="", episode_length=0, impl="jax"):
+        tracker="", episode_length=0, impl="jax", prepare_only=False):
+    """Evaluate; returns the summaries (or, with prepare_only, each granularity's preparation seconds)."""
+    import time
+
     import coil_jax
     from coil_jax.eval import rollout
 
@@ -123,21 +140,35 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
     if int(episode_length) < 0:
         raise ValueError(f"--episode_length: expected an integer >= 1 (control steps) or 0 for the task's own "
                          f"length, got {episode_length}")
-    policy = load(checkpoint, seed)
+    t0 = time.perf_counter()
+    policy = load(checkpoint, seed, architecture_only=prepare_only)
+    t_load = time.perf_counter() - t0
     # the cameras it was trained with
     cfg = rollout.policy_eval_config(policy, tracker=trk, episode_length=int(episode_length) or None, impl=impl)
     print(f"observation: {cfg.camera_width} x {cfg.camera_height} cameras, {cfg.num_points} points, "
           f"ctrl_dt {cfg.ctrl_dt} s ({'from the checkpoint' if policy.config.get('observation') else 'defaults'}); "
           f"tracker {tracker_lib.describe(trk)}")
+    t0 = time.perf_counter()
     ev = rollout.Evaluator(task, cfg)
-    print(f"episodes of {ev.length} control steps ({ev.length * cfg.ctrl_dt:g} s)")
+    print(f"episodes of {ev.length} control steps ({ev.length * cfg.ctrl_dt:g} s); policy loaded in {t_load:.1f} s, "
+          f"evaluator built in {time.perf_counter() - t0:.1f} s")
     os.makedirs(out, exist_ok=True)
+    cache_dir = os.path.join(out, "oracle_cache")
+    if prepare_only:
+        times = []
+        for g in granularities:
+            times.append(rollout.prepare_evaluation(ev, policy, g, episodes, num_envs, seed, cache_dir=cache_dir,
+                                                    policy_id="eval"))
+            print(f"prepared {task} {g}: oracle {times[-1]['oracle']:.1f} s, policy rollout compiled in "
+                  f"{times[-1]['compile']:.1f} s")
+        return times
     rows = []
     for g in granularities:
-        res = rollout.evaluate_policy(ev, policy, g, episodes, num_envs, seed,
-                                      cache_dir=os.path.join(out, "oracle_cache"), policy_id="eval",
-                                      keep_records=bool(videos))
+        res = rollout.evaluate_policy(ev, policy, g, episodes, num_envs, seed, cache_dir=cache_dir,
+                                      policy_id="eval", keep_records=bool(videos))
         s = res["summary"]
+        print(f"{task} {g}: oracle {s['time_s']['oracle']:.1f} s, policy rollouts {s['time_s']['policy']:.1f} s "
+              "(compiling included)")
         rows.append(s)
         with open(os.path.join(out, f"{task}_{g}.json"), "w") as f:
             json.dump({"summary": s, "checkpoint": checkpoint, **rollout.per_episode(res)}, f, indent=1)
@@ -164,7 +195,7 @@ def main(argv):
             raise ValueError(f"--granularity: expected one of {sorted(GRANULARITIES)} or 'all', got {g!r}")
     videos = [v for v in _VIDEOS.value.split(",") if v.strip()]
     run(_CKPT.value, _TASK.value, grans, _EPISODES.value, _NUM_ENVS.value, _SEED.value, _OUT.value, videos,
-        _VIDEO_CAMERA.value, _TRACKER.value, _LENGTH.value, _IMPL.value)
+        _VIDEO_CAMERA.value, _TRACKER.value, _LENGTH.value, _IMPL.value, _PREPARE.value)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ GR=${GR:-}               # evaluation granularity (default: medium; dense_real w
 TASKS=${TASKS:-pick_place}
 EL=${EL:-0}              # evaluation episode length in control steps (0: the task's own; evaluations write to
                          # W/eval_<task>, or W/eval_<task>_L<EL> when EL is set, so two lengths keep both results)
+PREP=${PREP:-1}          # 1: when this call trains and evaluates, prepare the evaluation beside the training (below)
 EXTRA=${EXTRA:-}         # extra training overrides
 CEXTRA=${CEXTRA:-}       # extra collection overrides, e.g. --config.p_tool_use=0.9 (s43: tool use was 14% of the
                          # data at the default 0.5, and the policy lifted sweeping's held-out brush in 13 of 81 scenes)
@@ -106,6 +107,29 @@ timeout -k 10 "$TC" python3 -m experiments.collect --config=experiments/configs/
 tail -n 8 "$OUT/collect.log"
 python3 -m experiments.dataset_summary "$W/data" > "$OUT/summary.txt" 2>&1; tail -n 30 "$OUT/summary.txt"
 fi
+eval_dir() { local d="$W/eval_$1"; [ "$EL" != 0 ] && d="${d}_L$EL"; echo "$d"; }
+eval_args() {  # eval_args TASK: experiments.evaluate's arguments for TASK into the array EVAL_ARGS
+  EVAL_ARGS=(-m experiments.evaluate --checkpoint="$W/run/checkpoints" --task="$1" --granularity="$GR"
+             --episodes="$EP" --num_envs="$NENV" --episode_length="$EL" --out="$(eval_dir "$1")")
+}
+# The evaluation's preparation beside the training: once the run's config.json exists (its start-up writes it),
+# `evaluate --prepare_only` rolls out the oracle into the evaluation's folder and compiles the policy's rollout
+# for the run's architecture into the compilation cache (on the CPU's cores and the memory training leaves), so
+# the evaluation after training does neither. Session 52's H200 had not finished compiling a cold pick_place
+# evaluation in the 272 s after training; s46's in 187 s.
+prep_pid=
+if [ "$PREP" = 1 ] && has train && has eval; then
+  ( for _ in $(seq "$(left "$T_TRAIN_END")"); do [ -f "$W/run/checkpoints/config.json" ] && break; sleep 1; done
+    [ -f "$W/run/checkpoints/config.json" ] || { echo "no $W/run/checkpoints/config.json: evaluation not prepared"; exit 0; }
+    for task in ${TASKS//,/ }; do
+      echo "[$(($(date +%s)-t0))s] prepare the evaluation of $task"
+      eval_args "$task"
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 10 "$(left "$TOT")" python3 "${EVAL_ARGS[@]}" --prepare_only 2>&1 \
+        | tr '\r' '\n' | grep -v '^\s*$' | tail -n 30 > "$OUT/prep_$(basename "$(eval_dir "$task")").log"
+      tail -n 3 "$OUT/prep_$(basename "$(eval_dir "$task")").log"
+    done ) &
+  prep_pid=$!
+fi
 if has train; then
 echo "[$(($(date +%s)-t0))s] train, overrides: $EXTRA" | tee "$OUT/train.log"
 # shellcheck disable=SC2086
@@ -117,11 +141,13 @@ ls "$W/run/checkpoints" 2>&1 | tee -a "$OUT/train.log"
 # the TensorBoard scalars (loss, learning rate, gradient norm, throughput), newest file only
 ev=$(ls -t "$W"/run/tb/events.* 2>/dev/null | head -n 1); [ -n "$ev" ] && cp "$ev" "$OUT/"
 fi
+if [ -n "$prep_pid" ]; then
+  echo "[$(($(date +%s)-t0))s] waiting for the evaluation's preparation"; wait "$prep_pid"
+fi
 has eval && for task in ${TASKS//,/ }; do
   echo "[$(($(date +%s)-t0))s] evaluate $task"
-  ed="$W/eval_$task"; [ "$EL" != 0 ] && ed="${ed}_L$EL"
-  timeout -k 10 "$(left "$TOT")" python3 -m experiments.evaluate --checkpoint="$W/run/checkpoints" --task="$task" \
-    --granularity="$GR" --episodes="$EP" --num_envs="$NENV" --episode_length="$EL" --out="$ed" 2>&1 \
+  ed=$(eval_dir "$task"); eval_args "$task"
+  timeout -k 10 "$(left "$TOT")" python3 "${EVAL_ARGS[@]}" 2>&1 \
     | tr '\r' '\n' | grep -v '^\s*$' | tail -n 30 > "$OUT/$(basename "$ed").log"
   tail -n 12 "$OUT/$(basename "$ed").log"
   find "$ed" -name '*.json' -size -4M -exec cp {} "$OUT/" \; 2>/dev/null

@@ -630,6 +630,43 @@ class _Replay:
 _REPLAY = _Replay(8)
 
 
+class _CountingReplay(_Replay):
+    """_Replay counting its traces: each is a compilation of the rollout that calls it."""
+
+    def __init__(self, horizon):
+        super().__init__(horizon)
+        self.traces = 0
+
+    def __call__(self, obs, spec, keys, t, extra):
+        self.traces += 1
+        return super().__call__(obs, spec, keys, t, extra)
+
+
+def test_a_prepared_evaluation_neither_rolls_out_the_oracle_nor_compiles(evaluators, tmp_path, monkeypatch):
+    """prepare_evaluation stores the oracle's rollouts where evaluate_policy reads them and compiles the policy's
+    rollout; the evaluation after it then runs no oracle and traces nothing (the replay of the oracle's own
+    actions scores every episode the oracle solved)."""
+    from coil_jax.eval import rollout
+
+    ev = _evaluator(evaluators, "pick_place")
+    _, oracle = _oracle(evaluators, "pick_place")  # the same scenes (seed 0, 3 envs), before run_oracle is patched
+    policy = _CountingReplay(8)
+    kw = dict(granularity="sparse", episodes=3, num_envs=3, seed=0, cache_dir=str(tmp_path), policy_id="prepared",
+              extra_fn=lambda o, specs: jnp.asarray(o["actions"]))
+    with pytest.raises(ValueError, match="cache_dir"):
+        rollout.prepare_evaluation(ev, policy, **{**kw, "cache_dir": None})
+    times = rollout.prepare_evaluation(ev, policy, **kw)
+    assert policy.traces == 1 and times["oracle"] > 0 and times["compile"] > 0
+    assert len(list(tmp_path.glob("oracle_pick_place_*.npz"))) == 1
+    monkeypatch.setattr(ev, "run_oracle", lambda *a, **k: pytest.fail("the prepared oracle was rolled out again"))
+    res = rollout.evaluate_policy(ev, policy, **kw)
+    assert policy.traces == 1
+    s = res["summary"]
+    assert s["time_s"]["oracle"] == 0.0 and s["time_s"]["policy"] > 0
+    np.testing.assert_array_equal(res["oracle_success"], oracle["success"])
+    assert s["oracle_successes"] >= 1 and s["success_rate"] == 1.0
+
+
 def _pick_place_success_np(ev, batch, m, qpos_frames, e, tol=0.003):
     """pick_place's success at each of env e's recorded states qpos_frames [F, nq], in numpy: [F] of True /
     False, or None within tol of a bound."""

@@ -201,6 +201,37 @@ def test_load_policy_from_a_trainer_checkpoint(policy, tmp_path):
     assert coil_jax.infer is infer and coil_jax.load_policy is load_policy
 
 
+def test_an_untrained_policy_has_the_runs_architecture_and_normalisation(policy, tmp_path):
+    """Before a run's first checkpoint, its sidecars give the policy every compiled program depends on: the
+    model config, the normalisation and parameters of the trained ones' structure, shapes and dtypes (the
+    weights are arguments), so what it compiles serves the trained policy (experiments.evaluate --prepare_only)."""
+    import ml_collections
+
+    from coil_jax.policy.inference import untrained_policy
+    from coil_jax.train import checkpoints
+
+    config, params = policy
+    stats = _norm_stats(config)
+    full = ml_collections.ConfigDict({"model": config.to_dict(), "seed": 0})
+    checkpoints.write_sidecars(str(tmp_path / "early"), full, stats)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_policy(str(tmp_path / "early"))
+    early = untrained_policy(str(tmp_path / "early"), seed=3)
+    ckpt = checkpoints.Checkpointer(str(tmp_path / "trained"), async_save=False)
+    ckpt.save(7, {"params": params.model, "ema_params": params.model}, {"seed": 0, "next_step": 8})
+    ckpt.close()
+    checkpoints.write_sidecars(str(tmp_path / "trained"), full, stats)
+    trained = load_policy(str(tmp_path / "trained"))
+    assert early.infer is trained.infer  # one InferFn (and compiled program) per architecture
+    assert jax.tree.structure(early.params) == jax.tree.structure(trained.params)
+    spec = lambda p: jax.tree.map(lambda x: (x.shape, x.dtype), p)  # noqa: E731
+    assert spec(early.params) == spec(trained.params)
+    np.testing.assert_array_equal(early.params.action_std, trained.params.action_std)
+    w_early, w_trained = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(p.params.model)])
+                          for p in (early, trained))
+    assert not np.allclose(w_early, w_trained)  # fresh weights, not the checkpoint's
+
+
 def test_infer_core_is_jittable_end_to_end(policy):
     """Under an outer jit only static checks run; the result matches the eager-validated path."""
     config, params = policy

@@ -15,7 +15,8 @@ def _run(tmp_path, **env):
     bin_dir.mkdir(exist_ok=True)
     log = tmp_path / "calls.txt"
     fake = bin_dir / "python3"
-    fake.write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" "$*" >> "{log}"\n')
+    # what it was called with, after the GPU memory setting it saw
+    fake.write_text(f'#!/usr/bin/env bash\nprintf "prealloc=%s %s\\n" "$XLA_PYTHON_CLIENT_PREALLOCATE" "$*" >> "{log}"\n')
     fake.chmod(0o755)
     full = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "OUT": str(tmp_path / "out"),
             "W": str(tmp_path / "w"), "STAGES": "train", **env}
@@ -102,3 +103,27 @@ def test_collection_overrides_reach_the_collector_only(tmp_path):
     assert args[-2:] == ["--config.p_tool_use=0.9", "--config.seed=3"]
     assert f"--config.out_dir={tmp_path / 'w' / 'data'}" in args
     assert "p_tool_use" not in train[0]
+
+
+def test_training_and_evaluating_prepares_each_evaluation_beside_the_training(tmp_path):
+    """With STAGES=train,eval, once the run's config.json exists, `evaluate --prepare_only` (the evaluation's own
+    arguments, in the memory training leaves) runs for each task beside the training, and every evaluation
+    starts after the preparations ended; PREP=0 or a call that only evaluates prepares nothing."""
+    ckpt = tmp_path / "w" / "run" / "checkpoints"
+    ckpt.mkdir(parents=True)
+    (ckpt / "config.json").write_text("{}")
+    proc, calls = _run(tmp_path, STAGES="train,eval", TASKS="pick_place,sweeping")
+    assert proc.returncode == 0, proc.stderr
+    prep = [c for c in calls if "--prepare_only" in c]
+    evals = [c for c in calls if "experiments.evaluate" in c and "--prepare_only" not in c]
+    assert len(prep) == 2 and len(evals) == 2
+    for p, e in zip(prep, evals):
+        assert p.split()[0] == "prealloc=false" and e.split()[0] == "prealloc="
+        assert p.split()[1:] == e.split()[1:] + ["--prepare_only"]
+    assert max(calls.index(p) for p in prep) < min(calls.index(e) for e in evals)
+    assert any("--task=sweeping" in p for p in prep)
+    for env in ({"PREP": "0", "STAGES": "train,eval"}, {"STAGES": "eval"}):
+        (tmp_path / "calls.txt").unlink()
+        proc, calls = _run(tmp_path, **env)
+        assert proc.returncode == 0, proc.stderr
+        assert not any("--prepare_only" in c for c in calls) and any("experiments.evaluate" in c for c in calls)

@@ -408,24 +408,10 @@ class Evaluator:
                 self._policy_cache.popitem(last=False)  # its executables are freed with the jit object
         return self._policy_cache[pid]
 
-    def run_policy(self, batch: Batch, policy_fn: Callable, specs, key=None, policy_id=None, cond_specs=None,
-                   extra=None) -> dict:
-        """Closed-loop policy rollout on `batch` with one spec per env (coil_jax.spec.Spec list).
-
-        policy_fn(obs, spec_batch, keys [E]) -> actions [E, Ta, 10] (traceable; Ta >= config.n_exec); with
-        `policy_fn.takes_step = True` it is called as policy_fn(obs, spec_batch, keys, t, extra) with t the
-        control step and `extra` the pytree given here (scripted baselines, replays).
-        cond_specs: specs the policy is conditioned on instead of `specs` (a baseline's own task interface,
-        e.g. an end-effector path); `specs` still define the tracked keypoints and the tracking error.
-        policy_id: hashable key of the compiled program cache (default id(policy_fn)).
-        Returns numpy: success [E], tracking_error [E] (m), progress / progress_hold [E] (metrics.progress),
-        success_by_step [E, C] (the success check after each of the C chunks: success had the episode ended at
-        control step success_steps [C] = n_exec, 2 n_exec, ..., length; the last is `success`), parts, and records
-        keypoints / tracked [E, T, K, 3],
-        visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before
-        its action, like keypoints; qpos_end [E, nq] after the last), spec_targets [E, H, K, 3] with
-        spec_step_mask / spec_keypoint_mask, and scene_fields (the batch's per-env model rows, numpy
-        [E, ...]): with the env's template they rebuild each episode's MuJoCo model (coil_jax.data.render)."""
+    def _policy_call(self, batch: Batch, policy_fn: Callable, specs, key=None, policy_id=None, cond_specs=None,
+                     extra=None):
+        """(the cached jitted rollout, its arguments, the padded SpecBatch) of `run_policy`: the spec checks,
+        padding and keypoint indices."""
         if len(specs) != batch.num_envs:
             raise ValueError(f"specs: expected {batch.num_envs} specs (one per env), got {len(specs)}")
         key = jax.random.key(batch.seed + 2) if key is None else key
@@ -447,13 +433,46 @@ class Evaluator:
             infer, params = policy_fn.infer, policy_fn.params
             program = self._policy_program(("infer", id(infer)), lambda: jax.jit(lambda prm, *a: self._policy_impl(
                 *a, lambda o, s, k: infer(prm, o, s, k))))
-            run = lambda *a: program(params, *a)
+            lead = (params,)
         else:
             pid = id(policy_fn) if policy_id is None else policy_id
-            run = self._policy_program(pid, lambda: jax.jit(lambda *a: self._policy_impl(*a, policy_fn)))
+            program = self._policy_program(pid, lambda: jax.jit(lambda *a: self._policy_impl(*a, policy_fn)))
+            lead = ()
+        args = lead + (batch.state, batch.lab, batch.info, spec_batch, cond_batch, extra, kp_idx, key)
+        return program, args, spec_batch
+
+    def compile_policy(self, batch: Batch, policy_fn: Callable, specs, key=None, policy_id=None, cond_specs=None,
+                       extra=None) -> float:
+        """Compile `run_policy`'s rollout for these inputs without running it (seconds taken). The compiled
+        program is kept (a later run_policy of the same shapes and policy_id reuses it) and written to the
+        persistent compilation cache, where another process's run_policy finds it: the program depends on the
+        policy's architecture, not on its weights (`prepare_evaluation`)."""
+        program, args, _ = self._policy_call(batch, policy_fn, specs, key, policy_id, cond_specs, extra)
         t0 = time.perf_counter()
-        rec, ok, parts, (te, prog, hold), ok_by_chunk = run(batch.state, batch.lab, batch.info, spec_batch,
-                                                            cond_batch, extra, kp_idx, key)
+        program.lower(*args).compile()
+        return time.perf_counter() - t0
+
+    def run_policy(self, batch: Batch, policy_fn: Callable, specs, key=None, policy_id=None, cond_specs=None,
+                   extra=None) -> dict:
+        """Closed-loop policy rollout on `batch` with one spec per env (coil_jax.spec.Spec list).
+
+        policy_fn(obs, spec_batch, keys [E]) -> actions [E, Ta, 10] (traceable; Ta >= config.n_exec); with
+        `policy_fn.takes_step = True` it is called as policy_fn(obs, spec_batch, keys, t, extra) with t the
+        control step and `extra` the pytree given here (scripted baselines, replays).
+        cond_specs: specs the policy is conditioned on instead of `specs` (a baseline's own task interface,
+        e.g. an end-effector path); `specs` still define the tracked keypoints and the tracking error.
+        policy_id: hashable key of the compiled program cache (default id(policy_fn)).
+        Returns numpy: success [E], tracking_error [E] (m), progress / progress_hold [E] (metrics.progress),
+        success_by_step [E, C] (the success check after each of the C chunks: success had the episode ended at
+        control step success_steps [C] = n_exec, 2 n_exec, ..., length; the last is `success`), parts, and records
+        keypoints / tracked [E, T, K, 3],
+        visible [E, T, K], tcp [E, T, 3], actions [E, T, 10], qpos [E, T, nq] (the state at frame t, before
+        its action, like keypoints; qpos_end [E, nq] after the last), spec_targets [E, H, K, 3] with
+        spec_step_mask / spec_keypoint_mask, and scene_fields (the batch's per-env model rows, numpy
+        [E, ...]): with the env's template they rebuild each episode's MuJoCo model (coil_jax.data.render)."""
+        program, args, spec_batch = self._policy_call(batch, policy_fn, specs, key, policy_id, cond_specs, extra)
+        t0 = time.perf_counter()
+        rec, ok, parts, (te, prog, hold), ok_by_chunk = program(*args)
         out = _align_qpos(jax.tree_util.tree_map(np.asarray, rec), batch)
         out["scene_fields"] = {k: np.asarray(v) for k, v in batch.scene.fields.items()}
         out["success"] = np.asarray(ok)
@@ -517,7 +536,7 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
         if path is not None and os.path.exists(path):
             with np.load(path) as z:
                 if all(k in z.files for k in ORACLE_CACHE_KEYS):
-                    oracle = {k: z[k] for k in z.files}
+                    oracle = {k: z[k] for k in z.files} | {"time_s": 0.0}
         if oracle is None:
             oracle = ev.run_oracle(batch)
             if path is not None:
@@ -525,6 +544,38 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
                 np.savez_compressed(path + ".tmp.npz", **{k: oracle[k] for k in ORACLE_CACHE_KEYS})
                 os.replace(path + ".tmp.npz", path)
         yield batch, oracle
+
+
+def _policy_batches(ev: Evaluator, granularity: str, episodes: int, num_envs: int, seed: int, cache_dir,
+                    cond_spec_fn=None, extra_fn=None):
+    """Yield (batch, oracle, run_policy's per-batch keyword inputs: specs, key, cond_specs, extra) of an
+    evaluation (`evaluate_policy`, `prepare_evaluation`)."""
+    for i, (batch, oracle) in enumerate(oracle_batches(ev, episodes, num_envs, seed, cache_dir)):
+        specs = specs_lib.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], granularity,
+                                     seed=seed * 1000 + i)
+        yield batch, oracle, {"specs": specs, "key": jax.random.key(seed * 1000 + i),
+                              "cond_specs": None if cond_spec_fn is None else cond_spec_fn(oracle, specs),
+                              "extra": None if extra_fn is None else extra_fn(oracle, specs)}
+
+
+def prepare_evaluation(ev: Evaluator, policy_fn: Callable, granularity: str, episodes: int = 100,
+                       num_envs: int = 10, seed: int = 0, cache_dir: str | None = None, policy_id=None,
+                       cond_spec_fn: Callable | None = None, extra_fn: Callable | None = None) -> dict:
+    """All of `evaluate_policy` (same arguments) that does not need the policy's weights, done ahead: the
+    oracle's rollouts, stored in cache_dir where evaluate_policy finds them, and the policy's closed-loop
+    rollout compiled (`Evaluator.compile_policy`: kept in `ev`, and in the persistent compilation cache for
+    another process). A training run's architecture is known when it starts (`coil_jax.policy.inference.
+    untrained_policy`), so this can run beside the training, and the evaluation after it neither rolls out the
+    oracle nor compiles (`experiments.evaluate --prepare_only`). Returns seconds {"oracle", "compile"}."""
+    if cache_dir is None:
+        raise ValueError("cache_dir: prepare_evaluation stores the oracle's rollouts there for evaluate_policy; "
+                         "got None")
+    t_oracle = t_compile = 0.0
+    for batch, oracle, inputs in _policy_batches(ev, granularity, episodes, num_envs, seed, cache_dir, cond_spec_fn,
+                                                 extra_fn):
+        t_oracle += oracle["time_s"]
+        t_compile += ev.compile_policy(batch, policy_fn, policy_id=policy_id, **inputs)
+    return {"oracle": t_oracle, "compile": t_compile}
 
 
 PER_EPISODE_KEYS = ("success", "tracking_error", "progress", "progress_hold", "oracle_success", "success_by_step")
@@ -570,13 +621,12 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
     succ, te, prog, hold, oracle_ok, parts, records, by_step = [], [], [], [], [], [], [], []
-    for i, (batch, oracle) in enumerate(oracle_batches(ev, episodes, num_envs, seed, cache_dir)):
-        specs = specs_lib.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], granularity,
-                                     seed=seed * 1000 + i)
-        cond = None if cond_spec_fn is None else cond_spec_fn(oracle, specs)
-        extra = None if extra_fn is None else extra_fn(oracle, specs)
-        res = ev.run_policy(batch, policy_fn, specs, key=jax.random.key(seed * 1000 + i), policy_id=policy_id,
-                            cond_specs=cond, extra=extra)
+    t_oracle = t_policy = 0.0
+    for batch, oracle, inputs in _policy_batches(ev, granularity, episodes, num_envs, seed, cache_dir, cond_spec_fn,
+                                                 extra_fn):
+        t_oracle += oracle["time_s"]
+        res = ev.run_policy(batch, policy_fn, policy_id=policy_id, **inputs)
+        t_policy += res["time_s"]
         succ.append(res["success"])
         by_step.append(res["success_by_step"])
         te.append(res["tracking_error"])
@@ -606,7 +656,9 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     summary["success_by_step"] = {"steps": res["success_steps"].tolist(),
                                   "successes": by_step[oracle_ok].sum(0).astype(int).tolist()}
     summary.update(task=ev.task.name, granularity=granularity, episodes=int(len(succ)),
-                   oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker))
+                   oracle_successes=int(oracle_ok.sum()), tracker=tracker_lib.describe(ev.config.tracker),
+                   # wall time of the oracle's rollouts (0 where cached) and the policy's (compiling included)
+                   time_s={"oracle": t_oracle, "policy": t_policy})
     out = {"summary": summary, "success": succ, "tracking_error": te, "progress": prog, "progress_hold": hold,
            "oracle_success": oracle_ok, "success_by_step": by_step, "parts": parts}
     if keep_records:

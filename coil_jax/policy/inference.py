@@ -304,6 +304,20 @@ def load_policy(checkpoint_dir, *, num_steps: int | None = None,
                         infer=make_infer(model_cfg, num_steps))
 
 
+def untrained_policy(checkpoint_dir, seed: int = 0) -> LoadedPolicy:
+    """A training run's architecture and normalisation (the config.json and norm_stats.json its checkpoint
+    directory holds from the run's start) with freshly initialised weights: what a compiled program of the
+    policy depends on, before any checkpoint exists (`experiments.evaluate --prepare_only` beside the training:
+    weights travel as arguments, so the trained policy's evaluation reuses what this one compiled)."""
+    from coil_jax.policy.model import init_params
+    from coil_jax.train.checkpoints import load_config, load_norm_stats
+
+    config = load_config(checkpoint_dir)
+    model_cfg = config.model if "model" in config else config
+    return load_policy(checkpoint_dir, loader=lambda _: (
+        init_params(model_cfg, jax.random.key(seed)), config, load_norm_stats(checkpoint_dir)))
+
+
 def random_policy(seed: int = 0, preset: str = "tiny") -> LoadedPolicy:
     """An untrained policy of the `preset` model config with identity normalisation (pipeline smoke tests:
     `--checkpoint=random` of experiments.evaluate / experiments.compare)."""
