@@ -14,11 +14,13 @@ rollouts: the policy never sees the episode's length, so a shorter episode is a 
 `--checkpoint=random` evaluates an untrained tiny policy (pipeline smoke test). `--tracker=perfect` replaces
 the simulated tracker's noise with the true keypoint positions (or `--tracker=sigma_visible=0.01,...` sets
 fields of coil_jax.eval.tracker.TrackerConfig); the JSON records the tracker used.
-`--prepare_only` does everything but the policy's rollouts, beside a training run that is still going: it rolls
-out the oracle into <out>/oracle_cache and compiles the closed-loop rollout for the run's architecture (from
-the config.json and norm_stats.json its checkpoint directory holds from the start; weights are not needed) into
-the persistent compilation cache, so the same command without the flag, once a checkpoint exists, neither rolls
-out the oracle nor compiles (scripts/device_pipeline.sh runs it during training).
+`--prepare=all` does everything but the policy's rollouts, beside a training run that is still going: it rolls
+out the oracle into <out>/oracle_cache, then, in a fresh process (`--prepare=compile`), compiles the closed-loop
+rollout for the run's architecture (from the config.json and norm_stats.json its checkpoint directory holds from
+the start; weights are not needed) into the persistent compilation cache, so the same command without the flag,
+once a checkpoint exists, neither rolls out the oracle nor compiles (scripts/device_pipeline.sh runs it during
+training). The fresh process: a compiled program's cache key depends on what its process traced before it
+(coil_jax.eval.rollout.prepare_evaluation), and the evaluation, finding the oracle stored, never traces it.
 """
 from __future__ import annotations
 
@@ -42,8 +44,10 @@ _VIDEO_CAMERA = flags.DEFINE_string("video_camera", "overview", "camera of the v
 _TRACKER = flags.DEFINE_string("tracker", "", tracker_lib.FLAG_HELP)
 _LENGTH = flags.DEFINE_integer("episode_length", 0, "control steps per episode (0: the task's own length, "
                                "coil_jax.eval.tasks.TASK_DEFS); the oracle's specs are unaffected past its plan")
-_PREPARE = flags.DEFINE_bool("prepare_only", False, "roll out the oracle and compile the policy's rollout, then "
-                              "exit (no checkpoint needed yet: the run's config.json and norm_stats.json)")
+PREPARE_STAGES = ("", "all", "oracle", "compile")
+_PREPARE = flags.DEFINE_enum("prepare", "", PREPARE_STAGES, "prepare the evaluation and exit (no checkpoint needed "
+                             "yet: the run's config.json and norm_stats.json): 'oracle' rolls out the oracle, "
+                             "'compile' compiles the policy's rollout, 'all' both, the compile in a fresh process")
 _IMPL = flags.DEFINE_enum("impl", "jax", ["jax", "warp"], "physics backend: MJX's JAX code or MuJoCo Warp "
                           "(pip install '.[warp]')")
 
@@ -57,7 +61,7 @@ def random_policy(seed: int = 0, preset: str = "tiny"):
 
 def load(checkpoint: str, seed: int = 0, architecture_only: bool = False):
     """The policy to evaluate; with architecture_only, a checkpoint directory with no checkpoint yet (a
-    training run's first minutes) gives its architecture with untrained weights (`--prepare_only`)."""
+    training run's first minutes) gives its architecture with untrained weights (`--prepare`)."""
     from coil_jax.policy.inference import load_policy_or_random, untrained_policy
 
     try:
@@ -66,6 +70,29 @@ def load(checkpoint: str, seed: int = 0, architecture_only: bool = False):
         if not architecture_only:
             raise
         return untrained_policy(checkpoint, seed)
+
+
+_CACHE_EVENTS = {}
+
+
+def _count_cache_events() -> None:
+    """Count the persistent compilation cache's hits and misses of this process (once)."""
+    if not _CACHE_EVENTS:
+        import jax.monitoring
+
+        _CACHE_EVENTS.update(hits=0, misses=0)
+        names = {"/jax/compilation_cache/cache_hits": "hits", "/jax/compilation_cache/cache_misses": "misses"}
+
+        def listen(event, **kwargs):
+            if event in names:
+                _CACHE_EVENTS[names[event]] += 1
+
+        jax.monitoring.register_event_listener(listen)
+
+
+def _cache_report() -> str:
+    return (f"compilation cache so far: {_CACHE_EVENTS.get('hits', 0)} programs found, "
+            f"{_CACHE_EVENTS.get('misses', 0)} compiled")
 
 
 def format_table(rows: list[dict], title: str = "") -> str:
@@ -128,20 +155,25 @@ def save_video(path: str, record: dict, env_index: int, fps: float | None = None
 
 
 def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview",
-        tracker="", episode_length=0, impl="jax", prepare_only=False):
-    """Evaluate; returns the summaries (or, with prepare_only, each granularity's preparation seconds)."""
+        tracker="", episode_length=0, impl="jax", prepare=""):
+    """Evaluate; returns the summaries (with `prepare`, the preparation's seconds instead: module docstring)."""
+    import subprocess
+    import sys
     import time
 
     import coil_jax
     from coil_jax.eval import rollout
 
+    if prepare not in PREPARE_STAGES:
+        raise ValueError(f"--prepare: expected one of {PREPARE_STAGES}, got {prepare!r}")
     coil_jax.enable_compilation_cache()
+    _count_cache_events()
     trk = tracker_lib.parse_config(tracker)  # before loading: a typo fails at once
     if int(episode_length) < 0:
         raise ValueError(f"--episode_length: expected an integer >= 1 (control steps) or 0 for the task's own "
                          f"length, got {episode_length}")
     t0 = time.perf_counter()
-    policy = load(checkpoint, seed, architecture_only=prepare_only)
+    policy = load(checkpoint, seed, architecture_only=bool(prepare))
     t_load = time.perf_counter() - t0
     # the cameras it was trained with
     cfg = rollout.policy_eval_config(policy, tracker=trk, episode_length=int(episode_length) or None, impl=impl)
@@ -154,13 +186,24 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
           f"evaluator built in {time.perf_counter() - t0:.1f} s")
     os.makedirs(out, exist_ok=True)
     cache_dir = os.path.join(out, "oracle_cache")
-    if prepare_only:
+    if prepare in ("all", "oracle"):
+        t = rollout.prepare_oracle(ev, episodes, num_envs, seed, cache_dir)
+        print(f"prepared {task}: the oracle's rollouts in {t:.1f} s ({cache_dir})")
+        if prepare == "oracle":
+            return {"oracle": t}
+        # the compile in a fresh process, which, like the evaluation after it, finds the oracle stored
+        cmd = [sys.executable, "-m", "experiments.evaluate", f"--checkpoint={checkpoint}", f"--task={task}",
+               f"--granularity={','.join(granularities)}", f"--episodes={episodes}", f"--num_envs={num_envs}",
+               f"--seed={seed}", f"--out={out}", f"--tracker={tracker}", f"--episode_length={episode_length}",
+               f"--impl={impl}", "--prepare=compile"]
+        return {"oracle": t, "compile_returncode": subprocess.run(cmd, check=True).returncode}
+    if prepare == "compile":
         times = []
         for g in granularities:
             times.append(rollout.prepare_evaluation(ev, policy, g, episodes, num_envs, seed, cache_dir=cache_dir,
                                                     policy_id="eval"))
             print(f"prepared {task} {g}: oracle {times[-1]['oracle']:.1f} s, policy rollout compiled in "
-                  f"{times[-1]['compile']:.1f} s")
+                  f"{times[-1]['compile']:.1f} s; {_cache_report()}")
         return times
     rows = []
     for g in granularities:
@@ -168,7 +211,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
                                       policy_id="eval", keep_records=bool(videos))
         s = res["summary"]
         print(f"{task} {g}: oracle {s['time_s']['oracle']:.1f} s, policy rollouts {s['time_s']['policy']:.1f} s "
-              "(compiling included)")
+              f"(compiling included); {_cache_report()}")
         rows.append(s)
         with open(os.path.join(out, f"{task}_{g}.json"), "w") as f:
             json.dump({"summary": s, "checkpoint": checkpoint, **rollout.per_episode(res)}, f, indent=1)

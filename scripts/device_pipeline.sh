@@ -113,7 +113,7 @@ eval_args() {  # eval_args TASK: experiments.evaluate's arguments for TASK into 
              --episodes="$EP" --num_envs="$NENV" --episode_length="$EL" --out="$(eval_dir "$1")")
 }
 # The evaluation's preparation beside the training: once the run's config.json exists (its start-up writes it),
-# `evaluate --prepare_only` rolls out the oracle into the evaluation's folder and compiles the policy's rollout
+# `evaluate --prepare=all` rolls out the oracle into the evaluation's folder and compiles the policy's rollout
 # for the run's architecture into the compilation cache (on the CPU's cores and the memory training leaves), so
 # the evaluation after training does neither. Session 52's H200 had not finished compiling a cold pick_place
 # evaluation in the 272 s after training; s46's in 187 s.
@@ -124,7 +124,7 @@ if [ "$PREP" = 1 ] && has train && has eval; then
     for task in ${TASKS//,/ }; do
       echo "[$(($(date +%s)-t0))s] prepare the evaluation of $task"
       eval_args "$task"
-      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 10 "$(left "$TOT")" python3 "${EVAL_ARGS[@]}" --prepare_only 2>&1 \
+      XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 10 "$(left "$TOT")" python3 "${EVAL_ARGS[@]}" --prepare=all 2>&1 \
         | tr '\r' '\n' | grep -v '^\s*$' | tail -n 30 > "$OUT/prep_$(basename "$(eval_dir "$task")").log"
       tail -n 3 "$OUT/prep_$(basename "$(eval_dir "$task")").log"
     done ) &

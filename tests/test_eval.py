@@ -600,11 +600,13 @@ def test_task_lengths_leave_time_past_the_collectors_release():
         assert td.length >= oracle.plan_end(td) + 5, (name, td.length)
 
 
-def test_evaluate_refuses_a_negative_episode_length(tmp_path):
+def test_evaluate_refuses_a_negative_episode_length_and_an_unknown_preparation(tmp_path):
     from experiments import evaluate
 
     with pytest.raises(ValueError, match=r"--episode_length: expected an integer >= 1 .* got -3"):
         evaluate.run("random", "pick_place", ["sparse"], 1, 1, 0, str(tmp_path), episode_length=-3)
+    with pytest.raises(ValueError, match=r"--prepare: expected one of .*'compile'.* got 'compiled'"):
+        evaluate.run("random", "pick_place", ["sparse"], 1, 1, 0, str(tmp_path), prepare="compiled")
 
 
 def ev_success_now(ev, td, st, lb, goal):

@@ -204,7 +204,7 @@ def test_load_policy_from_a_trainer_checkpoint(policy, tmp_path):
 def test_an_untrained_policy_has_the_runs_architecture_and_normalisation(policy, tmp_path):
     """Before a run's first checkpoint, its sidecars give the policy every compiled program depends on: the
     model config, the normalisation and parameters of the trained ones' structure, shapes and dtypes (the
-    weights are arguments), so what it compiles serves the trained policy (experiments.evaluate --prepare_only)."""
+    weights are arguments), so what it compiles serves the trained policy (experiments.evaluate --prepare=all)."""
     import ml_collections
 
     from coil_jax.policy.inference import untrained_policy

@@ -106,7 +106,7 @@ def test_collection_overrides_reach_the_collector_only(tmp_path):
 
 
 def test_training_and_evaluating_prepares_each_evaluation_beside_the_training(tmp_path):
-    """With STAGES=train,eval, once the run's config.json exists, `evaluate --prepare_only` (the evaluation's own
+    """With STAGES=train,eval, once the run's config.json exists, `evaluate --prepare=all` (the evaluation's own
     arguments, in the memory training leaves) runs for each task beside the training, and every evaluation
     starts after the preparations ended; PREP=0 or a call that only evaluates prepares nothing."""
     ckpt = tmp_path / "w" / "run" / "checkpoints"
@@ -114,16 +114,16 @@ def test_training_and_evaluating_prepares_each_evaluation_beside_the_training(tm
     (ckpt / "config.json").write_text("{}")
     proc, calls = _run(tmp_path, STAGES="train,eval", TASKS="pick_place,sweeping")
     assert proc.returncode == 0, proc.stderr
-    prep = [c for c in calls if "--prepare_only" in c]
-    evals = [c for c in calls if "experiments.evaluate" in c and "--prepare_only" not in c]
+    prep = [c for c in calls if "--prepare=all" in c]
+    evals = [c for c in calls if "experiments.evaluate" in c and "--prepare=all" not in c]
     assert len(prep) == 2 and len(evals) == 2
     for p, e in zip(prep, evals):
         assert p.split()[0] == "prealloc=false" and e.split()[0] == "prealloc="
-        assert p.split()[1:] == e.split()[1:] + ["--prepare_only"]
+        assert p.split()[1:] == e.split()[1:] + ["--prepare=all"]
     assert max(calls.index(p) for p in prep) < min(calls.index(e) for e in evals)
     assert any("--task=sweeping" in p for p in prep)
     for env in ({"PREP": "0", "STAGES": "train,eval"}, {"STAGES": "eval"}):
         (tmp_path / "calls.txt").unlink()
         proc, calls = _run(tmp_path, **env)
         assert proc.returncode == 0, proc.stderr
-        assert not any("--prepare_only" in c for c in calls) and any("experiments.evaluate" in c for c in calls)
+        assert not any("--prepare=all" in c for c in calls) and any("experiments.evaluate" in c for c in calls)

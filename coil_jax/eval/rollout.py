@@ -546,6 +546,11 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
         yield batch, oracle
 
 
+def prepare_oracle(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache_dir: str) -> float:
+    """Roll out (or find) the oracle's batches of an evaluation in cache_dir (`oracle_batches`); seconds taken."""
+    return float(sum(oracle["time_s"] for _, oracle in oracle_batches(ev, episodes, num_envs, seed, cache_dir)))
+
+
 def _policy_batches(ev: Evaluator, granularity: str, episodes: int, num_envs: int, seed: int, cache_dir,
                     cond_spec_fn=None, extra_fn=None):
     """Yield (batch, oracle, run_policy's per-batch keyword inputs: specs, key, cond_specs, extra) of an
@@ -566,7 +571,13 @@ def prepare_evaluation(ev: Evaluator, policy_fn: Callable, granularity: str, epi
     rollout compiled (`Evaluator.compile_policy`: kept in `ev`, and in the persistent compilation cache for
     another process). A training run's architecture is known when it starts (`coil_jax.policy.inference.
     untrained_policy`), so this can run beside the training, and the evaluation after it neither rolls out the
-    oracle nor compiles (`experiments.evaluate --prepare_only`). Returns seconds {"oracle", "compile"}."""
+    oracle nor compiles (`experiments.evaluate --prepare=all`). Returns seconds {"oracle", "compile"}.
+
+    Another process finds the compiled program only if it traces the same things before it: the key of XLA's
+    persistent cache hashes the lowered module, whose private function names depend on JAX's tracing caches,
+    and rolling out the oracle first changes them (measured on the CPU, s52). An evaluation that finds the
+    oracle stored does not roll it out, so compile in a process that also finds it stored (`prepare_oracle`
+    first, in another process: what `--prepare=all` does)."""
     if cache_dir is None:
         raise ValueError("cache_dir: prepare_evaluation stores the oracle's rollouts there for evaluate_policy; "
                          "got None")

@@ -307,7 +307,7 @@ def load_policy(checkpoint_dir, *, num_steps: int | None = None,
 def untrained_policy(checkpoint_dir, seed: int = 0) -> LoadedPolicy:
     """A training run's architecture and normalisation (the config.json and norm_stats.json its checkpoint
     directory holds from the run's start) with freshly initialised weights: what a compiled program of the
-    policy depends on, before any checkpoint exists (`experiments.evaluate --prepare_only` beside the training:
+    policy depends on, before any checkpoint exists (`experiments.evaluate --prepare=all` beside the training:
     weights travel as arguments, so the trained policy's evaluation reuses what this one compiled)."""
     from coil_jax.policy.model import init_params
     from coil_jax.train.checkpoints import load_config, load_norm_stats
