@@ -43,7 +43,7 @@ GR=${GR:-}               # evaluation granularity (default: medium; dense_real w
 TASKS=${TASKS:-pick_place}
 EL=${EL:-0}              # evaluation episode length in control steps (0: the task's own; evaluations write to
                          # W/eval_<task>, or W/eval_<task>_L<EL> when EL is set, so two lengths keep both results)
-PREP=${PREP:-1}          # 1: when this call trains and evaluates, prepare the evaluation beside the training (below)
+PREP=${PREP:-1}          # 1: when this call trains, prepare the evaluation beside the training (below); 0: not
 EXTRA=${EXTRA:-}         # extra training overrides
 CEXTRA=${CEXTRA:-}       # extra collection overrides, e.g. --config.p_tool_use=0.9 (s43: tool use was 14% of the
                          # data at the default 0.5, and the policy lifted sweeping's held-out brush in 13 of 81 scenes)
@@ -116,11 +116,12 @@ eval_args() {  # eval_args TASK: experiments.evaluate's arguments for TASK into 
 # `evaluate --prepare=all` rolls out the oracle into the evaluation's folder and compiles the policy's rollout
 # for the run's architecture into the compilation cache (on the CPU's cores and the memory training leaves), so
 # the evaluation after training does neither. Session 52's H200 had not finished compiling a cold pick_place
-# evaluation in the 272 s after training; s46's in 187 s.
+# evaluation in the 272 s after training; s46's in 187 s. A training call without the eval stage prepares too,
+# for the next call's evaluation on the same warm machine (W and the compilation cache stay): give it that
+# call's TASKS, GR, EL, EP and NENV.
 prep_pid=
-if [ "$PREP" = 1 ] && has train && has eval; then
+if [ "$PREP" = 1 ] && has train; then
   ( for _ in $(seq "$(left "$T_TRAIN_END")"); do [ -f "$W/run/checkpoints/config.json" ] && break; sleep 1; done
-    [ -f "$W/run/checkpoints/config.json" ] || { echo "no $W/run/checkpoints/config.json: evaluation not prepared"; exit 0; }
     for task in ${TASKS//,/ }; do
       echo "[$(($(date +%s)-t0))s] prepare the evaluation of $task"
       eval_args "$task"
@@ -140,6 +141,10 @@ tail -n 25 "$OUT/train.log"
 ls "$W/run/checkpoints" 2>&1 | tee -a "$OUT/train.log"
 # the TensorBoard scalars (loss, learning rate, gradient norm, throughput), newest file only
 ev=$(ls -t "$W"/run/tb/events.* 2>/dev/null | head -n 1); [ -n "$ev" ] && cp "$ev" "$OUT/"
+fi
+if [ -n "$prep_pid" ] && [ ! -f "$W/run/checkpoints/config.json" ]; then  # training ended before its start-up wrote it
+  kill "$prep_pid" 2>/dev/null; wait "$prep_pid" 2>/dev/null; prep_pid=
+  echo "no $W/run/checkpoints/config.json: evaluation not prepared"
 fi
 if [ -n "$prep_pid" ]; then
   echo "[$(($(date +%s)-t0))s] waiting for the evaluation's preparation"; wait "$prep_pid"

@@ -105,10 +105,11 @@ def test_collection_overrides_reach_the_collector_only(tmp_path):
     assert "p_tool_use" not in train[0]
 
 
-def test_training_and_evaluating_prepares_each_evaluation_beside_the_training(tmp_path):
+def test_training_prepares_each_evaluation_beside_the_training(tmp_path):
     """With STAGES=train,eval, once the run's config.json exists, `evaluate --prepare=all` (the evaluation's own
     arguments, in the memory training leaves) runs for each task beside the training, and every evaluation
-    starts after the preparations ended; PREP=0 or a call that only evaluates prepares nothing."""
+    starts after the preparations ended; a call that trains without evaluating prepares too (for the next
+    call's evaluation); PREP=0 or a call that only evaluates prepares nothing."""
     ckpt = tmp_path / "w" / "run" / "checkpoints"
     ckpt.mkdir(parents=True)
     (ckpt / "config.json").write_text("{}")
@@ -127,3 +128,8 @@ def test_training_and_evaluating_prepares_each_evaluation_beside_the_training(tm
         proc, calls = _run(tmp_path, **env)
         assert proc.returncode == 0, proc.stderr
         assert not any("--prepare=all" in c for c in calls) and any("experiments.evaluate" in c for c in calls)
+    (tmp_path / "calls.txt").unlink()
+    proc, calls = _run(tmp_path, STAGES="train", GR="sparse")
+    assert proc.returncode == 0, proc.stderr
+    prep = [c for c in calls if "experiments.evaluate" in c]
+    assert len(prep) == 1 and "--prepare=all" in prep[0] and "--granularity=sparse" in prep[0]
