@@ -204,6 +204,10 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
                                                     policy_id="eval"))
             print(f"prepared {task} {g}: oracle {times[-1]['oracle']:.1f} s, policy rollout compiled in "
                   f"{times[-1]['compile']:.1f} s; {_cache_report()}")
+            if times[-1]["oracle"] > 0:
+                print("warning: the oracle was not stored, so this process rolled it out before compiling: the "
+                      "evaluation, which will find it stored, will most likely not find this compiled program "
+                      "(run --prepare=oracle first, or --prepare=all)")
         return times
     rows = []
     for g in granularities:
