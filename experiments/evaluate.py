@@ -59,6 +59,16 @@ def random_policy(seed: int = 0, preset: str = "tiny"):
     return make(seed, preset)
 
 
+def _run_config(checkpoint: str):
+    """What the oracle's rollouts need of a policy without its weights: its training config (`.config`, for the
+    observation settings; a checkpoint directory's config.json, written at the run's start)."""
+    import types
+
+    from coil_jax.train.checkpoints import load_config
+
+    return random_policy() if checkpoint == "random" else types.SimpleNamespace(config=load_config(checkpoint))
+
+
 def load(checkpoint: str, seed: int = 0, architecture_only: bool = False):
     """The policy to evaluate; with architecture_only, a checkpoint directory with no checkpoint yet (a
     training run's first minutes) gives its architecture with untrained weights (`--prepare`)."""
@@ -173,7 +183,8 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
         raise ValueError(f"--episode_length: expected an integer >= 1 (control steps) or 0 for the task's own "
                          f"length, got {episode_length}")
     t0 = time.perf_counter()
-    policy = load(checkpoint, seed, architecture_only=bool(prepare))
+    # the oracle's preparation needs no weights: the compile process (--prepare=compile) loads them
+    policy = _run_config(checkpoint) if prepare in ("all", "oracle") else load(checkpoint, seed, bool(prepare))
     t_load = time.perf_counter() - t0
     # the cameras it was trained with
     cfg = rollout.policy_eval_config(policy, tracker=trk, episode_length=int(episode_length) or None, impl=impl)
@@ -196,7 +207,8 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
                f"--granularity={','.join(granularities)}", f"--episodes={episodes}", f"--num_envs={num_envs}",
                f"--seed={seed}", f"--out={out}", f"--tracker={tracker}", f"--episode_length={episode_length}",
                f"--impl={impl}", "--prepare=compile"]
-        return {"oracle": t, "compile_returncode": subprocess.run(cmd, check=True).returncode}
+        subprocess.run(cmd, check=True)
+        return {"oracle": t}
     if prepare == "compile":
         times = []
         for g in granularities:

@@ -115,8 +115,8 @@ eval_args() {  # eval_args TASK: experiments.evaluate's arguments for TASK into 
 # The evaluation's preparation beside the training: once the run's config.json exists (its start-up writes it),
 # `evaluate --prepare=all` rolls out the oracle into the evaluation's folder and compiles the policy's rollout
 # for the run's architecture into the compilation cache (on the CPU's cores and the memory training leaves), so
-# the evaluation after training does neither. Session 52's H200 had not finished compiling a cold pick_place
-# evaluation in the 272 s after training; s46's in 187 s. A training call without the eval stage prepares too,
+# the evaluation after training does neither. Session 52's H200 had not finished a cold pick_place evaluation
+# (most likely still compiling) in the 272 s after training; s46's in 187 s. A training call without the eval stage prepares too,
 # for the next call's evaluation on the same warm machine (W and the compilation cache stay): give it that
 # call's TASKS, GR, EL, EP and NENV.
 prep_pid=
