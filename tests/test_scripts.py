@@ -10,13 +10,15 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "device_pipeline.sh"
 
 
-def _run(tmp_path, **env):
+def _run(tmp_path, train_body="", **env):
+    """train_body: shell lines the stand-in runs after recording a training call (its output goes to the train log)."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(exist_ok=True)
     log = tmp_path / "calls.txt"
     fake = bin_dir / "python3"
     # what it was called with, after the GPU memory setting it saw
-    fake.write_text(f'#!/usr/bin/env bash\nprintf "prealloc=%s %s\\n" "$XLA_PYTHON_CLIENT_PREALLOCATE" "$*" >> "{log}"\n')
+    fake.write_text(f'#!/usr/bin/env bash\nprintf "prealloc=%s %s\\n" "$XLA_PYTHON_CLIENT_PREALLOCATE" "$*" >> "{log}"\n'
+                    f'if [[ "$*" == *experiments.train* ]]; then\n{train_body}\n:\nfi\n')
     fake.chmod(0o755)
     full = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "OUT": str(tmp_path / "out"),
             "W": str(tmp_path / "w"), "STAGES": "train", **env}
@@ -133,3 +135,56 @@ def test_training_prepares_each_evaluation_beside_the_training(tmp_path):
     assert proc.returncode == 0, proc.stderr
     prep = [c for c in calls if "experiments.evaluate" in c]
     assert len(prep) == 1 and "--prepare=all" in prep[0] and "--granularity=sparse" in prep[0]
+
+
+def test_the_preparation_starts_after_the_first_training_step_not_after_the_training(tmp_path):
+    """The preparation's compiles would slow the training's first-step compile (s53), so it waits for the
+    train log's first-step line; it does not wait for the training's end. A training that ends before its first
+    step (no line) still gets its evaluation prepared when its config.json exists, and none when it does not."""
+    ckpt = tmp_path / "w" / "run" / "checkpoints"
+    ckpt.mkdir(parents=True)
+    (ckpt / "config.json").write_text("{}")
+    log = tmp_path / "calls.txt"
+    body = (f'sleep 2; echo "start-up: first_step took 1.0 s"; '
+            f'for i in $(seq 100); do grep -q prepare=all "{log}" && break; sleep 0.1; done; echo train-end >> "{log}"')
+    proc, _ = _run(tmp_path, train_body=body, STAGES="train,eval", GR="sparse")
+    assert proc.returncode == 0, proc.stderr
+    lines = log.read_text().splitlines()
+    order = [("train" if "experiments.train" in c else "prep" if "--prepare=all" in c else
+              "end" if c == "train-end" else "eval" if "experiments.evaluate" in c else c) for c in lines]
+    assert order == ["train", "prep", "end", "eval"], lines
+    log.unlink()
+    proc, _ = _run(tmp_path, train_body="sleep 2", STAGES="train,eval")  # no first-step line: after the training
+    assert proc.returncode == 0, proc.stderr
+    order = ["train" if "experiments.train" in c else "prep" if "--prepare=all" in c else "eval"
+             for c in log.read_text().splitlines()]
+    assert order == ["train", "prep", "eval"]
+    log.unlink()
+    (ckpt / "config.json").unlink()
+    proc, calls = _run(tmp_path, STAGES="train,eval")
+    assert proc.returncode == 0, proc.stderr
+    assert not any("--prepare=all" in c for c in calls) and "evaluation not prepared" in proc.stdout
+
+
+def test_pack_writes_the_compilation_cache_as_parts_that_unpack_into_the_next_machines_cache(tmp_path):
+    """PACK=1 leaves the compilation cache in $OUT as xz parts; in .xla_carry/ they unpack into the cache before
+    anything runs (scripts/device_env.sh), once."""
+    cache = tmp_path / "runs" / "xla"
+    cache.mkdir(parents=True)
+    blob = os.urandom(40_000)
+    (cache / "jit_step-abc-cache").write_bytes(blob)
+    proc, _ = _run(tmp_path, PACK="1", STAGES="")
+    assert proc.returncode == 0, proc.stderr
+    parts = sorted((tmp_path / "out").glob("xla_cache.tar.xz.part_*"))
+    assert parts
+    (tmp_path / "runs").rename(tmp_path / "old_runs")  # a bare machine: no cache
+    carry = tmp_path / ".xla_carry"
+    carry.mkdir()
+    for p in parts:
+        (carry / p.name).write_bytes(p.read_bytes())
+    proc, _ = _run(tmp_path, STAGES="")
+    assert proc.returncode == 0, proc.stderr
+    assert (cache / "jit_step-abc-cache").read_bytes() == blob
+    assert "1 programs unpacked" in proc.stdout
+    proc, _ = _run(tmp_path, STAGES="")  # the next call on the same machine: nothing to unpack again
+    assert "unpacked" not in proc.stdout

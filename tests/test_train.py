@@ -922,6 +922,43 @@ def test_resolve_config_refuses_an_augment_range_beyond_the_model():
         resolve_config(c, {})
 
 
+def test_the_workspace_box_is_the_datas_rounded_outward_and_clipped_to_the_crop():
+    """The spurious points' box (a constant of the compiled step): the valid points' bounding box rounded outward
+    to the 5 cm grid, so datasets whose extremes differ by millimetres share it (and one compiled program), and
+    clipped to the collector's crop box where the dataset names it."""
+    from coil_jax.train.loop import WORKSPACE_GRID, resolve_config, workspace_box
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([0.12, -0.43, 0.01], [0.81, 0.47, 0.38], size=(6, 2, 40, 3)).astype(np.float32)
+    mask = rng.uniform(size=pts.shape[:3]) < 0.8
+    pts[0, 0, 0], mask[0, 0, 0] = (5.0, 5.0, 5.0), False  # an invalid point counts for nothing
+    raw_lo, raw_hi = (np.array(b) for b in workspace_box(pts, mask, grid=None))
+    np.testing.assert_allclose(raw_lo, pts[mask].min(0), atol=1e-6)
+    np.testing.assert_allclose(raw_hi, pts[mask].max(0), atol=1e-6)
+    lo, hi = (np.array(b) for b in workspace_box(pts, mask))
+    assert np.all(lo <= raw_lo) and np.all(hi >= raw_hi)
+    assert np.all(raw_lo - lo < WORKSPACE_GRID) and np.all(hi - raw_hi < WORKSPACE_GRID)
+    np.testing.assert_allclose(lo / WORKSPACE_GRID, np.round(lo / WORKSPACE_GRID), atol=1e-9)
+    np.testing.assert_allclose(hi / WORKSPACE_GRID, np.round(hi / WORKSPACE_GRID), atol=1e-9)
+    moved = pts.copy()
+    moved[mask] += rng.uniform(-0.002, 0.002, size=moved[mask].shape)  # another dataset of the same scenes
+    moved[mask] = np.clip(moved[mask], raw_lo, raw_hi)
+    assert workspace_box(moved, mask) == workspace_box(pts, mask)
+    # a box already on the grid stays (no float step outward)
+    on_grid = np.zeros((1, 1, 2, 3), np.float32)
+    on_grid[0, 0, 1] = (0.5, 0.25, 0.75)
+    assert workspace_box(on_grid, np.ones((1, 1, 2), bool)) == ((0.0, 0.0, 0.0), (0.5, 0.25, 0.75))
+    c = tiny_config("unused")
+    crop = {"crop_low": [0.1, -0.42, 0.004], "crop_high": [1.0, 0.65, 0.7]}
+    out = resolve_config(c, {"points": pts, "points_mask": mask}, crop)
+    np.testing.assert_allclose(out.augment.workspace_lo, np.maximum(lo, crop["crop_low"]))
+    np.testing.assert_allclose(out.augment.workspace_hi, np.minimum(hi, crop["crop_high"]))
+    assert out.augment.workspace_lo[0] == 0.1 and out.augment.workspace_lo[1] == -0.42
+    # without crop settings (synthetic data): the rounded box
+    out = resolve_config(c, {"points": pts, "points_mask": mask})
+    np.testing.assert_allclose(out.augment.workspace_lo, lo)
+
+
 def test_load_inference_bundle(run_a, data_dir):
     workdir, out = run_a
     ema, cfg, stats = checkpoints.load_inference_bundle(os.path.join(workdir, "checkpoints"))

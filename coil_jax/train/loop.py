@@ -186,9 +186,19 @@ def bucket_configs(config) -> tuple[list, list[float]]:
 
 # ------------------------------------------------------------------------------------------------ loop
 
-def workspace_box(points, points_mask, margin: float = 0.0, max_episodes: int = 1024):
+# The workspace box's grid (m): the data's box rounded outward to it (resolve_config then clips it to the
+# collector's crop). Why: the box is a constant of the compiled train step (augment.point_cloud_noise), so a box
+# that moves with the data (its extremes over up to 1,024 sampled episodes) is another program, with another
+# persistent-cache key, for every dataset: most likely why s52's fresh run on the grown dataset compiled its
+# first step again (88.8 s, H200). Rounded, the datasets of one collector share one program.
+WORKSPACE_GRID = 0.05
+
+
+def workspace_box(points, points_mask, margin: float = 0.0, max_episodes: int = 1024,
+                  grid: float | None = WORKSPACE_GRID):
     """Bounding box of the valid points (the collector's crop box, unless the scene never fills it) of every
-    episode, or of `max_episodes` evenly spaced ones in larger datasets (the clouds may be on disk)."""
+    episode, or of `max_episodes` evenly spaced ones in larger datasets (the clouds may be on disk), widened by
+    `margin` and rounded outward to multiples of `grid` (m; None: not rounded)."""
     E = points.shape[0]
     episodes = np.arange(E) if E <= max_episodes else np.linspace(0, E - 1, max_episodes).round().astype(np.int64)
     lo = np.full(3, np.inf)
@@ -198,7 +208,12 @@ def workspace_box(points, points_mask, margin: float = 0.0, max_episodes: int = 
         p = np.asarray(points[one][0], np.float32)[np.asarray(points_mask[one][0], bool)]
         if p.size:
             lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
-    return tuple(float(x) for x in lo - margin), tuple(float(x) for x in hi + margin)
+    lo, hi = lo - margin, hi + margin
+    if grid:
+        # round() first: a box already on the grid (0.1 / 0.05 = 2.0000000000000004) stays where it is
+        lo = np.floor(np.round(lo / grid, 6)) * grid
+        hi = np.ceil(np.round(hi / grid, 6)) * grid
+    return tuple(round(float(x), 9) for x in lo), tuple(round(float(x), 9) for x in hi)
 
 
 def resolve_config(config, arrays, observation=None) -> ml_collections.ConfigDict:
@@ -220,6 +235,10 @@ def resolve_config(config, arrays, observation=None) -> ml_collections.ConfigDic
         config.observation = dict(observation)
     if not config.augment.workspace_lo or not config.augment.workspace_hi:
         lo, hi = workspace_box(arrays["points"], arrays["points_mask"])
+        crop = (observation or {}).get("crop_low"), (observation or {}).get("crop_high")
+        if all(c is not None and len(c) == 3 for c in crop):  # no spurious points where the collector crops
+            lo = tuple(float(x) for x in np.maximum(lo, np.asarray(crop[0], np.float64)))
+            hi = tuple(float(x) for x in np.minimum(hi, np.asarray(crop[1], np.float64)))
         config.augment.workspace_lo, config.augment.workspace_hi = lo, hi
     return config
 
