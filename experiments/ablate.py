@@ -7,8 +7,9 @@ each evaluated on `episodes` episodes per granularity (Sparse, Medium, Dense) of
                                                                                    # one task's oracle demos
 
 Resumable: a variant whose checkpoint already reached train.num_steps is not retrained (an unfinished one
-resumes from its last checkpoint), and a (variant, granularity) whose results JSON exists is not
-re-evaluated. Writes <workdir>/ablation.{csv,json,png} and prints the table beside the paper's numbers, with
+resumes from its last checkpoint), a (variant, granularity) whose results JSON exists is not re-evaluated,
+and a variant whose every granularity is stored needs no checkpoint: <workdir>/results alone carries a study
+over machines that keep nothing (scripts/device_pipeline.sh's ablate stage). Writes <workdir>/ablation.{csv,json,png} and prints the table beside the paper's numbers, with
 the Wilson 95% interval of each variant's success over all its counted episodes.
 
 Variants (what changes relative to the full method's config):
@@ -83,7 +84,12 @@ def ensure_trained(train_config, workdir: str, log=print) -> str:
         from coil_jax.train.loop import train
 
         log(f"train {workdir} ({'resume from ' + str(step) if step is not None else 'from scratch'})")
-        train(train_config, workdir)
+        out = train(train_config, workdir)
+        if out.get("stopped_at") is not None:
+            # A SIGTERM (a stage's timeout) checkpointed the run mid-schedule: evaluating it would store results
+            # of a policy the other variants' budget does not match. Rerunning the command resumes it.
+            raise SystemExit(f"{workdir}: training stopped at step {out['stopped_at']} of {train_config.num_steps} "
+                             "(checkpointed); rerun the same command to resume it")
     return os.path.join(workdir, "checkpoints")
 
 
@@ -211,15 +217,21 @@ def run(config, log=print, evaluator=None) -> list[dict]:
         evaluator.check_reusable(config.task, eval_cfg)
         ev = evaluator
     rows = []
+    results_dir = os.path.join(config.workdir, "results")
     for variant in config.variants:
         tc = variant_config(config.train, variant)
         tc.data_dir = data_dir
         tc.seed = int(config.seed)
         workdir = os.path.join(config.workdir, variant)
         tc.workdir = workdir
-        ckpt = ensure_trained(tc, workdir, log)
-        per = {g: ensure_evaluated(variant, ckpt, ev, g, config, os.path.join(config.workdir, "results"), log)
-               for g in config.granularities}
+        if all(os.path.exists(os.path.join(results_dir, f"{variant}_{g}.json")) for g in config.granularities):
+            # Every result stored: no checkpoint needed (a GPU session's results travel on; its checkpoints
+            # go back with the machine).
+            log(f"stored {variant}: every granularity evaluated")
+            ckpt = os.path.join(workdir, "checkpoints")
+        else:
+            ckpt = ensure_trained(tc, workdir, log)
+        per = {g: ensure_evaluated(variant, ckpt, ev, g, config, results_dir, log) for g in config.granularities}
         sr, te = average(list(per.values()))
         k, n, ci = pooled_interval(list(per.values()))
         rows.append({"variant": variant, "success_rate": sr, "ci95": ci, "successes": k, "episodes": n,

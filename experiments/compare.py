@@ -161,12 +161,18 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
     data_dir = data_dir or train_config.data_dir
     os.makedirs(workdir, exist_ok=True)
     policies = {}
-    for m in methods:
-        if m == "heuristic_flow":
-            policies[m] = baselines.HeuristicFlowPolicy()
-        else:
-            loaded = learned_policy(m, checkpoint, train_config, data_dir, workdir, seed, log)
-            policies[m] = baselines.wrap_interface(loaded, m)
+
+    def policy(m):
+        """The method's policy, trained (or loaded) when a cell first needs it: a method whose every cell is
+        stored needs no checkpoint (a GPU session's results travel on; its checkpoints go back with the machine)."""
+        if m not in policies:
+            if m == "heuristic_flow":
+                policies[m] = baselines.HeuristicFlowPolicy()
+            else:
+                loaded = learned_policy(m, checkpoint, train_config, data_dir, workdir, seed, log)
+                policies[m] = baselines.wrap_interface(loaded, m)
+        return policies[m]
+
     # the learned methods train on data_dir: its cameras
     eval_cfg = rollout.dataset_eval_config(data_dir, tracker=tracker_lib.parse_config(tracker))
     cells = {}
@@ -179,15 +185,15 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
                 if m in DENSE_ONLY and not g.startswith("dense"):
                     cells[(m, t, g)] = None
                     continue
-                limits = _beyond_trained_range(policies[m], g)
+                path = os.path.join(results_dir, f"{m}_{t}_{g}.json")
+                if os.path.exists(path):
+                    cells[(m, t, g)] = rollout.load_summary(path, eval_cfg)
+                    continue
+                limits = _beyond_trained_range(policy(m), g)
                 if limits:
                     log(f"  {m} {t} {g}: skipped, beyond the specs {m} was trained on (H <= {limits[0]}, "
                         f"K <= {limits[1]})")
                     cells[(m, t, g)] = None
-                    continue
-                path = os.path.join(results_dir, f"{m}_{t}_{g}.json")
-                if os.path.exists(path):
-                    cells[(m, t, g)] = rollout.load_summary(path, eval_cfg)
                     continue
                 if ev is None:
                     # Without a caller's dict a task's evaluator goes when the task is done: its compiled
@@ -205,7 +211,7 @@ def run(checkpoint, train_config, data_dir, workdir, episodes, num_envs, tasks, 
                     kw["extra_fn"] = lambda o, s, task=ev.task: baselines.heuristic_extra(o, s, task)
                 log(f"evaluate {m} {t} {g}")
                 t0 = time.perf_counter()
-                res = rollout.evaluate_policy(ev, policies[m], g, episodes, num_envs, seed,
+                res = rollout.evaluate_policy(ev, policy(m), g, episodes, num_envs, seed,
                                               cache_dir=os.path.join(workdir, "oracle_cache"), policy_id=m, **kw)
                 dt = time.perf_counter() - t0
                 s = res["summary"]

@@ -14,9 +14,10 @@
 # of at most 15 MiB (`xla_pack`; s53: 37 MB -> 25 MB); put them in .xla_carry/ here and carry it: the next machine
 # unpacks them before anything compiles. XLA's cache key holds the program, the jax version and the device kind,
 # so entries of another card (H100 / H200) or other code miss, and cost only the carry.
-if ls .whl/*.whl .whl_test/*.whl >/dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site \
-    $(ls .whl/*.whl .whl_test/*.whl 2>/dev/null) || exit 1
+wheels=$(ls .whl/*.whl .whl_test/*.whl 2>/dev/null)  # either folder may be missing
+if [ -n "$wheels" ]; then
+  # shellcheck disable=SC2086
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site $wheels || exit 1
   export PYTHONPATH=/tmp/site:$PWD
 else
   export PYTHONPATH=$PWD

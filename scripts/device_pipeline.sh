@@ -82,8 +82,27 @@ fi
 if [ -z "$GR" ]; then
   if [ "$SPEC_MAX" = 32x32 ] || { [ -z "$SPEC_MAX" ] && [[ "$TCFG" == */train_gpu.py ]]; }; then GR=dense_real; else GR=medium; fi
 fi
+# The ablate stage (experiments.ablate, experiments/configs/ablate_gpu.py): the variants AVARS on W's data, task ATASK,
+# EP episodes per granularity in batches of NENV, until TOT; a variant's training stopped by the timeout resumes in
+# the next call (same W, warm machine) and is not evaluated before its schedule's end. Its results come back as
+# $OUT/ablate_results.tgz; unpacked here into ARES (an ignored folder, e.g. runs/ablate_results) and carried, they
+# make the next session's run skip what is done (no checkpoint needed). AEXTRA: more overrides (--config.x=y).
+AVARS=${AVARS:-full,no_spatio_temporal,no_normalized_pe,no_flow_randomization,no_keypoint_noise}
+ATASK=${ATASK:-sweeping}
+ARES=${ARES:-runs/ablate_results}
+AEXTRA=${AEXTRA:-}
+# The compare stage (experiments.compare, paper Table 1): the methods CMETHODS on the tasks CTASKS and settings
+# CGRANS, the learned baselines trained with TCFG on W's data; COIL from CCKPT ("train": trained there with the
+# same config, the protocol's same budget; or a finished run's checkpoints, e.g. $W/run/checkpoints). Results come
+# back as $OUT/compare_results.tgz and are carried in from CRES, as the ablate stage's. With train_gpu_short.py the
+# learned methods skip dense_real (beyond their 16 x 12 specs) and the heuristic runs only there.
+CMETHODS=${CMETHODS:-ee_path_2d,heuristic_flow,object_flow_2d,coil}
+CTASKS=${CTASKS:-pick_place,sweeping}
+CGRANS=${CGRANS:-sparse_real,medium_real,dense_real}
+CCKPT=${CCKPT:-train}
+CRES=${CRES:-runs/compare_results}
 W=${W:-/tmp/coil}
-STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval run (comma-separated)
+STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval, ablate, compare run (comma-separated)
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
 t0=$(date +%s)
 left() { echo $(( $1 - ($(date +%s) - t0) )); }
@@ -158,6 +177,24 @@ has eval && for task in ${TASKS//,/ }; do
   tail -n 12 "$OUT/$(basename "$ed").log"
   find "$ed" -name '*.json' -size -4M -exec cp {} "$OUT/" \; 2>/dev/null
 done
+study() {  # study NAME CARRIED ARGS...: experiments.NAME (ablate, compare) in W/NAME until TOT, with the results
+           # carried in from CARRIED put where it skips them, and every result back as $OUT/NAME_results.tgz
+  local name=$1 carried=$2; shift 2
+  mkdir -p "$W/$name/results"
+  ls "$carried"/*.json >/dev/null 2>&1 && cp -n "$carried"/*.json "$W/$name/results/"
+  echo "[$(($(date +%s)-t0))s] $name $* ($(ls "$W/$name/results" | wc -l) results stored)"
+  timeout -k 10 "$(left "$TOT")" python3 -m "experiments.$name" "$@" 2>&1 \
+    | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/$name.log"
+  tail -n 16 "$OUT/$name.log"
+  (cd "$W/$name" && tar -czf "$OUT/${name}_results.tgz" results $(ls ablation.* compare.* 2>/dev/null))
+}
+# shellcheck disable=SC2086
+has ablate && study ablate "$ARES" --config=experiments/configs/ablate_gpu.py --config.data_dir="$W/data" \
+  --config.workdir="$W/ablate" --config.task="$ATASK" --config.variants="($(sed "s/[^,][^,]*/'&'/g" <<< "$AVARS"),)" \
+  --config.episodes="$EP" --config.num_envs="$NENV" $AEXTRA
+has compare && study compare "$CRES" --checkpoint="$CCKPT" --train_config="$TCFG" --train_config.progress_bar=False \
+  --data_dir="$W/data" --workdir="$W/compare" --episodes="$EP" --num_envs="$NENV" --tasks="$CTASKS" \
+  --granularities="$CGRANS" --methods="$CMETHODS"
 # PACK=1: the compilation cache into $OUT as parts for the next session's .xla_carry/ (scripts/device_env.sh); 2-3
 # of the 8 files a call brings back, so give it the session's last call
 [ "$PACK" = 1 ] && xla_pack "$OUT"

@@ -946,12 +946,44 @@ def test_ablate_small_pipeline_and_resumability(tmp_path, synthetic_pick_place):
     assert any(l.startswith("train ") for l in logs) and any(l.startswith("evaluate ") for l in logs)
     table = logs[-1]
     assert "COIL (Full Method)" in table and "82%" in table
-    # a rerun trains and evaluates nothing
+    # a rerun trains and evaluates nothing; with every result stored it does not even look for checkpoints
     logs2 = []
     rows2 = ablate.run(cfg, log=logs2.append)
     assert not any(l.startswith("train ") or l.startswith("evaluate ") for l in logs2)
-    assert sum(l.startswith("reuse ") for l in logs2) == 2
+    assert sum(l.startswith("stored ") for l in logs2) == 2
     assert [r["success_rate"] for r in rows2] == [r["success_rate"] for r in rows]
+    # one granularity missing: that variant's finished checkpoint is reused and only that result evaluated
+    (tmp_path / "ablate" / "results" / "no_keypoint_noise_dense.json").unlink()
+    logs3 = []
+    rows3 = ablate.run(cfg, log=logs3.append, evaluator=ev)
+    assert [l.split()[:2] for l in logs3 if l.startswith(("stored ", "reuse ", "train ", "evaluate "))] == [
+        ["stored", "full:"], ["reuse", str(tmp_path / "ablate" / "no_keypoint_noise")],
+        ["evaluate", "no_keypoint_noise"]]
+    assert [r["success_rate"] for r in rows3] == [r["success_rate"] for r in rows]  # the same scenes and policy
+    # only the results travel (a GPU session's checkpoints go back with its machine): nothing is retrained
+    import shutil
+
+    for v in cfg.variants:
+        shutil.rmtree(tmp_path / "ablate" / v)
+    logs4 = []
+    rows4 = ablate.run(cfg, log=logs4.append, evaluator=ev)
+    assert not any(l.startswith("train ") or l.startswith("evaluate ") for l in logs4)
+    assert [r["success_rate"] for r in rows4] == [r["success_rate"] for r in rows]
+
+
+def test_ablate_evaluates_no_variant_whose_training_was_stopped_mid_schedule(tmp_path, monkeypatch):
+    """A stage's timeout (SIGTERM) checkpoints the training and returns; the variant must then not be evaluated
+    (its results would be stored as the variant's), and the command's rerun resumes it."""
+    import ml_collections
+    import coil_jax.train.loop as loop
+    from experiments import ablate
+
+    monkeypatch.setattr(loop, "train", lambda config, workdir: {"stopped_at": 7})
+    with pytest.raises(SystemExit, match=r"training stopped at step 7 of 10 \(checkpointed\); rerun"):
+        ablate.ensure_trained(ml_collections.ConfigDict({"num_steps": 10}), str(tmp_path / "v"), log=lambda s: None)
+    monkeypatch.setattr(loop, "train", lambda config, workdir: {"stopped_at": None})
+    assert ablate.ensure_trained(ml_collections.ConfigDict({"num_steps": 10}), str(tmp_path / "v"),
+                                 log=lambda s: None) == str(tmp_path / "v" / "checkpoints")
 
 
 def test_evaluator_keeps_only_its_most_recent_policy_programs():
@@ -1067,11 +1099,11 @@ def test_compare_pipeline_table_and_resumability(tmp_path, synthetic_pick_place,
     assert "paper Table 1" in table and "9/10" in table
     assert (tmp_path / "cmp" / "compare.txt").read_text().strip() == table.strip()
     assert len(list((tmp_path / "cmp" / "results").glob("*.json"))) == 7
-    # a rerun trains and evaluates nothing and prints the same table
+    # a rerun trains and evaluates nothing and prints the same table; every cell stored, it loads no policy
+    # either (the results alone carry a comparison over machines that keep nothing)
     logs2 = []
     cells2 = compare.run(log=logs2.append, **kw)
-    assert not any(l.startswith("train ") or l.startswith("evaluate ") for l in logs2)
-    assert sum(l.startswith("reuse ") for l in logs2) == 3
+    assert not any(l.startswith(("train ", "evaluate ", "reuse ")) for l in logs2)
     assert cells2 == cells and logs2[-1] == table
     assert all(c["tracker"]["preset"] == "default" for c in cells.values() if c is not None)
     # stored results come from the default tracker: under another they are refused, not mixed in

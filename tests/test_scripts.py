@@ -20,13 +20,14 @@ def _run(tmp_path, train_body="", **env):
     fake.write_text(f'#!/usr/bin/env bash\nprintf "prealloc=%s %s\\n" "$XLA_PYTHON_CLIENT_PREALLOCATE" "$*" >> "{log}"\n'
                     f'if [[ "$*" == *experiments.train* ]]; then\n{train_body}\n:\nfi\n')
     fake.chmod(0o755)
+    # the compilation cache the scripts see is this test's (never the suite's own, which PACK=1 would pack)
     full = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "OUT": str(tmp_path / "out"),
-            "W": str(tmp_path / "w"), "STAGES": "train", **env}
+            "W": str(tmp_path / "w"), "STAGES": "train", "COIL_JAX_CACHE": str(tmp_path / "runs" / "xla"), **env}
     proc = subprocess.run(["bash", str(SCRIPT)], cwd=tmp_path, env=full, capture_output=True, text=True,
                           timeout=60)
     calls = log.read_text().splitlines() if log.exists() else []
     return proc, [c for c in calls if "experiments.train" in c or "experiments.evaluate" in c
-                  or "experiments.collect" in c]
+                  or "experiments.collect" in c or "experiments.ablate" in c or "experiments.compare" in c]
 
 
 def test_spec_max_becomes_the_augmentation_maxima(tmp_path):
@@ -173,7 +174,7 @@ def test_pack_writes_the_compilation_cache_as_parts_that_unpack_into_the_next_ma
     cache.mkdir(parents=True)
     blob = os.urandom(40_000)
     (cache / "jit_step-abc-cache").write_bytes(blob)
-    proc, _ = _run(tmp_path, PACK="1", STAGES="")
+    proc, _ = _run(tmp_path, PACK="1", STAGES="none")
     assert proc.returncode == 0, proc.stderr
     parts = sorted((tmp_path / "out").glob("xla_cache.tar.xz.part_*"))
     assert parts
@@ -182,9 +183,84 @@ def test_pack_writes_the_compilation_cache_as_parts_that_unpack_into_the_next_ma
     carry.mkdir()
     for p in parts:
         (carry / p.name).write_bytes(p.read_bytes())
-    proc, _ = _run(tmp_path, STAGES="")
+    proc, _ = _run(tmp_path, STAGES="none")
     assert proc.returncode == 0, proc.stderr
     assert (cache / "jit_step-abc-cache").read_bytes() == blob
     assert "1 programs unpacked" in proc.stdout
-    proc, _ = _run(tmp_path, STAGES="")  # the next call on the same machine: nothing to unpack again
+    proc, _ = _run(tmp_path, STAGES="none")  # the next call on the same machine: nothing to unpack again
     assert "unpacked" not in proc.stdout
+
+
+def test_the_ablate_stage_runs_the_variants_with_the_results_carried_in_and_returns_them(tmp_path):
+    """STAGES=ablate: experiments.ablate with the GPU preset on W's data, the variants as a tuple, the task and
+    episode counts; results carried in (ARES) are put where the run skips them, and every result comes back in
+    one archive."""
+    import tarfile
+
+    ares = tmp_path / "carried"
+    ares.mkdir()
+    (ares / "full_sparse.json").write_text('{"summary": {}}')
+    proc, calls = _run(tmp_path, STAGES="ablate", AVARS="full,no_keypoint_noise", ATASK="pick_place", EP="50",
+                       ARES=str(ares))
+    assert proc.returncode == 0, proc.stderr
+    assert len(calls) == 1
+    args = calls[0].split()
+    w = tmp_path / "w"
+    for a in ("--config=experiments/configs/ablate_gpu.py", f"--config.data_dir={w}/data",
+              f"--config.workdir={w}/ablate", "--config.task=pick_place",
+              "--config.variants=('full','no_keypoint_noise',)", "--config.episodes=50"):
+        assert a in args, (a, args)
+    assert (w / "ablate" / "results" / "full_sparse.json").read_text() == '{"summary": {}}'
+    with tarfile.open(tmp_path / "out" / "ablate_results.tgz") as t:
+        assert "results/full_sparse.json" in t.getnames()
+    proc, calls = _run(tmp_path, STAGES="ablate", AVARS="full")
+    assert "--config.variants=('full',)" in calls[-1].split() and "--config.task=sweeping" in calls[-1].split()
+
+
+def test_the_compare_stage_trains_the_baselines_with_the_training_config_and_returns_the_results(tmp_path):
+    import tarfile
+
+    cres = tmp_path / "carried"
+    cres.mkdir()
+    (cres / "coil_pick_place_sparse_real.json").write_text("{}")
+    proc, calls = _run(tmp_path, STAGES="compare", CRES=str(cres), CTASKS="pick_place", EP="20")
+    assert proc.returncode == 0, proc.stderr
+    args = calls[0].split()
+    w = tmp_path / "w"
+    for a in ("experiments.compare", "--checkpoint=train", "--train_config=experiments/configs/train_gpu_short.py",
+              f"--data_dir={w}/data", f"--workdir={w}/compare", "--tasks=pick_place", "--episodes=20",
+              "--granularities=sparse_real,medium_real,dense_real",
+              "--methods=ee_path_2d,heuristic_flow,object_flow_2d,coil"):
+        assert a in args, (a, args)
+    assert (w / "compare" / "results" / "coil_pick_place_sparse_real.json").exists()
+    with tarfile.open(tmp_path / "out" / "compare_results.tgz") as t:
+        assert "results/coil_pick_place_sparse_real.json" in t.getnames()
+    proc, calls = _run(tmp_path, STAGES="compare", CCKPT=str(w / "run" / "checkpoints"))
+    assert f"--checkpoint={w}/run/checkpoints" in calls[-1].split()
+
+
+def test_the_carried_wheels_are_installed_from_either_folder(tmp_path):
+    """.whl/ alone (the pipeline's carry) or with .whl_test/: every wheel found is installed, once, with nothing
+    fetched; with neither, nothing is installed."""
+    (tmp_path / ".whl").mkdir()
+    (tmp_path / ".whl" / "a-1.0-py3-none-any.whl").write_bytes(b"")
+
+    def installs():
+        lines = (tmp_path / "calls.txt").read_text().splitlines()
+        (tmp_path / "calls.txt").unlink()
+        return [l.split()[1:] for l in lines if "pip install" in l]
+
+    proc, _ = _run(tmp_path, STAGES="none")
+    assert proc.returncode == 0, proc.stderr
+    (pip,) = installs()
+    assert "--no-index" in pip and pip[-1] == ".whl/a-1.0-py3-none-any.whl"
+    (tmp_path / ".whl_test").mkdir()
+    (tmp_path / ".whl_test" / "b-1.0-py3-none-any.whl").write_bytes(b"")
+    _run(tmp_path, STAGES="none")
+    (pip,) = installs()
+    assert pip[-2:] == [".whl/a-1.0-py3-none-any.whl", ".whl_test/b-1.0-py3-none-any.whl"]
+    for d in (".whl", ".whl_test"):
+        for f in (tmp_path / d).iterdir():
+            f.unlink()
+    _run(tmp_path, STAGES="none")
+    assert not (tmp_path / "calls.txt").exists() or not installs()
