@@ -103,6 +103,30 @@ def enable_compilation_cache(path: str | None = None) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def fresh_trace_caches() -> None:
+    """Empty JAX's tracing (staging) caches, not the compiled programs held by jitted functions, so that the
+    next trace does not depend on what this process traced before.
+
+    Why: the persistent compilation cache keys a program by its lowered module, and the module depends on the
+    process's history: a jitted helper called at two places of one trace becomes one private function when
+    both calls find the same cached jaxpr, two when an earlier trace left an entry for one of them. The policy
+    rollout lowered after the oracle's rollout had 477 functions, in a fresh process 476, so another key and a
+    compile the evaluation's preparation was meant to save (s52); lowered right after this call, both
+    processes give one module, byte for byte (s53, CPU). Called before the first trace of each program whose
+    cache hits matter (the evaluator's rollouts, the train step). jax.clear_caches() would also drop every
+    compiled executable, which callers of earlier programs would then trace and load again.
+    """
+    try:
+        from jax._src import util  # the staging caches' registry (what jax.clear_caches clears first)
+
+        clear = util.clear_all_caches
+    except (ImportError, AttributeError):  # another jax layout: the public call, which also drops executables
+        import jax
+
+        clear = jax.clear_caches
+    clear()
+
+
 _configure()
 _configure_threefry()
 _configure_gl()

@@ -15,12 +15,11 @@ rollouts: the policy never sees the episode's length, so a shorter episode is a 
 the simulated tracker's noise with the true keypoint positions (or `--tracker=sigma_visible=0.01,...` sets
 fields of coil_jax.eval.tracker.TrackerConfig); the JSON records the tracker used.
 `--prepare=all` does everything but the policy's rollouts, beside a training run that is still going: it rolls
-out the oracle into <out>/oracle_cache, then, in a fresh process (`--prepare=compile`), compiles the closed-loop
-rollout for the run's architecture (from the config.json and norm_stats.json its checkpoint directory holds from
-the start; weights are not needed) into the persistent compilation cache, so the same command without the flag,
-once a checkpoint exists, neither rolls out the oracle nor compiles (scripts/device_pipeline.sh runs it during
-training). The fresh process: a compiled program's cache key depends on what its process traced before it
-(coil_jax.eval.rollout.prepare_evaluation), and the evaluation, finding the oracle stored, never traces it.
+out the oracle into <out>/oracle_cache, then compiles the closed-loop rollout for the run's architecture (from
+the config.json and norm_stats.json its checkpoint directory holds from the start; weights are not needed) into
+the persistent compilation cache, so the same command without the flag, once a checkpoint exists, neither rolls
+out the oracle nor compiles (scripts/device_pipeline.sh runs it during training). `--prepare=oracle` and
+`--prepare=compile` do one half each.
 """
 from __future__ import annotations
 
@@ -47,7 +46,7 @@ _LENGTH = flags.DEFINE_integer("episode_length", 0, "control steps per episode (
 PREPARE_STAGES = ("", "all", "oracle", "compile")
 _PREPARE = flags.DEFINE_enum("prepare", "", PREPARE_STAGES, "prepare the evaluation and exit (no checkpoint needed "
                              "yet: the run's config.json and norm_stats.json): 'oracle' rolls out the oracle, "
-                             "'compile' compiles the policy's rollout, 'all' both, the compile in a fresh process")
+                             "'compile' compiles the policy's rollout, 'all' both")
 _IMPL = flags.DEFINE_enum("impl", "jax", ["jax", "warp"], "physics backend: MJX's JAX code or MuJoCo Warp "
                           "(pip install '.[warp]')")
 
@@ -167,8 +166,6 @@ def save_video(path: str, record: dict, env_index: int, fps: float | None = None
 def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(), video_camera="overview",
         tracker="", episode_length=0, impl="jax", prepare=""):
     """Evaluate; returns the summaries (with `prepare`, the preparation's seconds instead: module docstring)."""
-    import subprocess
-    import sys
     import time
 
     import coil_jax
@@ -183,8 +180,8 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
         raise ValueError(f"--episode_length: expected an integer >= 1 (control steps) or 0 for the task's own "
                          f"length, got {episode_length}")
     t0 = time.perf_counter()
-    # the oracle's preparation needs no weights: the compile process (--prepare=compile) loads them
-    policy = _run_config(checkpoint) if prepare in ("all", "oracle") else load(checkpoint, seed, bool(prepare))
+    # the oracle's preparation needs no weights, the compile an untrained policy of the run's architecture
+    policy = _run_config(checkpoint) if prepare == "oracle" else load(checkpoint, seed, bool(prepare))
     t_load = time.perf_counter() - t0
     # the cameras it was trained with
     cfg = rollout.policy_eval_config(policy, tracker=trk, episode_length=int(episode_length) or None, impl=impl)
@@ -202,24 +199,15 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
         print(f"prepared {task}: the oracle's rollouts in {t:.1f} s ({cache_dir})")
         if prepare == "oracle":
             return {"oracle": t}
-        # the compile in a fresh process, which, like the evaluation after it, finds the oracle stored
-        cmd = [sys.executable, "-m", "experiments.evaluate", f"--checkpoint={checkpoint}", f"--task={task}",
-               f"--granularity={','.join(granularities)}", f"--episodes={episodes}", f"--num_envs={num_envs}",
-               f"--seed={seed}", f"--out={out}", f"--tracker={tracker}", f"--episode_length={episode_length}",
-               f"--impl={impl}", "--prepare=compile"]
-        subprocess.run(cmd, check=True)
-        return {"oracle": t}
-    if prepare == "compile":
+    if prepare in ("all", "compile"):
+        # In this process, after the oracle's rollouts: the rollout's first trace starts from empty tracing
+        # caches (rollout._FirstTraceFresh), so its cache key is the one the evaluation's process computes.
         times = []
         for g in granularities:
             times.append(rollout.prepare_evaluation(ev, policy, g, episodes, num_envs, seed, cache_dir=cache_dir,
                                                     policy_id="eval"))
             print(f"prepared {task} {g}: oracle {times[-1]['oracle']:.1f} s, policy rollout compiled in "
                   f"{times[-1]['compile']:.1f} s; {_cache_report()}")
-            if times[-1]["oracle"] > 0:
-                print("warning: the oracle was not stored, so this process rolled it out before compiling: the "
-                      "evaluation, which will find it stored, will most likely not find this compiled program "
-                      "(run --prepare=oracle first, or --prepare=all)")
         return times
     rows = []
     for g in granularities:

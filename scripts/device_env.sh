@@ -26,10 +26,12 @@ fi
 # while it stays warm).
 export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-$PWD/runs/xla}
 mkdir -p "$COIL_JAX_CACHE"
+programs() { find "$COIL_JAX_CACHE" -maxdepth 1 -name '*-cache' | wc -l; }
 if ls .xla_carry/xla_cache.tar.xz.part_* >/dev/null 2>&1 && [ ! -f "$COIL_JAX_CACHE/.unpacked" ]; then
+  before=$(programs)
   cat .xla_carry/xla_cache.tar.xz.part_* | xz -d | tar -x --strip-components=1 --skip-old-files -C "$COIL_JAX_CACHE" \
     && touch "$COIL_JAX_CACHE/.unpacked" \
-    && echo "compilation cache: $(ls "$COIL_JAX_CACHE" | grep -c -- '-cache$') programs unpacked from .xla_carry"
+    && echo "compilation cache: $(( $(programs) - before )) programs unpacked from .xla_carry ($(programs) in $COIL_JAX_CACHE)"
 fi
 xla_pack() {  # xla_pack DIR: the compilation cache as xz parts of <= 15 MiB in DIR (each part a file that comes back)
   tar -C "$(dirname "$COIL_JAX_CACHE")" --exclude=.unpacked -cf - "$(basename "$COIL_JAX_CACHE")" | xz -T0 -6 \

@@ -669,6 +669,35 @@ def test_a_prepared_evaluation_neither_rolls_out_the_oracle_nor_compiles(evaluat
     assert s["oracle_successes"] >= 1 and s["success_rate"] == 1.0
 
 
+@pytest.mark.parametrize("fresh", [True, False], ids=["fresh_caches", "history"])
+def test_a_rollout_lowers_to_the_same_module_whatever_was_traced_before(evaluators, monkeypatch, fresh):
+    """The persistent compilation cache keys a program by its lowered module. The evaluator's first trace of a
+    rollout starts from empty tracing caches (fresh_trace_caches), so the module is the same after other traces
+    (here the oracle's rollout, as in an evaluation that rolls out its oracle first): a program compiled by
+    another process (--prepare=compile, or a training run's ablation) serves it. Without the clearing the
+    history changes the module (the "history" case: the check that this test can fail)."""
+    from coil_jax.eval import rollout
+
+    if not fresh:
+        monkeypatch.setattr(rollout, "fresh_trace_caches", lambda: None)
+    ev = _evaluator(evaluators, "pick_place")
+    batch, oracle = _oracle(evaluators, "pick_place")
+    specs = eval_specs.make_specs(oracle["keypoints"], oracle["length"], oracle["kp_slot"], "sparse", seed=0)
+
+    def module(pid):
+        program, args, _ = ev._policy_call(batch, _Replay(8), specs, policy_id=pid,
+                                           extra=jnp.asarray(oracle["actions"]))
+        text = program.lower(*args).as_text(debug_info=False)
+        ev._policy_cache.pop(pid)
+        return text
+
+    first = module(("module", 1))
+    # other traces between the two: the oracle's rollout, lowered without clearing the caches first
+    ev._oracle.fn.lower(batch.state, batch.lab, batch.info, jax.random.key(1), observe=True)
+    second = module(("module", 2))
+    assert (second == first) == fresh
+
+
 def _pick_place_success_np(ev, batch, m, qpos_frames, e, tol=0.003):
     """pick_place's success at each of env e's recorded states qpos_frames [F, nq], in numpy: [F] of True /
     False, or None within tol of a bound."""

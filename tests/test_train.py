@@ -411,6 +411,33 @@ def test_every_ablation_variant_of_the_gpu_preset_has_valid_size_buckets():
         assert len(augment.size_buckets(aug)) == (1 if v == "no_flow_randomization" else 4), v
 
 
+def test_the_gpu_ablation_preset_trains_every_variant_with_the_pipeline_recipe_within_its_spec_range():
+    """ablate_gpu.py: each variant is train_gpu_short.py with the variant's one change, one compiled step each,
+    and every granularity it evaluates fits the trained 16 x 12 range (Dense would not: left out)."""
+    from coil_jax.eval.specs import max_sizes
+    from coil_jax.policy.config import validate
+    from experiments import ablate
+    from experiments.configs import ablate_gpu, train_gpu_short
+
+    c, short = ablate_gpu.get_config(), train_gpu_short.get_config()
+    assert set(c.variants) == set(ablate.PAPER) and c.episodes == 100 and c.task == "sweeping"
+    assert tuple(c.granularities) == ("sparse", "medium")
+    for g in c.granularities:
+        H, K = max_sizes(g)
+        assert H <= c.train.augment.h_max and K <= c.train.augment.k_max, g
+    H, K = max_sizes("dense")
+    assert H > c.train.augment.h_max or K > c.train.augment.k_max
+    base = c.train.to_dict()
+    base.pop("progress_bar")
+    want = short.to_dict()
+    want.pop("progress_bar")
+    assert base == want
+    for v in c.variants:
+        vc = ablate.variant_config(c.train, v)
+        assert len(augment.size_buckets(vc.augment)) == 1, v
+        validate(vc.model)
+
+
 def test_short_gpu_config_is_the_pipeline_recipe_in_one_padded_program():
     """train_gpu_short.py: the device pipeline's recipe; one compiled step, specs the evaluator's Sparse and
     Medium fit, a model config that validates and a trained range the model takes."""

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from coil_jax._platform import fresh_trace_caches
 from coil_jax.data import labels as labels_lib
 from coil_jax.data import pointcloud
 from coil_jax.data import trajectory as tr
@@ -159,7 +160,7 @@ class Evaluator:
                                        **pointcloud.roi_options(config.roi_cells, config.roi_rays))
         self.slot_body = jnp.asarray(self.env.layout.slot_body_ids, jnp.int32)
         self.length = int(config.episode_length or self.task.length)
-        self._oracle = jax.jit(self._oracle_impl, static_argnames=("observe", "points_every"))
+        self._oracle = _FirstTraceFresh(jax.jit(self._oracle_impl, static_argnames=("observe", "points_every")))
         self.max_policy_programs = int(max_policy_programs)
         self._policy_cache: collections.OrderedDict = collections.OrderedDict()
 
@@ -403,7 +404,7 @@ class Evaluator:
         if pid in self._policy_cache:
             self._policy_cache.move_to_end(pid)
         else:
-            self._policy_cache[pid] = build()
+            self._policy_cache[pid] = _FirstTraceFresh(build())
             while len(self._policy_cache) > self.max_policy_programs:
                 self._policy_cache.popitem(last=False)  # its executables are freed with the jit object
         return self._policy_cache[pid]
@@ -486,6 +487,31 @@ class Evaluator:
         out["spec_keypoint_mask"] = np.asarray(spec_batch.keypoint_mask)
         out["time_s"] = time.perf_counter() - t0
         return out
+
+
+class _FirstTraceFresh:
+    """A jitted function whose first call (or lower) for each set of static arguments starts from empty tracing
+    caches (`coil_jax._platform.fresh_trace_caches`): its lowered module, the persistent compilation cache's key,
+    is then the same in every process, whatever the process traced before (`prepare_evaluation`'s compiled
+    rollout serves the evaluation; an ablation's evaluation after training finds a prepared program)."""
+
+    def __init__(self, fn):
+        self.fn = fn
+        self._traced: set = set()
+
+    def _fresh(self, kw):
+        key = tuple(sorted(kw.items()))
+        if key not in self._traced:
+            fresh_trace_caches()
+            self._traced.add(key)
+
+    def __call__(self, *args, **kw):
+        self._fresh(kw)
+        return self.fn(*args, **kw)
+
+    def lower(self, *args, **kw):
+        self._fresh(kw)
+        return self.fn.lower(*args, **kw)
 
 
 def _mean_defined(v: np.ndarray) -> float | None:
@@ -573,11 +599,9 @@ def prepare_evaluation(ev: Evaluator, policy_fn: Callable, granularity: str, epi
     untrained_policy`), so this can run beside the training, and the evaluation after it neither rolls out the
     oracle nor compiles (`experiments.evaluate --prepare=all`). Returns seconds {"oracle", "compile"}.
 
-    Another process finds the compiled program only if it traces the same things before it: the key of XLA's
-    persistent cache hashes the lowered module, whose private function names depend on JAX's tracing caches,
-    and rolling out the oracle first changes them (measured on the CPU, s52). An evaluation that finds the
-    oracle stored does not roll it out, so compile in a process that also finds it stored (`prepare_oracle`
-    first, in another process: what `--prepare=all` does)."""
+    Another process finds the compiled program because the key of XLA's persistent cache hashes the lowered
+    module, and the rollout's first trace starts from empty tracing caches (`_FirstTraceFresh`): without that
+    the module depended on what the process had traced before (rolling out the oracle first changed it, s52)."""
     if cache_dir is None:
         raise ValueError("cache_dir: prepare_evaluation stores the oracle's rollouts there for evaluate_policy; "
                          "got None")
