@@ -112,9 +112,11 @@ def fresh_trace_caches() -> None:
     both calls find the same cached jaxpr, two when an earlier trace left an entry for one of them. The policy
     rollout lowered after the oracle's rollout had 477 functions, in a fresh process 476, so another key and a
     compile the evaluation's preparation was meant to save (s52); lowered right after this call, both
-    processes give one module, byte for byte (s53, CPU). Called before the first trace of each program whose
-    cache hits matter (the evaluator's rollouts, the train step). jax.clear_caches() would also drop every
-    compiled executable, which callers of earlier programs would then trace and load again.
+    processes give one module, byte for byte (s53, CPU). Called before the first trace of each of the
+    evaluator's rollouts (coil_jax.eval.rollout). Not in the training loop: there a program compiled ahead
+    (`loop.compile_concurrently`) is served to the loop's call through the tracing caches this empties, and a
+    training process traces the same things in the same order every time. jax.clear_caches() would also drop
+    every compiled executable, which callers of earlier programs would then trace and load again.
     """
     try:
         from jax._src import util  # the staging caches' registry (what jax.clear_caches clears first)

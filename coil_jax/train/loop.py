@@ -26,7 +26,6 @@ import ml_collections
 import numpy as np
 import optax
 
-from coil_jax._platform import fresh_trace_caches
 from coil_jax.data.dataset import Dataset, observation_settings
 from coil_jax.policy import flow
 from coil_jax.policy.model import COILPolicy, example_batch, init_params
@@ -147,10 +146,7 @@ def compile_concurrently(jobs: dict, workers: int | None = None) -> dict:
     with arguments of these shapes and shardings builds, so jit's own caches (and the persistent one) serve
     the later calls. workers=1 compiles them in turn, in the calling thread.
     """
-    lowered = {}
-    for name, (fn, args) in jobs.items():
-        fresh_trace_caches()  # each module as a call traced after a fresh_trace_caches() lowers it (its cache key)
-        lowered[name] = fn.lower(*args)
+    lowered = {name: fn.lower(*args) for name, (fn, args) in jobs.items()}
     if workers == 1:
         return {name: low.compile() for name, low in lowered.items()}
     with ThreadPoolExecutor(max_workers=workers or max(1, len(lowered))) as pool:
@@ -365,7 +361,6 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
         compile_concurrently(jobs, precompile_workers(config))
         phase("compile")
     if init_fn is not None:
-        fresh_trace_caches()  # the same module, so the same persistent-cache entry, whatever ran before
         state = jax.block_until_ready(init_fn())
         phase("state")
     if is_main:
@@ -401,8 +396,6 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                 batch = sharding.shard_batch(sampler.batch(step), mesh)
                 lr = sharding.replicate(np.float32(lr_at(config, step)), mesh)
                 fn, new_program = step_fn_for(step)
-                if new_program:
-                    fresh_trace_caches()  # its first trace gives the same module in every process (cache key)
                 t_call = time.perf_counter()
                 state, metrics = fn(state, batch, norm, lr)
                 if new_program and step != start:
