@@ -27,7 +27,9 @@ fi
 export PYTHONUNBUFFERED=1 COIL_JAX_CACHE=${COIL_JAX_CACHE:-$PWD/runs/xla}
 mkdir -p "$COIL_JAX_CACHE"
 programs() { find "$COIL_JAX_CACHE" -maxdepth 1 -name '*-cache' | wc -l; }
-if ls .xla_carry/xla_cache.tar.xz.part_* >/dev/null 2>&1 && [ ! -f "$COIL_JAX_CACHE/.unpacked" ]; then
+# only where an NVIDIA GPU is (the carried programs are GPU programs: a CPU run of these scripts would only store them)
+if nvidia-smi -L >/dev/null 2>&1 && ls .xla_carry/xla_cache.tar.xz.part_* >/dev/null 2>&1 \
+   && [ ! -f "$COIL_JAX_CACHE/.unpacked" ]; then
   before=$(programs)
   cat .xla_carry/xla_cache.tar.xz.part_* | xz -d | tar -x --strip-components=1 --skip-old-files -C "$COIL_JAX_CACHE" \
     && touch "$COIL_JAX_CACHE/.unpacked" \

@@ -101,6 +101,7 @@ CTASKS=${CTASKS:-pick_place,sweeping}
 CGRANS=${CGRANS:-sparse_real,medium_real,dense_real}
 CCKPT=${CCKPT:-train}
 CRES=${CRES:-runs/compare_results}
+CPEXTRA=${CPEXTRA:-}     # more experiments.compare flags, e.g. --train_config.num_steps=2000
 W=${W:-/tmp/coil}
 STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval, ablate, compare run (comma-separated)
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
@@ -192,9 +193,10 @@ study() {  # study NAME CARRIED ARGS...: experiments.NAME (ablate, compare) in W
 has ablate && study ablate "$ARES" --config=experiments/configs/ablate_gpu.py --config.data_dir="$W/data" \
   --config.workdir="$W/ablate" --config.task="$ATASK" --config.variants="($(sed "s/[^,][^,]*/'&'/g" <<< "$AVARS"),)" \
   --config.episodes="$EP" --config.num_envs="$NENV" $AEXTRA
+# shellcheck disable=SC2086
 has compare && study compare "$CRES" --checkpoint="$CCKPT" --train_config="$TCFG" --train_config.progress_bar=False \
   --data_dir="$W/data" --workdir="$W/compare" --episodes="$EP" --num_envs="$NENV" --tasks="$CTASKS" \
-  --granularities="$CGRANS" --methods="$CMETHODS"
+  --granularities="$CGRANS" --methods="$CMETHODS" $CPEXTRA
 # PACK=1: the compilation cache into $OUT as parts for the next session's .xla_carry/ (scripts/device_env.sh); 2-3
 # of the 8 files a call brings back, so give it the session's last call
 [ "$PACK" = 1 ] && xla_pack "$OUT"

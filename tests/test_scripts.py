@@ -173,6 +173,9 @@ def test_pack_writes_the_compilation_cache_as_parts_that_unpack_into_the_next_ma
     cache = tmp_path / "runs" / "xla"
     cache.mkdir(parents=True)
     blob = os.urandom(40_000)
+    (tmp_path / "bin").mkdir()
+    smi = tmp_path / "bin" / "nvidia-smi"  # the unpacking happens only where a GPU is
+    smi.write_text("#!/usr/bin/env bash\necho 'name, memory.total [MiB], driver_version'\n")
     (cache / "jit_step-abc-cache").write_bytes(blob)
     proc, _ = _run(tmp_path, PACK="1", STAGES="none")
     assert proc.returncode == 0, proc.stderr
@@ -183,6 +186,11 @@ def test_pack_writes_the_compilation_cache_as_parts_that_unpack_into_the_next_ma
     carry.mkdir()
     for p in parts:
         (carry / p.name).write_bytes(p.read_bytes())
+    smi.chmod(0o644)  # not executable: no GPU, nothing unpacked
+    proc, _ = _run(tmp_path, STAGES="none")
+    assert proc.returncode == 0, proc.stderr
+    assert not any(cache.iterdir()) and "unpacked" not in proc.stdout
+    smi.chmod(0o755)
     proc, _ = _run(tmp_path, STAGES="none")
     assert proc.returncode == 0, proc.stderr
     assert (cache / "jit_step-abc-cache").read_bytes() == blob
