@@ -9,8 +9,9 @@ each evaluated on `episodes` episodes per granularity (Sparse, Medium, Dense) of
 Resumable: a variant whose checkpoint already reached train.num_steps is not retrained (an unfinished one
 resumes from its last checkpoint), a (variant, granularity) whose results JSON exists is not re-evaluated,
 and a variant whose every granularity is stored needs no checkpoint: <workdir>/results alone carries a study
-over machines that keep nothing (scripts/device_pipeline.sh's ablate stage). Writes <workdir>/ablation.{csv,json,png} and prints the table beside the paper's numbers, with
-the Wilson 95% interval of each variant's success over all its counted episodes.
+over machines that keep nothing (scripts/device_pipeline.sh's ablate stage). Writes
+<workdir>/ablation.{csv,json,png} and prints the table beside the paper's numbers, with the Wilson 95% interval
+of each variant's success over all its counted episodes.
 
 Variants (what changes relative to the full method's config):
     no_spatio_temporal     model.spatio_temporal = False   (separate temporal / spatial encoders)
@@ -104,12 +105,17 @@ def ensure_data(config) -> str:
     return root
 
 
+def result_path(results_dir: str, name: str, granularity: str) -> str:
+    """Where one (variant, granularity) result is stored."""
+    return os.path.join(results_dir, f"{name}_{granularity}.json")
+
+
 def ensure_evaluated(name: str, checkpoint: str, ev, granularity: str, config, results_dir: str, log=print,
                      policy=None) -> dict:
     """Evaluate (or load the stored result of) one policy at one granularity. Returns the summary dict."""
     from coil_jax.eval import rollout
 
-    path = os.path.join(results_dir, f"{name}_{granularity}.json")
+    path = result_path(results_dir, name, granularity)
     if os.path.exists(path):
         return rollout.load_summary(path, ev.config)
     if policy is None:
@@ -224,7 +230,7 @@ def run(config, log=print, evaluator=None) -> list[dict]:
         tc.seed = int(config.seed)
         workdir = os.path.join(config.workdir, variant)
         tc.workdir = workdir
-        if all(os.path.exists(os.path.join(results_dir, f"{variant}_{g}.json")) for g in config.granularities):
+        if all(os.path.exists(result_path(results_dir, variant, g)) for g in config.granularities):
             # Every result stored: no checkpoint needed (a GPU session's results travel on; its checkpoints
             # go back with the machine).
             log(f"stored {variant}: every granularity evaluated")

@@ -18,8 +18,8 @@ fields of coil_jax.eval.tracker.TrackerConfig); the JSON records the tracker use
 out the oracle into <out>/oracle_cache, then compiles the closed-loop rollout for the run's architecture (from
 the config.json and norm_stats.json its checkpoint directory holds from the start; weights are not needed) into
 the persistent compilation cache, so the same command without the flag, once a checkpoint exists, neither rolls
-out the oracle nor compiles (scripts/device_pipeline.sh runs it during training). `--prepare=oracle` and
-`--prepare=compile` do one half each.
+out the oracle nor compiles (scripts/device_pipeline.sh runs it during training). `--prepare=oracle` only rolls
+out the oracle; `--prepare=compile` is `all` (the compile rolls out the oracle where none is stored).
 """
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ _LENGTH = flags.DEFINE_integer("episode_length", 0, "control steps per episode (
 PREPARE_STAGES = ("", "all", "oracle", "compile")
 _PREPARE = flags.DEFINE_enum("prepare", "", PREPARE_STAGES, "prepare the evaluation and exit (no checkpoint needed "
                              "yet: the run's config.json and norm_stats.json): 'oracle' rolls out the oracle, "
-                             "'compile' compiles the policy's rollout, 'all' both")
+                             "'all' (or 'compile') rolls it out where none is stored "
+                             "and compiles the policy's rollout")
 _IMPL = flags.DEFINE_enum("impl", "jax", ["jax", "warp"], "physics backend: MJX's JAX code or MuJoCo Warp "
                           "(pip install '.[warp]')")
 
@@ -194,14 +195,14 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
           f"evaluator built in {time.perf_counter() - t0:.1f} s")
     os.makedirs(out, exist_ok=True)
     cache_dir = os.path.join(out, "oracle_cache")
-    if prepare in ("all", "oracle"):
+    if prepare == "oracle":
         t = rollout.prepare_oracle(ev, episodes, num_envs, seed, cache_dir)
         print(f"prepared {task}: the oracle's rollouts in {t:.1f} s ({cache_dir})")
-        if prepare == "oracle":
-            return {"oracle": t}
+        return {"oracle": t}
     if prepare in ("all", "compile"):
-        # In this process, after the oracle's rollouts: the rollout's first trace starts from empty tracing
-        # caches (rollout._FirstTraceFresh), so its cache key is the one the evaluation's process computes.
+        # prepare_evaluation rolls out (and stores) the oracle where none is stored, then compiles, in this
+        # process: the rollout's first trace starts from empty tracing caches (rollout._FirstTraceFresh), so its
+        # cache key is the one the evaluation's process computes.
         times = []
         for g in granularities:
             times.append(rollout.prepare_evaluation(ev, policy, g, episodes, num_envs, seed, cache_dir=cache_dir,

@@ -14,7 +14,7 @@ TCOMP=${TCOMP:-0} # s for bench_compile (gpu preset: the initialisation, then 2 
 TRAIN_ARGS=${TRAIN_ARGS:-"--variant 'lax_cudnn:model.unet_conv_impl=lax;model.attention_impl=cudnn'"}
 mkdir -p "$OUT"
 # shellcheck source=scripts/device_env.sh
-source scripts/device_env.sh  # the wheels, PYTHONPATH, the compilation cache (and one carried in .xla_carry/)
+source "$(dirname "${BASH_SOURCE[0]}")/device_env.sh"  # the wheels, PYTHONPATH, the compilation cache (and one carried in .xla_carry/)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.txt" 2>&1; cat "$OUT/gpu.txt"
 if [ "$TCB" -gt 0 ]; then
   timeout "$TCB" python3 -m benchmarks.bench_collect --batch-sizes=2048 --config=experiments/configs/collect_gpu.py \

@@ -235,10 +235,10 @@ def resolve_config(config, arrays, observation=None) -> ml_collections.ConfigDic
         config.observation = dict(observation)
     if not config.augment.workspace_lo or not config.augment.workspace_hi:
         lo, hi = workspace_box(arrays["points"], arrays["points_mask"])
-        crop = (observation or {}).get("crop_low"), (observation or {}).get("crop_high")
-        if all(c is not None and len(c) == 3 for c in crop):  # no spurious points where the collector crops
-            lo = tuple(float(x) for x in np.maximum(lo, np.asarray(crop[0], np.float64)))
-            hi = tuple(float(x) for x in np.minimum(hi, np.asarray(crop[1], np.float64)))
+        crop_lo, crop_hi = (observation or {}).get("crop_low"), (observation or {}).get("crop_high")
+        if crop_lo is not None and crop_hi is not None:  # no spurious points where the collector crops
+            lo = tuple(float(x) for x in np.maximum(lo, crop_lo))
+            hi = tuple(float(x) for x in np.minimum(hi, crop_hi))
         config.augment.workspace_lo, config.augment.workspace_hi = lo, hi
     return config
 
