@@ -103,6 +103,31 @@ def enable_compilation_cache(path: str | None = None) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+_CACHE_EVENTS: dict = {}
+
+
+def count_cache_events() -> None:
+    """Count this process's persistent-compilation-cache hits and misses from now on (idempotent): a run that
+    was prepared ahead (an evaluation's `--prepare`) says whether it compiled anything (`cache_report`)."""
+    if not _CACHE_EVENTS:
+        import jax.monitoring
+
+        _CACHE_EVENTS.update(hits=0, misses=0)
+        names = {"/jax/compilation_cache/cache_hits": "hits", "/jax/compilation_cache/cache_misses": "misses"}
+
+        def listen(event, **kwargs):
+            if event in names:
+                _CACHE_EVENTS[names[event]] += 1
+
+        jax.monitoring.register_event_listener(listen)
+
+
+def cache_report() -> str:
+    """The counts since `count_cache_events`, as one phrase for a log line."""
+    return (f"compilation cache so far: {_CACHE_EVENTS.get('hits', 0)} programs found, "
+            f"{_CACHE_EVENTS.get('misses', 0)} compiled")
+
+
 def fresh_trace_caches() -> None:
     """Empty JAX's tracing (staging) caches, not the compiled programs held by jitted functions, so that the
     next trace does not depend on what this process traced before.

@@ -28,6 +28,9 @@ import os
 from absl import app
 from ml_collections import config_flags
 
+from coil_jax import _platform
+from experiments import quiet_logs
+
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/ablate_small.py", "ablation config")
 
 # Paper Table 2: success rate (%) and tracking error, averaged over Sparse / Medium / Dense.
@@ -125,6 +128,10 @@ def ensure_evaluated(name: str, checkpoint: str, ev, granularity: str, config, r
     log(f"evaluate {name} {granularity}")
     res = rollout.evaluate_policy(ev, policy, granularity, int(config.episodes), int(config.num_envs),
                                   int(config.seed), cache_dir=os.path.join(config.workdir, "oracle_cache"))
+    t = res["summary"]["time_s"]
+    # prepared ahead (scripts/device_pipeline.sh's ablate stage), an evaluation finds its programs compiled
+    log(f"evaluated {name} {granularity}: success {100 * res['summary']['success_rate']:.0f}%, oracle "
+        f"{t['oracle']:.1f} s, policy rollouts {t['policy']:.1f} s; {_platform.cache_report()}")
     os.makedirs(results_dir, exist_ok=True)
     with open(path + ".tmp", "w") as f:
         json.dump({"summary": res["summary"], "checkpoint": checkpoint, **rollout.per_episode(res)}, f, indent=1)
@@ -212,6 +219,7 @@ def run(config, log=print, evaluator=None) -> list[dict]:
     from coil_jax.eval import tracker as tracker_lib
 
     coil_jax.enable_compilation_cache()
+    _platform.count_cache_events()
     trk = tracker_lib.parse_config(config.get("tracker", ""))
     os.makedirs(config.workdir, exist_ok=True)
     data_dir = ensure_data(config)
@@ -251,6 +259,7 @@ def run(config, log=print, evaluator=None) -> list[dict]:
 
 def main(argv):
     del argv
+    quiet_logs()
     run(_CONFIG.value)
 
 

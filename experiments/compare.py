@@ -36,8 +36,10 @@ import json
 import os
 import time
 
-from absl import app, flags, logging
+from absl import app, flags
 from ml_collections import config_flags
+
+from experiments import quiet_logs
 
 NAMES = {"ee_path_2d": "RT-Trajectory", "heuristic_flow": "General-Flow", "object_flow_2d": "Im2Flow2Act",
          "coil": "COIL (Ours)"}
@@ -255,8 +257,7 @@ def define_flags() -> dict:
 
 def main(argv, holders: dict):
     del argv
-    if not flags.FLAGS["verbosity"].present:
-        logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint at INFO
+    quiet_logs()
     v = {k: h.value for k, h in holders.items()}
     for k in ("tasks", "grans", "methods"):
         v[k] = v[k].split(",")

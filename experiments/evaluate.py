@@ -28,6 +28,7 @@ import os
 
 from absl import app, flags
 
+from coil_jax import _platform
 from coil_jax.eval import tasks as tasks_lib
 from coil_jax.eval import tracker as tracker_lib
 
@@ -80,29 +81,6 @@ def load(checkpoint: str, seed: int = 0, architecture_only: bool = False):
         if not architecture_only:
             raise
         return untrained_policy(checkpoint, seed)
-
-
-_CACHE_EVENTS = {}
-
-
-def _count_cache_events() -> None:
-    """Count the persistent compilation cache's hits and misses of this process (once)."""
-    if not _CACHE_EVENTS:
-        import jax.monitoring
-
-        _CACHE_EVENTS.update(hits=0, misses=0)
-        names = {"/jax/compilation_cache/cache_hits": "hits", "/jax/compilation_cache/cache_misses": "misses"}
-
-        def listen(event, **kwargs):
-            if event in names:
-                _CACHE_EVENTS[names[event]] += 1
-
-        jax.monitoring.register_event_listener(listen)
-
-
-def _cache_report() -> str:
-    return (f"compilation cache so far: {_CACHE_EVENTS.get('hits', 0)} programs found, "
-            f"{_CACHE_EVENTS.get('misses', 0)} compiled")
 
 
 def format_table(rows: list[dict], title: str = "") -> str:
@@ -175,7 +153,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
     if prepare not in PREPARE_STAGES:
         raise ValueError(f"--prepare: expected one of {PREPARE_STAGES}, got {prepare!r}")
     coil_jax.enable_compilation_cache()
-    _count_cache_events()
+    _platform.count_cache_events()
     trk = tracker_lib.parse_config(tracker)  # before loading: a typo fails at once
     if int(episode_length) < 0:
         raise ValueError(f"--episode_length: expected an integer >= 1 (control steps) or 0 for the task's own "
@@ -208,7 +186,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
             times.append(rollout.prepare_evaluation(ev, policy, g, episodes, num_envs, seed, cache_dir=cache_dir,
                                                     policy_id="eval"))
             print(f"prepared {task} {g}: oracle {times[-1]['oracle']:.1f} s, policy rollout compiled in "
-                  f"{times[-1]['compile']:.1f} s; {_cache_report()}")
+                  f"{times[-1]['compile']:.1f} s; {_platform.cache_report()}")
         return times
     rows = []
     for g in granularities:
@@ -216,7 +194,7 @@ def run(checkpoint, task, granularities, episodes, num_envs, seed, out, videos=(
                                       policy_id="eval", keep_records=bool(videos))
         s = res["summary"]
         print(f"{task} {g}: oracle {s['time_s']['oracle']:.1f} s, policy rollouts {s['time_s']['policy']:.1f} s "
-              f"(compiling included); {_cache_report()}")
+              f"(compiling included); {_platform.cache_report()}")
         rows.append(s)
         with open(os.path.join(out, f"{task}_{g}.json"), "w") as f:
             json.dump({"summary": s, "checkpoint": checkpoint, **rollout.per_episode(res)}, f, indent=1)

@@ -8,12 +8,11 @@ TensorBoard events to <workdir>/tb. Re-running the same command resumes from the
 SIGTERM or Ctrl-C checkpoints the step in flight before exiting (a second Ctrl-C aborts).
 Multi-host: add --config.distributed=True on every host (coil_jax/train/sharding.py).
 """
-import logging as std_logging
-
 from absl import app, flags, logging
 from ml_collections import config_flags
 
 from coil_jax.train import sharding
+from experiments import quiet_logs
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/train_default.py", "training config")
 _STOP_AT = flags.DEFINE_integer("stop_at", None, "stop (after a checkpoint) at this step, as if killed")
@@ -30,9 +29,7 @@ def main(argv):
     from coil_jax.train.loop import train
 
     coil_jax.enable_compilation_cache()
-    if not flags.FLAGS["verbosity"].present:
-        logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO; --verbosity=0 restores it
-        std_logging.getLogger("coil_jax").setLevel(std_logging.INFO)  # start-up phases, steps without a bar
+    quiet_logs()
     print(f"devices: {jax.devices()} ({jax.process_count()} processes)")
     out = train(config, config.workdir, stop_at=_STOP_AT.value)
     if out["stopped_at"] is not None:

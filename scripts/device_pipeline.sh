@@ -89,6 +89,7 @@ fi
 # make the next session's run skip what is done (no checkpoint needed). AEXTRA: more overrides (--config.x=y).
 AVARS=${AVARS:-full,no_spatio_temporal,no_normalized_pe,no_flow_randomization,no_keypoint_noise}
 ATASK=${ATASK:-sweeping}
+AGR=${AGR:-sparse,medium}   # its granularities (ablate_gpu.py's; Dense is beyond train_gpu_short.py's 16 x 12 specs)
 ARES=${ARES:-runs/ablate_results}
 AEXTRA=${AEXTRA:-}
 # The compare stage (experiments.compare, paper Table 1): the methods CMETHODS on the tasks CTASKS and settings
@@ -184,15 +185,43 @@ study() {  # study NAME CARRIED ARGS...: experiments.NAME (ablate, compare) in W
   mkdir -p "$W/$name/results"
   ls "$carried"/*.json >/dev/null 2>&1 && cp -n "$carried"/*.json "$W/$name/results/"
   echo "[$(($(date +%s)-t0))s] $name $* ($(ls "$W/$name/results" | wc -l) results stored)"
-  timeout -k 10 "$(left "$TOT")" python3 -m "experiments.$name" "$@" 2>&1 \
+  # the whole output also in W/NAME.out, which the ablate stage's preparation (ablate_prep) follows
+  timeout -k 10 "$(left "$TOT")" python3 -m "experiments.$name" "$@" 2>&1 | tee "$W/$name.out" \
     | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/$name.log"
   tail -n 16 "$OUT/$name.log"
   (cd "$W/$name" && tar -czf "$OUT/${name}_results.tgz" results $(ls ablation.* compare.* 2>/dev/null))
 }
+# The ablate stage's evaluations prepared beside its trainings (PREP=1), as the eval stage's: once a variant's
+# training has run its first step, `evaluate --prepare=all` with that variant's config.json compiles its
+# evaluation into the compilation cache and rolls out the oracle into W/ablate/oracle_cache, where
+# experiments.ablate looks for it (same EP, NENV, seed 0, tracker and episode length: the ablation config's
+# defaults). Variants of one architecture (full, no_flow_randomization, no_keypoint_noise) share the programs.
+ablate_prep() {
+  local out="$W/ablate.out" v wd
+  for v in ${AVARS//,/ }; do
+    wd="$W/ablate/$v"
+    while :; do  # this variant's first training step, or no training for it (stored or reused), or the study's end
+      [ -f "$W/.ablate_ended" ] && return 0
+      awk -v t="train $wd (" 'index($0, t) == 1 {f = 1} f && /start-up: first_step took/ {ok = 1} END {exit !ok}' \
+        "$out" 2>/dev/null && break
+      grep -q -e "^stored $v:" -e "^reuse $wd (" "$out" 2>/dev/null && continue 2
+      sleep 2
+    done
+    echo "[$(($(date +%s)-t0))s] prepare the ablation's evaluation of $v ($AGR)"
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 10 "$(left "$TOT")" python3 -m experiments.evaluate \
+      --checkpoint="$wd/checkpoints" --task="$ATASK" --granularity="$AGR" --episodes="$EP" --num_envs="$NENV" \
+      --out="$W/ablate" --prepare=all 2>&1 | tr '\r' '\n' | grep -v '^\s*$' | tail -n 20 > "$OUT/prep_ablate_$v.log"
+    tail -n 2 "$OUT/prep_ablate_$v.log"
+  done
+}
+aprep_pid=
+if has ablate && [ "$PREP" = 1 ]; then rm -f "$W/.ablate_ended" "$W/ablate.out"; ablate_prep & aprep_pid=$!; fi
 # shellcheck disable=SC2086
 has ablate && study ablate "$ARES" --config=experiments/configs/ablate_gpu.py --config.data_dir="$W/data" \
   --config.workdir="$W/ablate" --config.task="$ATASK" --config.variants="($(sed "s/[^,][^,]*/'&'/g" <<< "$AVARS"),)" \
-  --config.episodes="$EP" --config.num_envs="$NENV" $AEXTRA
+  --config.episodes="$EP" --config.num_envs="$NENV" --config.granularities="($(sed "s/[^,][^,]*/'&'/g" <<< "$AGR"),)" \
+  $AEXTRA
+if [ -n "$aprep_pid" ]; then touch "$W/.ablate_ended"; wait "$aprep_pid"; fi
 # shellcheck disable=SC2086
 has compare && study compare "$CRES" --checkpoint="$CCKPT" --train_config="$TCFG" --train_config.progress_bar=False \
   --data_dir="$W/data" --workdir="$W/compare" --episodes="$EP" --num_envs="$NENV" --tasks="$CTASKS" \

@@ -10,15 +10,17 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "device_pipeline.sh"
 
 
-def _run(tmp_path, train_body="", **env):
-    """train_body: shell lines the stand-in runs after recording a training call (its output goes to the train log)."""
+def _run(tmp_path, train_body="", ablate_body="", **env):
+    """train_body / ablate_body: shell lines the stand-in runs after recording a training / ablation call (their
+    output goes to the stage's log)."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(exist_ok=True)
     log = tmp_path / "calls.txt"
     fake = bin_dir / "python3"
     # what it was called with, after the GPU memory setting it saw
     fake.write_text(f'#!/usr/bin/env bash\nprintf "prealloc=%s %s\\n" "$XLA_PYTHON_CLIENT_PREALLOCATE" "$*" >> "{log}"\n'
-                    f'if [[ "$*" == *experiments.train* ]]; then\n{train_body}\n:\nfi\n')
+                    f'if [[ "$*" == *experiments.train* ]]; then\n{train_body}\n:\nfi\n'
+                    f'if [[ "$*" == *experiments.ablate* ]]; then\n{ablate_body}\n:\nfi\n')
     fake.chmod(0o755)
     # the compilation cache the scripts see is this test's (never the suite's own, which PACK=1 would pack)
     full = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "OUT": str(tmp_path / "out"),
@@ -223,6 +225,36 @@ def test_the_ablate_stage_runs_the_variants_with_the_results_carried_in_and_retu
         assert "results/full_sparse.json" in t.getnames()
     proc, calls = _run(tmp_path, STAGES="ablate", AVARS="full")
     assert "--config.variants=('full',)" in calls[-1].split() and "--config.task=sweeping" in calls[-1].split()
+
+
+def test_the_ablate_stage_prepares_each_trained_variants_evaluation_after_its_first_step(tmp_path):
+    """With PREP=1 (the default) the ablate stage runs `evaluate --prepare=all` for a variant once the study's
+    output shows that variant's training past its first step, with the variant's checkpoint directory, the
+    stage's task, granularities (AGR, also the study's) and episode counts, into W/ablate (where the study keeps
+    its oracle rollouts); a variant the study does not train (its results stored) gets none, and the stage ends
+    after the preparation. PREP=0 prepares nothing."""
+    w = tmp_path / "w"
+    log = tmp_path / "calls.txt"
+    body = (f'echo "train {w}/ablate/full (from scratch)"; sleep 1; echo "start-up: first_step took 1.0 s"; '
+            f'for i in $(seq 100); do grep -q prepare=all "{log}" && break; sleep 0.1; done; '
+            f'echo "stored no_keypoint_noise: every granularity evaluated"; echo ablate-end >> "{log}"')
+    proc, calls = _run(tmp_path, ablate_body=body, STAGES="ablate", AVARS="full,no_keypoint_noise",
+                       ATASK="pick_place", AGR="sparse", EP="50", NENV="25")
+    assert proc.returncode == 0, proc.stderr
+    lines = log.read_text().splitlines()
+    order = ["prep" if "--prepare=all" in c else "ablate" if "experiments.ablate" in c else c for c in lines]
+    assert order == ["ablate", "prep", "ablate-end"], lines
+    assert "--config.granularities=('sparse',)" in lines[0].split()
+    prep = lines[1].split()
+    assert prep[0] == "prealloc=false"
+    for a in (f"--checkpoint={w}/ablate/full/checkpoints", "--task=pick_place", "--granularity=sparse",
+              "--episodes=50", "--num_envs=25", f"--out={w}/ablate"):
+        assert a in prep, (a, prep)
+    log.unlink()
+    proc, _ = _run(tmp_path, ablate_body=body.replace(f'grep -q prepare=all "{log}"', "false"), STAGES="ablate",
+                   AVARS="full,no_keypoint_noise", PREP="0")
+    assert proc.returncode == 0, proc.stderr
+    assert not any("--prepare=all" in c for c in log.read_text().splitlines())
 
 
 def test_the_compare_stage_trains_the_baselines_with_the_training_config_and_returns_the_results(tmp_path):
