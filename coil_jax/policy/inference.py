@@ -147,8 +147,12 @@ def prepare_inputs(config, obs, spec):
     Nb = min(_pow2_bucket(N, config.n_min_bucket), max(config.n_max, N))
 
     def pad(x, axis_sizes):
-        widths = [(0, s - x.shape[i]) if s is not None else (0, 0) for i, s in enumerate(axis_sizes)]
-        return xp.pad(x, widths)
+        full = tuple(x.shape[i] if s is None else s for i, s in enumerate(axis_sizes))
+        if xp is np:  # zeros and a copy: np.pad's generality cost ~half of this function's time per call
+            out = np.zeros(full, x.dtype)
+            out[tuple(slice(0, d) for d in x.shape)] = x
+            return out
+        return jnp.pad(x, [(0, f - d) for f, d in zip(full, x.shape)])
 
     o = Observation(points=pad(f["points"], (None, Nb, None)), points_mask=pad(f["points_mask"], (None, Nb)),
                     keypoints=pad(f["keypoints"], (None, Kb, None)), proprio=f["proprio"])
@@ -217,9 +221,19 @@ class InferFn:
         # The head's convolutions as matmuls whatever the training used (same parameters; faster at batch 1).
         fast = config_from_json(config_to_json(config))
         fast.unet_conv_impl = "matmul"
+        if config.get("unroll_loops", False) is None:
+            # Auto resolves to rolled loops here, on every backend (same results): on an H200 in session 54 the
+            # rolled program ran Dense in 10.20-10.52 ms against 11.04-11.14 unrolled (Medium 10.74 / 12.34,
+            # Sparse 9.58-9.94 / 9.74-10.69) and compiled 3-4x faster (17 s / 61 s), which the closed-loop
+            # evaluation's rollout, built from this function, also compiles. Training keeps its own setting.
+            fast.unroll_loops = False
         self.model = COILPolicy(fast)
         self.num_traces = 0  # incremented at trace time: a new value means a (re)compilation
         self._core = jax.jit(self._core_impl)
+        # The whole call after the host checks, in one dispatch: the per-sample keys and the unbatched
+        # result's slice each cost an eager dispatch otherwise (~0.55 ms of 1.5 ms of host time per call on
+        # the 2-core CPU, s54).
+        self._call = jax.jit(self._call_impl, static_argnames="batched")
 
     def _core_impl(self, params: PolicyParams, obs: Observation, spec: SpecBatch, keys):
         self.num_traces += 1
@@ -233,11 +247,13 @@ class InferFn:
                                c.get("action_positions", "absolute"))
         return postprocess_actions(a)
 
+    def _call_impl(self, params: PolicyParams, obs: Observation, spec: SpecBatch, rng, batched: bool):
+        actions = self._core_impl(params, obs, spec, _per_sample_keys(rng, obs.points.shape[0], batched))
+        return actions if batched else actions[0]
+
     def __call__(self, params: PolicyParams, obs, spec, rng):
         o, s, batched = prepare_inputs(self.config, obs, spec)
-        keys = _per_sample_keys(jnp.asarray(rng), o.points.shape[0], batched)
-        actions = self._core(params, o, s, keys)
-        return actions if batched else actions[0]
+        return self._call(params, o, s, jnp.asarray(rng), batched=batched)
 
     def lower(self, params: PolicyParams, obs, spec, rng):
         """The jitted program for these inputs, lowered (for its HLO, cost analysis or a profile)."""
