@@ -254,6 +254,29 @@ def test_unrolled_loops_give_the_same_actions(policy):
     np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("setting, rolled", [(None, True), (True, False), (False, True)])
+def test_inference_resolves_automatic_unrolling_to_rolled_loops_and_keeps_an_explicit_setting(policy, setting,
+                                                                                               rolled):
+    """unroll_loops=None (auto) gives `infer` rolled loops on every backend (faster and quicker to compile on an
+    H200, s54); an explicit True or False is kept. The program, lowered for CUDA, then holds the Euler steps' and
+    farthest-point sampling's while loops exactly when rolled."""
+    from jax import export
+
+    from coil_jax.policy import inference
+
+    config, params = policy
+    c = config_from_json(config_to_json(config))
+    c.unroll_loops = setting
+    fn = InferFn(c)
+    assert fn.model.config.unroll_loops is (not rolled)
+    bundle = make_bundle(params.model, c, _norm_stats(config))
+    obs, spec = _inputs(config, N=64, H=4, K=3)
+    o, s, batched = inference.prepare_inputs(c, obs, spec)
+    mlir = export.export(fn._call, platforms=["cuda"])(bundle, o, s, jnp.asarray(jax.random.PRNGKey(0)),
+                                                      batched=batched).mlir_module()
+    assert (mlir.count("stablehlo.while") >= 2) is rolled
+
+
 def test_unrolled_infer_lowers_for_a_gpu_without_loops(policy):
     """With the GPU's unrolled loops the whole `infer` program, lowered for CUDA, holds no while loop (XLA runs
     one trip by trip from the host, each trip a wait; the normalised step positions' cumulative sum was one

@@ -97,8 +97,9 @@ def model_config(preset: str = "default") -> ml_collections.ConfigDict:
     c.tau_beta_b = 1.0
 
     # Unroll the two sequential loops (farthest-point sampling, the Euler steps) into straight-line code:
-    # identical results, longer compiles. None (auto): unrolled on GPU/TPU (H100, Dense spec: 9.7 ms unrolled
-    # against 10.4 ms rolled, compile 26 s against 9 s), rolled on the CPU (no faster there, slower compile).
+    # identical results, longer compiles. None (auto): in training unrolled on GPU/TPU, rolled on the CPU (no
+    # faster there, slower compile); `infer` (and the evaluation's rollouts) rolled everywhere: on an H200 in
+    # session 54 rolled was the faster (Dense 10.2-10.5 ms against 11.0-11.1) and compiled 3-4x faster.
     c.unroll_loops = None
 
     # Compute dtype of activations; parameters stay float32.
