@@ -17,7 +17,7 @@ help:
 	@echo "make collect      collect a small dataset on the embedded default (CPU)"
 	@echo "make train        train the policy on it"
 	@echo "make test         run the test suite"
-	@echo "make bench        all benchmarks (bench-sim, bench-collect, bench-train, bench-startup, bench-compile)"
+	@echo "make bench        all benchmarks (bench-sim, bench-collect, bench-train, bench-startup, bench-compile, bench-eval-compile)"
 
 $(STAMP): pyproject.toml
 	@test -n "$(PYTHON)" || { echo "no Python >= 3.11 found; set PYTHON=/path/to/python3.12"; exit 1; }
@@ -53,9 +53,12 @@ bench-startup: install
 bench-compile: install
 	$(PY) -m benchmarks.bench_compile $(ARGS)
 
-bench: bench-sim bench-collect bench-train bench-startup bench-compile
+bench-eval-compile: install
+	$(PY) -m benchmarks.bench_eval_compile $(ARGS)
+
+bench: bench-sim bench-collect bench-train bench-startup bench-compile bench-eval-compile
 
 clean:
 	rm -rf $(VENV) .jax_cache .pytest_cache build *.egg-info
 
-.PHONY: help install collect train test bench bench-sim bench-collect bench-train bench-startup bench-compile clean
+.PHONY: help install collect train test bench bench-sim bench-collect bench-train bench-startup bench-compile bench-eval-compile clean

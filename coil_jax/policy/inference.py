@@ -334,16 +334,18 @@ def untrained_policy(checkpoint_dir, seed: int = 0) -> LoadedPolicy:
         init_params(model_cfg, jax.random.key(seed)), config, load_norm_stats(checkpoint_dir)))
 
 
-def random_policy(seed: int = 0, preset: str = "tiny") -> LoadedPolicy:
-    """An untrained policy of the `preset` model config with identity normalisation (pipeline smoke tests:
-    `--checkpoint=random` of experiments.evaluate / experiments.compare)."""
+def random_policy(seed: int = 0, preset: str = "tiny", config: ml_collections.ConfigDict | None = None
+                  ) -> LoadedPolicy:
+    """An untrained policy of the `preset` model config (or of `config`, a model config) with identity
+    normalisation (pipeline smoke tests: `--checkpoint=random` of experiments.evaluate / experiments.compare;
+    benchmarks of an architecture's programs)."""
     from coil_jax.policy.config import model_config
     from coil_jax.policy.model import init_params
 
-    cfg = model_config(preset)
+    cfg = model_config(preset) if config is None else config
     variables = init_params(cfg, jax.random.key(seed))
-    stats = {"action_mean": np.zeros(10), "action_std": np.ones(10), "proprio_mean": np.zeros(cfg.proprio_dim),
-             "proprio_std": np.ones(cfg.proprio_dim)}
+    stats = {"action_mean": np.zeros(cfg.action_dim), "action_std": np.ones(cfg.action_dim),
+             "proprio_mean": np.zeros(cfg.proprio_dim), "proprio_std": np.ones(cfg.proprio_dim)}
     return LoadedPolicy(params=make_bundle(variables, cfg, stats), config=cfg, model_config=cfg,
                         norm_stats=stats, infer=make_infer(cfg))
 
