@@ -719,6 +719,20 @@ def test_training_lowers_loss(run_a):
     assert out["history"][-1]["samples_per_s"] > 0
 
 
+def test_each_logged_step_splits_its_wall_time_into_host_dispatch_and_wait(run_a):
+    """The step's wall time (from the interval's throughput) holds its three measured parts: each non-negative,
+    together no more than the step (the logging itself is the rest)."""
+    _, out = run_a
+    timed = [h for h in out["history"] if np.isfinite(h["samples_per_s"])]
+    assert len(timed) >= 25
+    for h in timed:
+        parts = [h["host_ms"], h["dispatch_ms"], h["wait_ms"]]
+        assert min(parts) >= 0.0 and h["step_ms"] > 0, h
+        assert sum(parts) <= h["step_ms"] * (1 + 1e-9), h
+    # the batch is built on the host every step: a measurable share
+    assert np.median([h["host_ms"] for h in timed]) > 0.0
+
+
 def test_resume_is_exact(run_a, data_dir, tmp_path):
     workdir_a, _ = run_a
     workdir = str(tmp_path / "run_b")

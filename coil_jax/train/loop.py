@@ -258,7 +258,10 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
     stop_at: stop (after checkpointing) once this step is reached, as if killed there (for tests).
     A SIGTERM or Ctrl-C also stops it: the step in flight finishes and is checkpointed
     (`coil_jax.train.preemption`); 'stopped_at' in the result is that step (None otherwise).
-    history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'samples_per_s'}.
+    history: per logged step {'step', 'loss', 'grad_norm', 'lr', 'param_norm', 'samples_per_s', 'step_ms',
+      'host_ms', 'dispatch_ms', 'wait_ms'}: the last four per step of the logged interval (the first step left
+      out): its wall time and the parts of it spent building and sending the batch, dispatching the step, and
+      waiting for the previous step's result (NaN for an interval of the first step alone).
     timings: seconds of the start-up phases ('load': dataset, config and split; 'sampler': the sampler and
       validators; 'compile': the initialisation, every train step (one per size bucket) and the validation
       program, compiled before the first step (config.precompile, precompile_workers); 'state': statistics and initialisation, after
@@ -390,25 +393,36 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
 
     history, val_history, pending, stopped_at = [], [], None, None
     t_log, n_log = time.perf_counter(), 0
+    # Where a step's wall time goes, per logged interval: the host building and sending the batch, the step's
+    # dispatch, and the wait for the previous step's result. A wait near zero means the host, not the device,
+    # bounds the throughput.
+    split = {"host": 0.0, "dispatch": 0.0, "wait": 0.0}
     try:
         with preemption.StopRequest() as stop:
             for step in range(start, end):
+                t_host = time.perf_counter()
                 batch = sharding.shard_batch(sampler.batch(step), mesh)
                 lr = sharding.replicate(np.float32(lr_at(config, step)), mesh)
                 fn, new_program = step_fn_for(step)
                 t_call = time.perf_counter()
                 state, metrics = fn(state, batch, norm, lr)
+                t_called = time.perf_counter()
                 if new_program and step != start:
-                    t_log += time.perf_counter() - t_call  # leave a later bucket's compilation out of the throughput
+                    t_log += t_called - t_call  # leave a later bucket's compilation out of the throughput
+                    t_called = t_call
                 # Check the previous step while this one runs (no pipeline stall).
                 if pending is not None:
                     _check_finite(*pending)
                 pending = (step, metrics)
+                split["host"] += t_call - t_host
+                split["dispatch"] += t_called - t_call
+                split["wait"] += time.perf_counter() - t_called
                 if step == start:
                     # Leave the first step (compilation) out of the throughput.
                     jax.block_until_ready(metrics)
                     phase("first_step")
                     t_log, n_log = time.perf_counter(), -1
+                    split = dict.fromkeys(split, 0.0)
                 n_log += 1
                 done = step + 1
                 if done % config.log_every == 0 or done == end:
@@ -417,18 +431,24 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                     dt = time.perf_counter() - t_log
                     rec = {"step": done, "loss": float(m["loss"]), "grad_norm": float(m["grad_norm"]),
                            "lr": float(m["lr"]), "param_norm": float(m["param_norm"]),
-                           "samples_per_s": n_log * global_bs / dt if n_log > 0 else float("nan")}
+                           "samples_per_s": n_log * global_bs / dt if n_log > 0 else float("nan"),
+                           "step_ms": 1e3 * dt / n_log if n_log > 0 else float("nan"),
+                           **{f"{k}_ms": 1e3 * v / n_log if n_log > 0 else float("nan") for k, v in split.items()}}
                     history.append(rec)
                     if writer is not None:
-                        for k in ("loss", "grad_norm", "lr", "param_norm", "samples_per_s"):
+                        for k in ("loss", "grad_norm", "lr", "param_norm", "samples_per_s", "host_ms", "dispatch_ms",
+                                  "wait_ms"):
                             if np.isfinite(rec[k]):
                                 writer.add_scalar(f"train/{k}", rec[k], done)
                     if bar is not None:
                         bar.set_postfix(loss=f"{rec['loss']:.4f}", sps=f"{rec['samples_per_s']:.1f}")
                     elif is_main:  # a log file (no progress bar) still shows the run advancing
-                        log.info("step %d/%d loss %.5f grad_norm %.3f lr %.2e %.1f samples/s", done,
-                                 config.num_steps, rec["loss"], rec["grad_norm"], rec["lr"], rec["samples_per_s"])
+                        log.info("step %d/%d loss %.5f grad_norm %.3f lr %.2e %.1f samples/s (a step: host %.1f ms, "
+                                 "dispatch %.1f ms, wait %.1f ms)", done, config.num_steps, rec["loss"],
+                                 rec["grad_norm"], rec["lr"], rec["samples_per_s"], rec["host_ms"], rec["dispatch_ms"],
+                                 rec["wait_ms"])
                     t_log, n_log = time.perf_counter(), 0
+                    split = dict.fromkeys(split, 0.0)
                 if bar is not None:
                     bar.update(1)
                 # SIGTERM / Ctrl-C (or the hosts' agreed preemption step): keep this step, then return.
