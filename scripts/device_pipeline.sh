@@ -106,6 +106,7 @@ CPEXTRA=${CPEXTRA:-}     # more experiments.compare flags, e.g. --train_config.n
 W=${W:-/tmp/coil}
 STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval, ablate, compare run (comma-separated)
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
+py_tuple() { echo "($(sed "s/[^,][^,]*/'&'/g" <<< "$1"),)"; }  # a,b -> ('a','b',): a config tuple override
 t0=$(date +%s)
 left() { echo $(( $1 - ($(date +%s) - t0) )); }
 mkdir -p "$OUT" "$W"
@@ -218,8 +219,8 @@ aprep_pid=
 if has ablate && [ "$PREP" = 1 ]; then rm -f "$W/.ablate_ended" "$W/ablate.out"; ablate_prep & aprep_pid=$!; fi
 # shellcheck disable=SC2086
 has ablate && study ablate "$ARES" --config=experiments/configs/ablate_gpu.py --config.data_dir="$W/data" \
-  --config.workdir="$W/ablate" --config.task="$ATASK" --config.variants="($(sed "s/[^,][^,]*/'&'/g" <<< "$AVARS"),)" \
-  --config.episodes="$EP" --config.num_envs="$NENV" --config.granularities="($(sed "s/[^,][^,]*/'&'/g" <<< "$AGR"),)" \
+  --config.workdir="$W/ablate" --config.task="$ATASK" --config.variants="$(py_tuple "$AVARS")" \
+  --config.episodes="$EP" --config.num_envs="$NENV" --config.granularities="$(py_tuple "$AGR")" \
   $AEXTRA
 if [ -n "$aprep_pid" ]; then touch "$W/.ablate_ended"; wait "$aprep_pid"; fi
 # shellcheck disable=SC2086

@@ -292,8 +292,8 @@ def test_unrolled_infer_lowers_for_a_gpu_without_loops(policy):
     fn = make_infer(unrolled)
     obs, spec = _inputs(config, N=64, H=4, K=3)
     o, s, batched = inference.prepare_inputs(unrolled, obs, spec)
-    keys = inference._per_sample_keys(jnp.asarray(jax.random.PRNGKey(0)), o.points.shape[0], batched)
-    lowered = export.export(fn._core, platforms=["cuda"])(bundle, o, s, keys).mlir_module()
+    lowered = export.export(fn._call, platforms=["cuda"])(bundle, o, s, jnp.asarray(jax.random.PRNGKey(0)),
+                                                         batched=batched).mlir_module()
     assert lowered.count("stablehlo.while") == 0
 
 

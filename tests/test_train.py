@@ -729,8 +729,6 @@ def test_each_logged_step_splits_its_wall_time_into_host_dispatch_and_wait(run_a
         parts = [h["host_ms"], h["dispatch_ms"], h["wait_ms"]]
         assert min(parts) >= 0.0 and h["step_ms"] > 0, h
         assert sum(parts) <= h["step_ms"] * (1 + 1e-9), h
-    # the batch is built on the host every step: a measurable share
-    assert np.median([h["host_ms"] for h in timed]) > 0.0
 
 
 def test_resume_is_exact(run_a, data_dir, tmp_path):

@@ -229,7 +229,6 @@ class InferFn:
             fast.unroll_loops = False
         self.model = COILPolicy(fast)
         self.num_traces = 0  # incremented at trace time: a new value means a (re)compilation
-        self._core = jax.jit(self._core_impl)
         # The whole call after the host checks, in one dispatch: the per-sample keys and the unbatched
         # result's slice each cost an eager dispatch otherwise (~0.55 ms of 1.5 ms of host time per call on
         # the 2-core CPU, s54).
@@ -258,7 +257,7 @@ class InferFn:
     def lower(self, params: PolicyParams, obs, spec, rng):
         """The jitted program for these inputs, lowered (for its HLO, cost analysis or a profile)."""
         o, s, batched = prepare_inputs(self.config, obs, spec)
-        return self._core.lower(params, o, s, _per_sample_keys(jnp.asarray(rng), o.points.shape[0], batched))
+        return self._call.lower(params, o, s, jnp.asarray(rng), batched=batched)
 
 
 @functools.lru_cache(maxsize=16)

@@ -407,15 +407,16 @@ def train(config, workdir: str | None = None, stop_at: int | None = None) -> dic
                 t_call = time.perf_counter()
                 state, metrics = fn(state, batch, norm, lr)
                 t_called = time.perf_counter()
+                compiling = 0.0
                 if new_program and step != start:
-                    t_log += t_called - t_call  # leave a later bucket's compilation out of the throughput
-                    t_called = t_call
+                    compiling = t_called - t_call  # a later bucket's compilation: out of the throughput
+                    t_log += compiling
                 # Check the previous step while this one runs (no pipeline stall).
                 if pending is not None:
                     _check_finite(*pending)
                 pending = (step, metrics)
                 split["host"] += t_call - t_host
-                split["dispatch"] += t_called - t_call
+                split["dispatch"] += t_called - t_call - compiling
                 split["wait"] += time.perf_counter() - t_called
                 if step == start:
                     # Leave the first step (compilation) out of the throughput.
