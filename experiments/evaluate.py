@@ -93,8 +93,11 @@ def format_table(rows: list[dict], title: str = "") -> str:
         te = "-" if r["tracking_error"] is None else f"{r['tracking_error']:.3f}"
         lo, hi = r["ci95"]
         parts = r.get("parts_mean") or {}  # results written before a diagnostic existed lack it: a dash
-        reached, gripped, lifted = (parts.get(k) for k in ("object_reached", "object_gripped", "object_lifted"))
-        yaw = r.get("grasp_yaw")
+        # the hand's object: the tool in a task with one (sweeping: the brush), the task object otherwise
+        tool = "tool_reached" in parts
+        prefix = "tool" if tool else "object"
+        reached, gripped, lifted = (parts.get(f"{prefix}_{k}") for k in ("reached", "gripped", "lifted"))
+        yaw = r.get("tool_grasp_yaw") if tool else r.get("grasp_yaw")
         aligned, crossed = (("-", "-") if not yaw else
                             (f"{yaw['aligned_lifted']}/{yaw['aligned']}", f"{yaw['crossed_lifted']}/{yaw['crossed']}"))
         carry = r.get("carry")
@@ -105,11 +108,12 @@ def format_table(rows: list[dict], title: str = "") -> str:
                      f"{aligned:>8} {crossed:>8} {carried:>8} {r['n']:>4}")
     lines.append("track err: over successful episodes; progress: share of the moving keypoints' targets reached "
                  "in order within 3 cm, over all episodes (hold: the same for holding still); reached: episodes "
-                 "whose TCP came within 2.5 cm of the task object's surface; gripped: episodes whose fingers, "
-                 "commanded closed there, stalled > 5 mm wider than commanded for >= 3 frames; lifted: episodes "
-                 "whose task object rose > 3 cm (reached, not gripped: never closed there or closed on nothing; "
+                 "whose TCP came within 2.5 cm of the surface of the hand's object (the tool in a task with one, "
+                 "the task object otherwise; the same object for gripped, lifted, aligned and crossed); gripped: "
+                 "episodes whose fingers, commanded closed there, stalled > 5 mm wider than commanded for >= 3 frames; lifted: episodes "
+                 "whose object rose > 3 cm (reached, not gripped: never closed there or closed on nothing; "
                  "gripped, not lifted: lost or never raised; lifted, failed: a failed placement); aligned / crossed: "
-                 "of the episodes whose gripper first closed near the task object within / beyond 30 deg of its "
+                 "of the episodes whose gripper first closed near that object within / beyond 30 deg of its "
                  "cross-section (grasp_tilt), lifted / all; carried: of the episodes whose lifted object came "
                  "within 5 cm (horizontally) of its goal while lifted, succeeded / all")
     return "\n".join(lines)

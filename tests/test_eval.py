@@ -238,6 +238,12 @@ def test_evaluate_table_reports_the_reached_gripped_and_lifted_rates():
     assert format_table([{**old, "parts_mean": {}}]).splitlines()[2].split()[-7:-1] == ["-"] * 6
     assert format_table([{**old, "parts_mean": {"object_reached": 0.9, "object_lifted": 0.7}}]).splitlines()[2].split()[
         -7:-1] == ["90%", "-", "70%", "-", "-", "-"]
+    # a tool task (sweeping): the columns are the tool's, the hand's object there, not the swept carrot's
+    tool_row = {**row, "task": "sweeping", "parts_mean": {**row["parts_mean"], "tool_reached": 0.6,
+                                                          "tool_gripped": 0.4, "tool_lifted": 0.3},
+                "tool_grasp_yaw": {**row["grasp_yaw"], "aligned": 2, "aligned_lifted": 2, "crossed": 7,
+                                   "crossed_lifted": 0}}
+    assert format_table([tool_row]).splitlines()[2].split()[-7:-1] == ["60%", "40%", "30%", "2/2", "0/7", "2/4"]
     # success had the episodes ended earlier: every 40th step and the last (17 chunks of 8 here)
     from experiments.evaluate import format_by_step
 
@@ -245,6 +251,70 @@ def test_evaluate_table_reports_the_reached_gripped_and_lifted_rates():
     assert format_by_step([{**row, "success_by_step": by}]).split("step")[-1].split() == [
         "40:", "0%", "80:", "10%", "120:", "20%", "136:", "20%"]
     assert format_by_step([old]) == ""
+
+
+def test_monitor_reports_the_tools_grasp_and_its_slide_past_the_annotated_region():
+    """update_monitor / success on hand-made poses (no simulation): in sweeping the grasp terms of the brush
+    (slot 0, the hand's object) come with a tool_ prefix beside the carrot's (slot 1), the slide is how far past
+    the annotated grasp region the hand closed along its axis, and a task without a tool reports no tool terms."""
+    from coil_jax.eval import tasks
+    from scipy.spatial.transform import Rotation
+
+    td = tasks.get_task("sweeping")
+    S = tasks.N_OBJ + 2
+    yaw = 0.6
+    r_tool = Rotation.from_euler("z", yaw).as_matrix()
+    slot_rot = np.repeat(np.eye(3)[None], S, 0)
+    slot_rot[0] = r_tool
+    slot_pos = np.zeros((S, 3))
+    slot_pos[0], slot_pos[1], slot_pos[tasks.CONT0] = [0.45, 0.0, 0.01], [0.5, 0.2, 0.015], [0.5, 0.3, 0.0]
+    handle = np.stack([np.linspace(-0.06, 0.06, 13), np.zeros(13), np.zeros(13)], -1)  # body frame
+    lab = {"surface_points": np.repeat(handle[None], S, 0), "grasp_center": np.tile([-0.02, 0.0, 0.0], (S, 1)),
+           "grasp_axis": np.tile([1.0, 0.0, 0.0], (S, 1)), "grasp_half_length": np.full(S, 0.03),
+           "bounds": np.tile([[[-0.05, -0.015, -0.015], [0.05, 0.015, 0.015]]], (S, 1, 1)),
+           "interior_center": np.zeros((S, 3)), "interior_half": np.full((S, 3), 0.05),
+           "tool_points": np.zeros((S, 1, 3))}
+    lab = {k: jnp.asarray(v, jnp.float32) for k, v in lab.items()}
+    start = slot_pos.copy()
+    # the hand closes at a point 8 cm out along the handle (past the segment's end at +1 cm) and 4 mm to its side,
+    # across the handle (its closing axis y along the handle's normal in the table plane), then lifts the brush
+    local = np.array([0.08, 0.004, 0.0])
+    tcp = slot_pos[0] + r_tool @ local
+    tcp_rot = r_tool @ np.diag([-1.0, 1.0, -1.0])  # columns x, y, z: pointing down, closing (y) across the handle
+    mon = tasks.init_monitor(tcp_rot[:, 1])
+    frames = [(tcp + [0, 0, 0.2], 0.0, 0.085, 0.0)] + [(tcp, 1.0, 0.02 - 1e-4 * i, 0.0) for i in range(4)] + \
+        [(tcp + [0, 0, 0.05], 1.0, 0.0195, 0.05)]
+    for tcp_t, g, opening, lift in frames:
+        pos = slot_pos.copy()
+        pos[0, 2] += lift
+        mon = tasks.update_monitor(td, mon, jnp.asarray(pos), jnp.asarray(slot_rot), jnp.asarray(start), lab,
+                                   jnp.asarray(tcp_t), jnp.asarray(tcp_rot), jnp.asarray(opening), jnp.asarray(g),
+                                   jnp.zeros(3))
+    pos = slot_pos.copy()
+    pos[0, 2] += 0.05
+    _, parts = tasks.success(td, jnp.asarray(pos), jnp.asarray(slot_rot), jnp.asarray(start), mon, lab,
+                             jnp.zeros(3), jnp.asarray(False))
+    parts = {k: np.asarray(v) for k, v in parts.items()}
+    # 8 cm out along the handle from the body origin: 7 cm past the region's end (centre -2 cm, half length 3 cm);
+    # the 4 mm across the axis do not count
+    np.testing.assert_allclose(parts["tool_grasp_slide"], 0.08 - (-0.02 + 0.03), atol=1e-6)
+    surf_w = slot_pos[0] + handle @ r_tool.T
+    np.testing.assert_allclose(parts["tool_reach"], np.linalg.norm(surf_w - tcp, axis=-1).min(), atol=1e-6)
+    assert parts["tool_reached"] and parts["tool_closed_near"] and parts["tool_close_near"] == 5
+    # stalled: > 5 mm wider than commanded (0 mm at g = 1) and < 1 mm from the previous frame's opening; the
+    # first closing frame came from the open hand (85 mm)
+    assert parts["tool_grip_frames"] == 4 and parts["tool_gripped"]
+    assert parts["tool_last_hold_frame"] == 5 and parts["tool_held_at_end"]
+    np.testing.assert_allclose(parts["tool_grasp_tilt"], 0.0, atol=1e-3)  # across the handle
+    np.testing.assert_allclose(parts["tool_grasp_turn"], 0.0, atol=1e-3)
+    assert parts["tool_lifted"]
+    # the carrot, 20 cm away, was never reached or closed on: its grasp terms stay undefined
+    assert not parts["object_reached"] and not parts["closed_near"] and np.isnan(parts["grasp_tilt"])
+    assert np.isnan(parts["grasp_slide"]) and parts["last_hold_frame"] == -1
+    # a task without a tool has no tool terms
+    _, pp = tasks.success(tasks.get_task("pick_place"), jnp.asarray(pos), jnp.asarray(slot_rot), jnp.asarray(start),
+                          tasks.init_monitor(), lab, jnp.zeros(3), jnp.asarray(False))
+    assert not [k for k in pp if k.startswith("tool_")]
 
 
 def test_kabsch_matches_an_independent_numpy_fit():
@@ -479,15 +549,21 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
     d = mujoco.MjData(mj)
     mujoco.mj_forward(mj, d)
     b_pos, b_rot = d.xpos[ev.base_body], d.xmat[ev.base_body].reshape(3, 3)
-    adr = ev.env.layout.slot_qpos_adr[td.obj]
-    pos, quat = out["qpos"][..., adr:adr + 3], out["qpos"][..., adr + 3:adr + 7]  # [E, T, 3], [E, T, 4]
-    surf = np.asarray(batch.lab["surface_points"])[:, td.obj]  # [E, P, 3] body frame
-    reach_t = np.empty(pos.shape[:2])  # [E, T]
-    for e in range(len(pos)):
-        rot = Rotation.from_quat(quat[e][:, [1, 2, 3, 0]]).as_matrix()  # MuJoCo's (w, x, y, z); [T, 3, 3]
-        pts_w = pos[e][:, None] + np.einsum("tij,pj->tpi", rot, surf[e])
-        tcp_w = out["tcp"][e] @ b_rot.T + b_pos  # base -> world
-        reach_t[e] = np.linalg.norm(pts_w - tcp_w[:, None], axis=-1).min(-1)
+
+    def reach_of(slot):
+        """[E, T]: the recorded TCP's distance to the slot's nearest surface point, and its free-joint pose."""
+        adr = ev.env.layout.slot_qpos_adr[slot]
+        pos, quat = out["qpos"][..., adr:adr + 3], out["qpos"][..., adr + 3:adr + 7]  # [E, T, 3], [E, T, 4]
+        surf = np.asarray(batch.lab["surface_points"])[:, slot]  # [E, P, 3] body frame
+        reach = np.empty(pos.shape[:2])
+        for e in range(len(pos)):
+            rot = Rotation.from_quat(quat[e][:, [1, 2, 3, 0]]).as_matrix()  # MuJoCo's (w, x, y, z); [T, 3, 3]
+            pts_w = pos[e][:, None] + np.einsum("tij,pj->tpi", rot, surf[e])
+            tcp_w = out["tcp"][e] @ b_rot.T + b_pos  # base -> world
+            reach[e] = np.linalg.norm(pts_w - tcp_w[:, None], axis=-1).min(-1)
+        return reach, pos, quat
+
+    reach_t, pos, quat = reach_of(td.obj)
     np.testing.assert_allclose(out["parts"]["object_reach"], reach_t.min(1), atol=3e-3)
     np.testing.assert_array_equal(out["parts"]["object_reached"], out["parts"]["object_reach"] < 0.025)
     # close_near / grip_frames: frames commanded closed (g >= 0.9) within 2.5 cm of the object, and those of them
@@ -577,6 +653,15 @@ def test_oracle_succeeds_on_most_episodes(evaluators, task):
         assert (tilt[out["success"]] < 5.0).all(), tilt  # an antipodal grasp across the grasp axis
     else:  # its hand holds the brush, away from the carrot
         assert not out["parts"]["object_gripped"].any(), out["parts"]["grip_frames"]
+        # ... and the brush's terms (tool_*) say so: reached (numpy, as above), gripped for many frames, closed across
+        # its handle inside the annotated grasp region, and let go before the end
+        p = out["parts"]
+        reach_tool, _, _ = reach_of(td.tool)
+        np.testing.assert_allclose(p["tool_reach"], reach_tool.min(1), atol=3e-3)
+        assert p["tool_reached"][ok].all() and (p["tool_grip_frames"][ok] >= 10).all(), p["tool_grip_frames"]
+        assert (p["tool_grasp_tilt"][ok] < 5.0).all(), p["tool_grasp_tilt"]
+        assert (p["tool_grasp_slide"][ok] < 0.005).all(), p["tool_grasp_slide"]
+        assert not p["tool_held_at_end"][ok].any() and (p["tool_last_hold_frame"][ok] > 0).all()
     # the success check is not trivially true: the initial scene is not a success
     ok0, _ = jax.vmap(lambda st, lb, g: ev_success_now(ev, td, st, lb, g))(batch.state, batch.lab,
                                                                           batch.info["goal"])

@@ -648,8 +648,8 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     Specs come from the oracle's ground-truth tracks at `granularity`; episodes whose oracle failed are
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
     the tracker, `parts_mean`: each part's mean over the counted episodes, and `grasp_yaw`:
-    `metrics.grasp_yaw_split` of them, `carry`: `metrics.carry_split`, and `success_by_step`: {steps, successes},
-    how many counted episodes had succeeded had the episode ended at each chunk's end), per-episode arrays
+    `metrics.grasp_yaw_split` of them (`tool_grasp_yaw`: of the tool's grasp, in a task with a tool), `carry`:
+    `metrics.carry_split`, and `success_by_step`: {steps, successes}, how many counted episodes had succeeded had the episode ended at each chunk's end), per-episode arrays
     (success, tracking_error, progress, progress_hold, oracle_success, success_by_step [E, C]; `parts`: the
     success terms and the object_lift and object_reach diagnostics of `tasks.success`) and, with
     keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
@@ -683,6 +683,10 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     summary["grasp_yaw"] = metrics.grasp_yaw_split(
         parts["grasp_tilt"][oracle_ok], parts["object_lifted"][oracle_ok],
         grasp_turn=parts["grasp_turn"][oracle_ok], start_tilt=parts["start_tilt"][oracle_ok])
+    if "tool_grasp_tilt" in parts:  # a tool task: the hand's grasp is the tool's
+        summary["tool_grasp_yaw"] = metrics.grasp_yaw_split(
+            parts["tool_grasp_tilt"][oracle_ok], parts["tool_lifted"][oracle_ok],
+            grasp_turn=parts["tool_grasp_turn"][oracle_ok], start_tilt=parts["tool_start_tilt"][oracle_ok])
     # ... and where the lifted objects went (s37: most lifted carrots failed their placement)
     summary["carry"] = metrics.carry_split(parts["object_lifted"][oracle_ok], succ[oracle_ok],
                                            parts["carry_goal_dist"][oracle_ok], parts["drop_goal_dist"][oracle_ok],

@@ -35,7 +35,13 @@ closing axis and the plane normal to the object's annotated grasp axis (0 = an a
 closing along it; NaN if the gripper never closed near it), which tells a crossed grasp from an offset one. At
 the same frame, `grasp_turn` is the angle between the closing axis and the one the TCP had at the episode's
 start (sign-free: the fingers are symmetric), and `start_tilt` the tilt that start axis would have there: a
-hand that never turned shows grasp_turn ~0 and grasp_tilt = start_tilt.
+hand that never turned shows grasp_turn ~0 and grasp_tilt = start_tilt. `grasp_slide` is how far along the
+annotated grasp axis the TCP was, at that frame, beyond the grasp region (its centre +- half length; 0 inside it),
+which tells a grasp of a tool's handle from one of its head.
+In a task with a tool (sweeping), the same grasp terms of the tool, the hand's object there, are reported with a
+`tool_` prefix (`tool_reach`, `tool_reached`, `tool_closed_near`, `tool_gripped`, `tool_grasp_tilt`,
+`tool_grasp_slide`, `tool_last_hold_frame`, ...): the brush must be gripped before anything else can succeed,
+while the task object's terms describe a carrot the brush, not the hand, should touch.
 Four more split a failed placement (a lifted object that did not end at its goal): while the object is lifted
 (body origin > 3 cm above its start), `carry_goal_dist` is the smallest horizontal distance of its centre from
 the goal point (the container's interior centre for "inside" and "sweep", the goal on the table for "beside";
@@ -260,25 +266,69 @@ def _object_center(td: TaskDef, slot_pos, slot_rot, lab):
     return slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
 
 
+def _grasp_keys(prefix: str) -> dict:
+    """Monitor keys of one slot's grasp diagnostics: the task object's (prefix "") or the tool's ("tool_")."""
+    names = ("reach", "close_near", "grip_frames", "grasp_tilt", "grasp_turn", "start_tilt", "last_hold",
+             "grasp_slide")
+    return {n: (f"tool_{n}" if prefix else ("object_reach" if n == "reach" else n)) for n in names}
+
+
+def _grasp_init(prefix: str) -> dict:
+    k = _grasp_keys(prefix)
+    nan = jnp.full((), jnp.nan)
+    return {k["reach"]: jnp.full((), jnp.inf), k["close_near"]: jnp.zeros((), jnp.int32),
+            k["grip_frames"]: jnp.zeros((), jnp.int32), k["grasp_tilt"]: nan, k["grasp_turn"]: nan,
+            k["start_tilt"]: nan, k["last_hold"]: jnp.full((), -1, jnp.int32), k["grasp_slide"]: nan}
+
+
 def init_monitor(closing0=None) -> dict:
     """Running per-env quantities over an episode (one env): the task object's lift (max rise of the body
     origin) and the TCP's distance to its surface (min), the frames commanded closed near it and those of them
     with stalled fingers (counts; the previous frame's opening), the grasp's angles at the first such closing
-    (grasp_tilt, grasp_turn, start_tilt; NaN until then), the carry (frames lifted, the object's horizontal
-    distance from its goal while lifted: min and at the last lifted frame; NaN until lifted), the hold (the
-    frames seen and the last one whose fingers were commanded closed near the object and stalled on it: -1
-    until then), the tool's lift and tool-object distance (min).
+    (grasp_tilt, grasp_turn, start_tilt; NaN until then) and there how far along the grasp axis the TCP was past
+    the annotated grasp region (grasp_slide), the carry (frames lifted, the object's horizontal distance from its goal while lifted:
+    min and at the last lifted frame; NaN until lifted), the hold (the frames seen and the last one whose fingers
+    were commanded closed near the object and stalled on it: -1 until then), the tool's lift and tool-object
+    distance (min), and the same grasp diagnostics of the tool (keys `tool_*`; `update_monitor` fills them only
+    in a task with a tool).
     closing0 [3]: the TCP's closing axis (y) at the episode's start, which grasp_turn and start_tilt compare
     against (None: they stay NaN)."""
     closing0 = jnp.full((3,), jnp.nan) if closing0 is None else jnp.asarray(closing0, jnp.float32)
-    return {"object_lift": jnp.zeros(()), "object_reach": jnp.full((), jnp.inf), "close_near": jnp.zeros((), jnp.int32),
-            "grip_frames": jnp.zeros((), jnp.int32), "prev_opening": jnp.full((), jnp.inf),
-            "grasp_tilt": jnp.full((), jnp.nan), "grasp_turn": jnp.full((), jnp.nan),
-            "start_tilt": jnp.full((), jnp.nan), "closing0": closing0,
+    return {"object_lift": jnp.zeros(()), **_grasp_init(""), **_grasp_init("tool_"),
+            "prev_opening": jnp.full((), jnp.inf), "closing0": closing0,
             "carry_frames": jnp.zeros((), jnp.int32), "carry_goal_dist": jnp.full((), jnp.nan),
-            "drop_goal_dist": jnp.full((), jnp.nan),
-            "frame": jnp.zeros((), jnp.int32), "last_hold": jnp.full((), -1, jnp.int32),
+            "drop_goal_dist": jnp.full((), jnp.nan), "frame": jnp.zeros((), jnp.int32),
             "tool_lift": jnp.zeros(()), "tool_dist": jnp.full((), jnp.inf)}
+
+
+def _grasp_update(mon: dict, prefix: str, slot: int, slot_pos, slot_rot, lab, tcp_pos, tcp_rot, stalled,
+                  grip_cmd) -> dict:
+    """One slot's grasp diagnostics after this frame (`update_monitor`'s arguments; stalled [] bool: the
+    fingers stalled wider than commanded)."""
+    k = _grasp_keys(prefix)
+    surf = slot_pos[slot] + lab["surface_points"][slot] @ slot_rot[slot].T
+    reach = jnp.min(jnp.linalg.norm(surf - tcp_pos, axis=-1))
+    close_near = (grip_cmd >= GRIP_CLOSED) & (reach < OBJECT_REACH)
+    axis = slot_rot[slot] @ lab["grasp_axis"][slot]
+    tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(tcp_rot[:, 1] @ axis), 0.0, 1.0)))
+    # a hand that never turned closes along its start axis: its tilt is then start_tilt and its turn ~0
+    turn = jnp.degrees(jnp.arccos(jnp.clip(jnp.abs(tcp_rot[:, 1] @ mon["closing0"]), 0.0, 1.0)))
+    start_tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(mon["closing0"] @ axis), 0.0, 1.0)))
+    # how far along the grasp axis the TCP is beyond the annotated region (centre +- half_length, body frame): 0
+    # inside it; a tool closed on its head instead of its handle is several cm off (the offset across the axis,
+    # e.g. a TCP above a handle's centre line, is the reach's business)
+    along = ((tcp_pos - slot_pos[slot]) @ slot_rot[slot] - lab["grasp_center"][slot]) @ lab["grasp_axis"][slot]
+    slide = jnp.maximum(jnp.abs(along) - lab["grasp_half_length"][slot], 0.0)
+    first = close_near & jnp.isnan(mon[k["grasp_tilt"]])
+    held = close_near & stalled
+    return {**mon, k["reach"]: jnp.minimum(mon[k["reach"]], reach),
+            k["close_near"]: mon[k["close_near"]] + close_near.astype(jnp.int32),
+            k["grip_frames"]: mon[k["grip_frames"]] + held.astype(jnp.int32),
+            k["last_hold"]: jnp.where(held, mon["frame"], mon[k["last_hold"]]),
+            k["grasp_tilt"]: jnp.where(first, tilt, mon[k["grasp_tilt"]]),
+            k["grasp_turn"]: jnp.where(first, turn, mon[k["grasp_turn"]]),
+            k["start_tilt"]: jnp.where(first, start_tilt, mon[k["start_tilt"]]),
+            k["grasp_slide"]: jnp.where(first, slide, mon[k["grasp_slide"]])}
 
 
 def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, tcp_pos, tcp_rot, opening,
@@ -287,41 +337,29 @@ def update_monitor(td: TaskDef, mon: dict, slot_pos, slot_rot, start_pos, lab, t
     tcp_pos [3], tcp_rot [3, 3] (columns: the TCP axes; y = closing), the finger opening [] (m) now (the same
     frame); grip_cmd [] the frame's action g (1 = closed; coil_jax.control.ik.action_to_pose's opening map);
     goal [3] the task's goal (`sample_task_scenes`' info; used by "beside")."""
-    reach = jnp.min(jnp.linalg.norm(_object_surface(td, slot_pos, slot_rot, lab) - tcp_pos, axis=-1))
-    close_near = (grip_cmd >= GRIP_CLOSED) & (reach < OBJECT_REACH)
     commanded = robot_lib.GRIPPER_MAX_OPENING * (1.0 - jnp.clip(grip_cmd, 0.0, 1.0))
     stalled = (opening > commanded + GRIP_GAP) & (jnp.abs(opening - mon["prev_opening"]) < GRIP_STALL)
-    axis = slot_rot[td.obj] @ lab["grasp_axis"][td.obj]
-    tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(tcp_rot[:, 1] @ axis), 0.0, 1.0)))
-    # a hand that never turned closes along its start axis: its tilt is then start_tilt and its turn ~0
-    turn = jnp.degrees(jnp.arccos(jnp.clip(jnp.abs(tcp_rot[:, 1] @ mon["closing0"]), 0.0, 1.0)))
-    start_tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(mon["closing0"] @ axis), 0.0, 1.0)))
-    first = close_near & jnp.isnan(mon["grasp_tilt"])
+    mon = _grasp_update(mon, "", td.obj, slot_pos, slot_rot, lab, tcp_pos, tcp_rot, stalled, grip_cmd)
     rise = slot_pos[td.obj, 2] - start_pos[td.obj, 2]
     up = rise > OBJECT_LIFT
     to_goal = jnp.linalg.norm(_object_center(td, slot_pos, slot_rot, lab)[:2]
                               - _goal_xy(td, slot_pos, slot_rot, lab, goal))
     mon = {**mon, "object_lift": jnp.maximum(mon["object_lift"], rise),
-           "object_reach": jnp.minimum(mon["object_reach"], reach),
-           "close_near": mon["close_near"] + close_near.astype(jnp.int32),
-           "grip_frames": mon["grip_frames"] + (close_near & stalled).astype(jnp.int32),
-           "frame": mon["frame"] + 1,
-           "last_hold": jnp.where(close_near & stalled, mon["frame"], mon["last_hold"]),
            "prev_opening": jnp.asarray(opening, jnp.float32),
-           "grasp_tilt": jnp.where(first, tilt, mon["grasp_tilt"]),
-           "grasp_turn": jnp.where(first, turn, mon["grasp_turn"]),
-           "start_tilt": jnp.where(first, start_tilt, mon["start_tilt"]),
            "carry_frames": mon["carry_frames"] + up.astype(jnp.int32),
            "carry_goal_dist": jnp.fmin(mon["carry_goal_dist"], jnp.where(up, to_goal, jnp.nan)),  # fmin skips NaN
            "drop_goal_dist": jnp.where(up, to_goal, mon["drop_goal_dist"])}
     if td.tool < 0:
-        return mon
+        return {**mon, "frame": mon["frame"] + 1}
+    # the hand's object in a tool task: sweeping's failures begin at the brush's grasp
+    mon = _grasp_update(mon, "tool_", td.tool, slot_pos, slot_rot, lab, tcp_pos, tcp_rot, stalled, grip_cmd)
     lift = slot_pos[td.tool, 2] - start_pos[td.tool, 2]
     fp = slot_pos[td.tool] + slot_rot[td.tool] @ lab["tool_points"][td.tool, 0]
-    obj_c = slot_pos[td.obj] + slot_rot[td.obj] @ lab["bounds"][td.obj].mean(0)
+    obj_c = _object_center(td, slot_pos, slot_rot, lab)
     radius = 0.5 * jnp.min(lab["bounds"][td.obj, 1, 1:] - lab["bounds"][td.obj, 0, 1:])  # capsule radius
     dist = jnp.linalg.norm(fp[:2] - obj_c[:2]) - radius
-    return {**mon, "tool_lift": jnp.maximum(mon["tool_lift"], lift), "tool_dist": jnp.minimum(mon["tool_dist"], dist)}
+    return {**mon, "frame": mon["frame"] + 1, "tool_lift": jnp.maximum(mon["tool_lift"], lift),
+            "tool_dist": jnp.minimum(mon["tool_dist"], dist)}
 
 
 def _inside_container(points_w, cont_pos, cont_rot, lab, cont, margin=0.0):
@@ -333,22 +371,33 @@ def _inside_container(points_w, cont_pos, cont_rot, lab, cont, margin=0.0):
         (local[:, 2] >= c[2] - h[2] - 0.01)
 
 
+def _grasp_parts(mon: dict, prefix: str) -> dict:
+    """The success parts of one slot's grasp diagnostics (module doc; prefix "" the task object, "tool_" the
+    tool): reach, reached, close_near, closed_near, grip_frames, gripped, the angles, grasp_slide, last_hold_frame
+    and held_at_end."""
+    k = _grasp_keys(prefix)
+    name = (lambda n: f"object_{n}") if not prefix else (lambda n: f"tool_{n}")
+    return {k["reach"]: mon[k["reach"]], name("reached"): mon[k["reach"]] < OBJECT_REACH,
+            k["close_near"]: mon[k["close_near"]], f"{prefix}closed_near": mon[k["close_near"]] > 0,
+            k["grip_frames"]: mon[k["grip_frames"]], name("gripped"): mon[k["grip_frames"]] >= GRIP_FRAMES,
+            **{k[n]: mon[k[n]] for n in ("grasp_tilt", "grasp_turn", "start_tilt", "grasp_slide")},
+            f"{prefix}last_hold_frame": mon[k["last_hold"]],
+            f"{prefix}held_at_end": (mon["frame"] > 0) & (mon[k["last_hold"]] == mon["frame"] - 1)}
+
+
 def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> tuple[jax.Array, dict]:
     """One env: (success [] bool, components dict). slot_pos/rot final, start_pos [S, 3] settled start."""
     cont_moved = jnp.linalg.norm(slot_pos[td.cont, :2] - start_pos[td.cont, :2])
     cont_ok = cont_moved < td.container_tol
     obj_c = _object_center(td, slot_pos, slot_rot, lab)
     goal_dist = jnp.linalg.norm(obj_c[:2] - _goal_xy(td, slot_pos, slot_rot, lab, goal))
-    # object_lifted and object_reached are diagnostics, not success terms: they tell where a failure happened.
+    # object_lifted and the grasp terms are diagnostics, not success terms: they tell where a failure happened.
     parts = {"container_moved": cont_moved, "container_ok": cont_ok, "nan": nan, "object_lift": mon["object_lift"],
-             "object_lifted": mon["object_lift"] > OBJECT_LIFT, "object_reach": mon["object_reach"],
-             "object_reached": mon["object_reach"] < OBJECT_REACH, "close_near": mon["close_near"],
-             "closed_near": mon["close_near"] > 0, "grip_frames": mon["grip_frames"],
-             "object_gripped": mon["grip_frames"] >= GRIP_FRAMES, "grasp_tilt": mon["grasp_tilt"],
-             "grasp_turn": mon["grasp_turn"], "start_tilt": mon["start_tilt"], "carry_frames": mon["carry_frames"],
-             "carry_goal_dist": mon["carry_goal_dist"], "drop_goal_dist": mon["drop_goal_dist"],
-             "goal_dist": goal_dist, "last_hold_frame": mon["last_hold"],
-             "held_at_end": (mon["frame"] > 0) & (mon["last_hold"] == mon["frame"] - 1)}
+             "object_lifted": mon["object_lift"] > OBJECT_LIFT, **_grasp_parts(mon, ""),
+             "carry_frames": mon["carry_frames"], "carry_goal_dist": mon["carry_goal_dist"],
+             "drop_goal_dist": mon["drop_goal_dist"], "goal_dist": goal_dist}
+    if td.tool >= 0:
+        parts.update(_grasp_parts(mon, "tool_"))
     if td.goal == "sweep":
         pts = _object_surface(td, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
