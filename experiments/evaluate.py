@@ -110,9 +110,10 @@ def format_table(rows: list[dict], title: str = "") -> str:
                  "in order within 3 cm, over all episodes (hold: the same for holding still); reached: episodes "
                  "whose TCP came within 2.5 cm of the surface of the hand's object (the tool in a task with one, "
                  "the task object otherwise; the same object for gripped, lifted, aligned and crossed); gripped: "
-                 "episodes whose fingers, commanded closed there, stalled > 5 mm wider than commanded for >= 3 frames; lifted: episodes "
-                 "whose object rose > 3 cm (reached, not gripped: never closed there or closed on nothing; "
-                 "gripped, not lifted: lost or never raised; lifted, failed: a failed placement); aligned / crossed: "
+                 "episodes whose fingers, commanded closed there, stalled > 5 mm wider than commanded for >= 3 "
+                 "frames; lifted: episodes whose object rose > 3 cm (reached, not gripped: never closed there or "
+                 "closed on nothing; gripped, not lifted: lost or never raised; lifted, failed: a failed placement); "
+                 "aligned / crossed: "
                  "of the episodes whose gripper first closed near that object within / beyond 30 deg of its "
                  "cross-section (grasp_tilt), lifted / all; carried: of the episodes whose lifted object came "
                  "within 5 cm (horizontally) of its goal while lifted, succeeded / all")

@@ -649,10 +649,10 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     excluded (their spec does not describe a solution). Returns the `metrics.summarize` dict (plus the task,
     the tracker, `parts_mean`: each part's mean over the counted episodes, and `grasp_yaw`:
     `metrics.grasp_yaw_split` of them (`tool_grasp_yaw`: of the tool's grasp, in a task with a tool), `carry`:
-    `metrics.carry_split`, and `success_by_step`: {steps, successes}, how many counted episodes had succeeded had the episode ended at each chunk's end), per-episode arrays
-    (success, tracking_error, progress, progress_hold, oracle_success, success_by_step [E, C]; `parts`: the
-    success terms and the object_lift and object_reach diagnostics of `tasks.success`) and, with
-    keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
+    `metrics.carry_split`, and `success_by_step`: {steps, successes}, how many counted episodes had succeeded
+    had the episode ended at each chunk's end), per-episode arrays (success, tracking_error, progress,
+    progress_hold, oracle_success, success_by_step [E, C]; `parts`: the success terms and the diagnostics of
+    `tasks.success`) and, with keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
     extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
     """
     succ, te, prog, hold, oracle_ok, parts, records, by_step = [], [], [], [], [], [], [], []

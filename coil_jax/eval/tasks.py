@@ -248,9 +248,9 @@ def labels_from_params(params) -> dict:
     return {k: jnp.asarray(getattr(params, k)) for k in LABEL_KEYS}
 
 
-def _object_surface(td: TaskDef, slot_pos, slot_rot, lab):
-    """The task object's surface points [P, 3] in the frame of slot_pos / slot_rot (one env)."""
-    return slot_pos[td.obj] + lab["surface_points"][td.obj] @ slot_rot[td.obj].T
+def _surface(slot: int, slot_pos, slot_rot, lab):
+    """A slot's surface points [P, 3] in the frame of slot_pos / slot_rot (one env)."""
+    return slot_pos[slot] + lab["surface_points"][slot] @ slot_rot[slot].T
 
 
 def _goal_xy(td: TaskDef, slot_pos, slot_rot, lab, goal):
@@ -286,11 +286,11 @@ def init_monitor(closing0=None) -> dict:
     origin) and the TCP's distance to its surface (min), the frames commanded closed near it and those of them
     with stalled fingers (counts; the previous frame's opening), the grasp's angles at the first such closing
     (grasp_tilt, grasp_turn, start_tilt; NaN until then) and there how far along the grasp axis the TCP was past
-    the annotated grasp region (grasp_slide), the carry (frames lifted, the object's horizontal distance from its goal while lifted:
-    min and at the last lifted frame; NaN until lifted), the hold (the frames seen and the last one whose fingers
-    were commanded closed near the object and stalled on it: -1 until then), the tool's lift and tool-object
-    distance (min), and the same grasp diagnostics of the tool (keys `tool_*`; `update_monitor` fills them only
-    in a task with a tool).
+    the annotated grasp region (grasp_slide), the carry (frames lifted, the object's horizontal distance from its
+    goal while lifted: min and at the last lifted frame; NaN until lifted), the hold (the frames seen and the last
+    one whose fingers were commanded closed near the object and stalled on it: -1 until then), the tool's lift and
+    tool-object distance (min), and the same grasp diagnostics of the tool (keys `tool_*`; `update_monitor` fills
+    them only in a task with a tool).
     closing0 [3]: the TCP's closing axis (y) at the episode's start, which grasp_turn and start_tilt compare
     against (None: they stay NaN)."""
     closing0 = jnp.full((3,), jnp.nan) if closing0 is None else jnp.asarray(closing0, jnp.float32)
@@ -306,8 +306,7 @@ def _grasp_update(mon: dict, prefix: str, slot: int, slot_pos, slot_rot, lab, tc
     """One slot's grasp diagnostics after this frame (`update_monitor`'s arguments; stalled [] bool: the
     fingers stalled wider than commanded)."""
     k = _grasp_keys(prefix)
-    surf = slot_pos[slot] + lab["surface_points"][slot] @ slot_rot[slot].T
-    reach = jnp.min(jnp.linalg.norm(surf - tcp_pos, axis=-1))
+    reach = jnp.min(jnp.linalg.norm(_surface(slot, slot_pos, slot_rot, lab) - tcp_pos, axis=-1))
     close_near = (grip_cmd >= GRIP_CLOSED) & (reach < OBJECT_REACH)
     axis = slot_rot[slot] @ lab["grasp_axis"][slot]
     tilt = jnp.degrees(jnp.arcsin(jnp.clip(jnp.abs(tcp_rot[:, 1] @ axis), 0.0, 1.0)))
@@ -399,7 +398,7 @@ def success(td: TaskDef, slot_pos, slot_rot, start_pos, mon, lab, goal, nan) -> 
     if td.tool >= 0:
         parts.update(_grasp_parts(mon, "tool_"))
     if td.goal == "sweep":
-        pts = _object_surface(td, slot_pos, slot_rot, lab)
+        pts = _surface(td.obj, slot_pos, slot_rot, lab)
         inside = jnp.all(_inside_container(pts, slot_pos[td.cont], slot_rot[td.cont], lab, td.cont))
         lifted = mon["tool_lift"] > TOOL_LIFT
         beside = mon["tool_dist"] < TOOL_BESIDE
