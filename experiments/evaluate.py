@@ -113,10 +113,9 @@ def format_table(rows: list[dict], title: str = "") -> str:
                  "episodes whose fingers, commanded closed there, stalled > 5 mm wider than commanded for >= 3 "
                  "frames; lifted: episodes whose object rose > 3 cm (reached, not gripped: never closed there or "
                  "closed on nothing; gripped, not lifted: lost or never raised; lifted, failed: a failed placement); "
-                 "aligned / crossed: "
-                 "of the episodes whose gripper first closed near that object within / beyond 30 deg of its "
-                 "cross-section (grasp_tilt), lifted / all; carried: of the episodes whose lifted object came "
-                 "within 5 cm (horizontally) of its goal while lifted, succeeded / all")
+                 "aligned / crossed: of the episodes whose gripper first closed near that object within / beyond "
+                 "30 deg of its cross-section (grasp_tilt), lifted / all; carried: of the episodes whose lifted "
+                 "object came within 5 cm (horizontally) of its goal while lifted, succeeded / all")
     return "\n".join(lines)
 
 

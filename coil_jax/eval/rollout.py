@@ -652,8 +652,9 @@ def evaluate_policy(ev: Evaluator, policy_fn: Callable, granularity: str, episod
     `metrics.carry_split`, and `success_by_step`: {steps, successes}, how many counted episodes had succeeded
     had the episode ended at each chunk's end), per-episode arrays (success, tracking_error, progress,
     progress_hold, oracle_success, success_by_step [E, C]; `parts`: the success terms and the diagnostics of
-    `tasks.success`) and, with keep_records, the rollout records of each batch (for videos). cond_spec_fn(oracle, specs) -> conditioning specs and
-    extra_fn(oracle, specs) -> extra: per-batch inputs of baselines (see `Evaluator.run_policy`).
+    `tasks.success`) and, with keep_records, the rollout records of each batch (for videos).
+    cond_spec_fn(oracle, specs) -> conditioning specs and extra_fn(oracle, specs) -> extra: per-batch inputs of
+    baselines (see `Evaluator.run_policy`).
     """
     succ, te, prog, hold, oracle_ok, parts, records, by_step = [], [], [], [], [], [], [], []
     t_oracle = t_policy = 0.0

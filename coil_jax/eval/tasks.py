@@ -375,10 +375,10 @@ def _grasp_parts(mon: dict, prefix: str) -> dict:
     tool): reach, reached, close_near, closed_near, grip_frames, gripped, the angles, grasp_slide, last_hold_frame
     and held_at_end."""
     k = _grasp_keys(prefix)
-    name = (lambda n: f"object_{n}") if not prefix else (lambda n: f"tool_{n}")
-    return {k["reach"]: mon[k["reach"]], name("reached"): mon[k["reach"]] < OBJECT_REACH,
+    owner = prefix or "object_"  # object_reached / tool_reached, object_gripped / tool_gripped
+    return {k["reach"]: mon[k["reach"]], f"{owner}reached": mon[k["reach"]] < OBJECT_REACH,
             k["close_near"]: mon[k["close_near"]], f"{prefix}closed_near": mon[k["close_near"]] > 0,
-            k["grip_frames"]: mon[k["grip_frames"]], name("gripped"): mon[k["grip_frames"]] >= GRIP_FRAMES,
+            k["grip_frames"]: mon[k["grip_frames"]], f"{owner}gripped": mon[k["grip_frames"]] >= GRIP_FRAMES,
             **{k[n]: mon[k[n]] for n in ("grasp_tilt", "grasp_turn", "start_tilt", "grasp_slide")},
             f"{prefix}last_hold_frame": mon[k["last_hold"]],
             f"{prefix}held_at_end": (mon["frame"] > 0) & (mon[k["last_hold"]] == mon["frame"] - 1)}
