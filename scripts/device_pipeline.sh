@@ -92,6 +92,17 @@ ATASK=${ATASK:-sweeping}
 AGR=${AGR:-sparse,medium}   # its granularities (ablate_gpu.py's; Dense is beyond train_gpu_short.py's 16 x 12 specs)
 ARES=${ARES:-runs/ablate_results}
 AEXTRA=${AEXTRA:-}
+# APAR=1: one experiments.ablate process per variant, side by side on the one GPU (memory allocated as needed,
+# not preallocated), then the study over all variants, which finds their results stored and writes the table
+# (and trains or evaluates whatever a variant's process left undone, in the time left). One process per variant
+# overlaps one variant's compiles (host CPUs) with another's training and evaluation (GPU): a 2-variant study of
+# the short recipe needs ~1,100 s in turn (two cold train-step compiles of ~110 s, two evaluations' compiles of
+# ~200 s), more than a session's calls leave after its collection.
+# On a card of less than 100 GiB (an H100) the variants' processes recompute each layer's activations in the
+# backward pass (model.remat, the same for every variant): the short recipe's step (batch 512, specs 16 x 12)
+# needs 29.3 GiB of temporaries without it and 10.8 GiB with it (XLA's buffer assignment on the CPU, s57), and two
+# trainings and an evaluation's preparation would not fit 80 GB.
+APAR=${APAR:-0}
 # The compare stage (experiments.compare, paper Table 1): the methods CMETHODS on the tasks CTASKS and settings
 # CGRANS, the learned baselines trained with TCFG on W's data; COIL from CCKPT ("train": trained there with the
 # same config, the protocol's same budget; or a finished run's checkpoints, e.g. $W/run/checkpoints). Results come
@@ -108,7 +119,8 @@ STAGES=${STAGES:-collect,train,eval}   # which of collect, train, eval, ablate, 
 has() { [[ ",$STAGES," == *",$1,"* ]]; }
 py_tuple() { echo "($(sed "s/[^,][^,]*/'&'/g" <<< "$1"),)"; }  # a,b -> ('a','b',): a config tuple override
 t0=$(date +%s)
-left() { echo $(( $1 - ($(date +%s) - t0) )); }
+# seconds left until $1 s after the start, at least 1 (`timeout 0` would mean no limit)
+left() { local s=$(( $1 - ($(date +%s) - t0) )); echo $(( s > 1 ? s : 1 )); }
 mkdir -p "$OUT" "$W"
 # The wheels, PYTHONPATH, the compilation cache (COIL_JAX_CACHE, shared with scripts/device_bench.sh: the bench
 # call's collection program, the same 2,048-env shape, then serves the pipeline's first shard) and a cache
@@ -180,6 +192,7 @@ has eval && for task in ${TASKS//,/ }; do
   tail -n 12 "$OUT/$(basename "$ed").log"
   find "$ed" -name '*.json' -size -4M -exec cp {} "$OUT/" \; 2>/dev/null
 done
+steps_of() { grep -a -E "start-up:|samples/s|^(train|reuse|stored|evaluated?) " "$1"; }
 study() {  # study NAME CARRIED ARGS...: experiments.NAME (ablate, compare) in W/NAME until TOT, with the results
            # carried in from CARRIED put where it skips them, and every result back as $OUT/NAME_results.tgz
   local name=$1 carried=$2; shift 2
@@ -190,6 +203,9 @@ study() {  # study NAME CARRIED ARGS...: experiments.NAME (ablate, compare) in W
   timeout -k 10 "$(left "$TOT")" python3 -m "experiments.$name" "$@" 2>&1 | tee "$W/$name.out" \
     | tr '\r' '\n' | grep -v '^\s*$' | tail -n 40 > "$OUT/$name.log"
   tail -n 16 "$OUT/$name.log"
+  # every training's start-up phases and logged steps (throughput and the step's host / dispatch / wait split),
+  # which the 40-line tail above drops; in the same file (a call brings back at most 8)
+  { echo "--- the trainings' start-up and logged steps"; steps_of "$W/$name.out"; } >> "$OUT/$name.log"
   (cd "$W/$name" && tar -czf "$OUT/${name}_results.tgz" results $(ls ablation.* compare.* 2>/dev/null))
 }
 # The ablate stage's evaluations prepared beside its trainings (PREP=1), as the eval stage's: once a variant's
@@ -201,6 +217,7 @@ ablate_prep() {
   local out="$W/ablate.out" v wd
   for v in ${AVARS//,/ }; do
     wd="$W/ablate/$v"
+    [ "$APAR" = 1 ] && out="$W/ablate_$v.out"  # that variant's own process
     while :; do  # this variant's first training step, or no training for it (stored or reused), or the study's end
       [ -f "$W/.ablate_ended" ] && return 0
       awk -v t="train $wd (" 'index($0, t) == 1 {f = 1} f && /start-up: first_step took/ {ok = 1} END {exit !ok}' \
@@ -208,20 +225,43 @@ ablate_prep() {
       grep -q -e "^stored $v:" -e "^reuse $wd (" "$out" 2>/dev/null && continue 2
       sleep 2
     done
-    echo "[$(($(date +%s)-t0))s] prepare the ablation's evaluation of $v ($AGR)"
+    echo "[$(($(date +%s)-t0))s] prepare the ablation's evaluation of $v ($AGR)" | tee -a "$OUT/prep_ablate.log"
     XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 10 "$(left "$TOT")" python3 -m experiments.evaluate \
       --checkpoint="$wd/checkpoints" --task="$ATASK" --granularity="$AGR" --episodes="$EP" --num_envs="$NENV" \
-      --out="$W/ablate" --prepare=all 2>&1 | tr '\r' '\n' | grep -v '^\s*$' | tail -n 20 > "$OUT/prep_ablate_$v.log"
-    tail -n 2 "$OUT/prep_ablate_$v.log"
+      --out="$W/ablate" --prepare=all 2>&1 | tr '\r' '\n' | grep -v '^\s*$' | tail -n 20 > "$W/prep_ablate_$v.log"
+    tail -n 2 "$W/prep_ablate_$v.log"; cat "$W/prep_ablate_$v.log" >> "$OUT/prep_ablate.log"
   done
 }
 aprep_pid=
-if has ablate && [ "$PREP" = 1 ]; then rm -f "$W/.ablate_ended" "$W/ablate.out"; ablate_prep & aprep_pid=$!; fi
+if has ablate && [ "$PREP" = 1 ]; then rm -f "$W/.ablate_ended" "$W/ablate.out" "$W"/ablate_*.out; ablate_prep & aprep_pid=$!; fi
+ablate_args=(--config=experiments/configs/ablate_gpu.py --config.data_dir="$W/data" --config.workdir="$W/ablate"
+             --config.task="$ATASK" --config.episodes="$EP" --config.num_envs="$NENV"
+             --config.granularities="$(py_tuple "$AGR")")
+if has ablate && [ "$APAR" = 1 ]; then
+  gpu_mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits 2>/dev/null | head -n 1)
+  if [ -n "$gpu_mib" ] && [ "$gpu_mib" -lt 102400 ] && [[ "$AEXTRA" != *remat* ]]; then
+    echo "a card of $gpu_mib MiB: the variants' trainings with model.remat=True"
+    AEXTRA="--config.train.model.remat=True $AEXTRA"
+  fi
+  mkdir -p "$W/ablate/results"
+  ls "$ARES"/*.json >/dev/null 2>&1 && cp -n "$ARES"/*.json "$W/ablate/results/"
+  apids=()
+  for v in ${AVARS//,/ }; do
+    echo "[$(($(date +%s)-t0))s] ablate $v, its own process"
+    # shellcheck disable=SC2086
+    XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 10 "$(left "$TOT")" python3 -m experiments.ablate \
+      "${ablate_args[@]}" --config.variants="('$v',)" $AEXTRA > "$W/ablate_$v.out" 2>&1 &
+    apids+=($!)
+  done
+  wait "${apids[@]}"
+  for v in ${AVARS//,/ }; do  # one file for all (a call brings back at most 8)
+    { echo "=== $v: the last lines"; tr '\r' '\n' < "$W/ablate_$v.out" | grep -v '^\s*$' | tail -n 12
+      echo "--- $v: start-up and logged steps"; steps_of "$W/ablate_$v.out"; } >> "$OUT/ablate_variants.log"
+    tr '\r' '\n' < "$W/ablate_$v.out" | grep -v '^\s*$' | tail -n 3
+  done
+fi
 # shellcheck disable=SC2086
-has ablate && study ablate "$ARES" --config=experiments/configs/ablate_gpu.py --config.data_dir="$W/data" \
-  --config.workdir="$W/ablate" --config.task="$ATASK" --config.variants="$(py_tuple "$AVARS")" \
-  --config.episodes="$EP" --config.num_envs="$NENV" --config.granularities="$(py_tuple "$AGR")" \
-  $AEXTRA
+has ablate && study ablate "$ARES" "${ablate_args[@]}" --config.variants="$(py_tuple "$AVARS")" $AEXTRA
 if [ -n "$aprep_pid" ]; then touch "$W/.ablate_ended"; wait "$aprep_pid"; fi
 # shellcheck disable=SC2086
 has compare && study compare "$CRES" --checkpoint="$CCKPT" --train_config="$TCFG" --train_config.progress_bar=False \

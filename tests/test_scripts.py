@@ -257,6 +257,54 @@ def test_the_ablate_stage_prepares_each_trained_variants_evaluation_after_its_fi
     assert not any("--prepare=all" in c for c in log.read_text().splitlines())
 
 
+def test_apar_runs_each_variant_in_its_own_process_side_by_side_then_the_whole_study(tmp_path):
+    """APAR=1: one experiments.ablate per variant (its variant alone, memory not preallocated), all started before
+    any ends, then the study over every variant (which finds their results and writes the table); each variant's
+    evaluation is prepared from its own process's output; the logs come back in a few files (a call returns at
+    most 8)."""
+    w = tmp_path / "w"
+    log = tmp_path / "calls.txt"
+    # each variant's process: its training's first step, then it waits until both variants' processes started
+    # and its evaluation's preparation began
+    body = (f'if [[ "$*" == *"variants=(\'full\',\'no_flow_randomization\',)"* ]]; then echo "stored full: done"; '
+            f'else v=$(sed -n "s/.*variants=(.\\([a-z_]*\\).,).*/\\1/p" <<< "$*"); '
+            f'echo "train {w}/ablate/$v (from scratch)"; echo "start-up: first_step took 1.0 s"; '
+            f'for i in $(seq 100); do [ "$(grep -c "experiments.ablate" "{log}")" -ge 2 ] && break; sleep 0.1; done; '
+            f'for i in $(seq 100); do grep -q "prepare=all.*/$v/checkpoints" "{log}" && break; sleep 0.1; done; '
+            f'echo "step 10/10 loss 0.1 grad_norm 1.0 lr 1e-4 5000.0 samples/s"; echo "end $v" >> "{log}"; fi')
+    # an 80 GB card (an H100): the variants' trainings recompute activations (model.remat) to fit side by side
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "nvidia-smi").write_text("#!/usr/bin/env bash\necho 81559\n")
+    (tmp_path / "bin" / "nvidia-smi").chmod(0o755)
+    proc, calls = _run(tmp_path, ablate_body=body, STAGES="ablate", APAR="1", AVARS="full,no_flow_randomization",
+                       ATASK="pick_place", AGR="sparse", EP="50", NENV="25")
+    assert proc.returncode == 0, proc.stderr
+    lines = log.read_text().splitlines()
+    ablates = [l for l in lines if "experiments.ablate" in l]
+    assert len(ablates) == 3, lines
+    for v, a in zip(("full", "no_flow_randomization"), sorted(ablates[:2], key=lambda l: "no_flow" in l)):
+        args = a.split()
+        assert args[0] == "prealloc=false" and f"--config.variants=('{v}',)" in args, a
+        assert "--config.task=pick_place" in args and "--config.granularities=('sparse',)" in args
+        assert "--config.train.model.remat=True" in args
+    assert {"--config.variants=('full','no_flow_randomization',)", "--config.train.model.remat=True"} <= set(
+        ablates[2].split())  # the same trainings' config: a variant left unfinished resumes in it
+    # both processes were running before either ended; the whole study came after both
+    first_end = min(i for i, l in enumerate(lines) if l.startswith("end "))
+    assert sum("experiments.ablate" in l for l in lines[:first_end]) == 2
+    assert lines.index(ablates[2]) > max(i for i, l in enumerate(lines) if l.startswith("end "))
+    preps = [l for l in lines if "--prepare=all" in l]
+    assert sorted(p.split()[3] for p in preps) == sorted(
+        f"--checkpoint={w}/ablate/{v}/checkpoints" for v in ("full", "no_flow_randomization")), preps
+    out = tmp_path / "out"
+    variants_log = (out / "ablate_variants.log").read_text()
+    assert "=== full" in variants_log and "=== no_flow_randomization" in variants_log
+    for v in ("full", "no_flow_randomization"):  # each variant's start-up and logged steps, under its own header
+        steps = variants_log.split(f"--- {v}: start-up and logged steps\n")[1].split("===")[0]
+        assert "first_step took 1.0 s" in steps and "5000.0 samples/s" in steps, steps
+    assert len([f for f in out.iterdir()]) <= 8, sorted(f.name for f in out.iterdir())
+
+
 def test_the_compare_stage_trains_the_baselines_with_the_training_config_and_returns_the_results(tmp_path):
     import tarfile
 

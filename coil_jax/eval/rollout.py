@@ -567,8 +567,11 @@ def oracle_batches(ev: Evaluator, episodes: int, num_envs: int, seed: int, cache
             oracle = ev.run_oracle(batch)
             if path is not None:
                 os.makedirs(cache_dir, exist_ok=True)
-                np.savez_compressed(path + ".tmp.npz", **{k: oracle[k] for k in ORACLE_CACHE_KEYS})
-                os.replace(path + ".tmp.npz", path)
+                # a temporary of this process's own: evaluations side by side (an ablation's variants, each
+                # in its own process, scripts/device_pipeline.sh APAR=1) store the same rollouts
+                tmp = f"{path}.{os.getpid()}.tmp.npz"
+                np.savez_compressed(tmp, **{k: oracle[k] for k in ORACLE_CACHE_KEYS})
+                os.replace(tmp, path)
         yield batch, oracle
 
 
