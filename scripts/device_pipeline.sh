@@ -95,13 +95,13 @@ AEXTRA=${AEXTRA:-}
 # APAR=1: one experiments.ablate process per variant, side by side on the one GPU (memory allocated as needed,
 # not preallocated), then the study over all variants, which finds their results stored and writes the table
 # (and trains or evaluates whatever a variant's process left undone, in the time left). One process per variant
-# overlaps one variant's compiles (host CPUs) with another's training and evaluation (GPU): a 2-variant study of
-# the short recipe needs ~1,100 s in turn (two cold train-step compiles of ~110 s, two evaluations' compiles of
-# ~200 s), more than a session's calls leave after its collection.
+# overlaps one variant's compiles (host CPUs) with another's training and evaluation (GPU): in turn, a 2-variant
+# study of the short recipe would need ~1,100 s (estimated from s53's H100 stage times: two cold train-step
+# compiles of ~110 s, two evaluations' compiles of ~200 s), more than a session's calls leave after its collection.
 # On a card of less than 100 GiB (an H100) the variants' processes recompute each layer's activations in the
 # backward pass (model.remat, the same for every variant): the short recipe's step (batch 512, specs 16 x 12)
-# needs 29.3 GiB of temporaries without it and 10.8 GiB with it (XLA's buffer assignment on the CPU, s57), and two
-# trainings and an evaluation's preparation would not fit 80 GB.
+# needs 29.3 GiB of temporaries without it and 10.8 GiB with it (XLA's buffer assignment on the CPU, s57), so two
+# trainings beside an evaluation's preparation would most likely not fit 80 GB.
 APAR=${APAR:-0}
 # The compare stage (experiments.compare, paper Table 1): the methods CMETHODS on the tasks CTASKS and settings
 # CGRANS, the learned baselines trained with TCFG on W's data; COIL from CCKPT ("train": trained there with the
@@ -193,11 +193,14 @@ has eval && for task in ${TASKS//,/ }; do
   find "$ed" -name '*.json' -size -4M -exec cp {} "$OUT/" \; 2>/dev/null
 done
 steps_of() { grep -a -E "start-up:|samples/s|^(train|reuse|stored|evaluated?) " "$1"; }
+carry_in() {  # carry_in NAME CARRIED: results carried in from CARRIED put where experiments.NAME skips them
+  mkdir -p "$W/$1/results"
+  ls "$2"/*.json >/dev/null 2>&1 && cp -n "$2"/*.json "$W/$1/results/"
+}
 study() {  # study NAME CARRIED ARGS...: experiments.NAME (ablate, compare) in W/NAME until TOT, with the results
            # carried in from CARRIED put where it skips them, and every result back as $OUT/NAME_results.tgz
   local name=$1 carried=$2; shift 2
-  mkdir -p "$W/$name/results"
-  ls "$carried"/*.json >/dev/null 2>&1 && cp -n "$carried"/*.json "$W/$name/results/"
+  carry_in "$name" "$carried"
   echo "[$(($(date +%s)-t0))s] $name $* ($(ls "$W/$name/results" | wc -l) results stored)"
   # the whole output also in W/NAME.out, which the ablate stage's preparation (ablate_prep) follows
   timeout -k 10 "$(left "$TOT")" python3 -m "experiments.$name" "$@" 2>&1 | tee "$W/$name.out" \
@@ -243,8 +246,7 @@ if has ablate && [ "$APAR" = 1 ]; then
     echo "a card of $gpu_mib MiB: the variants' trainings with model.remat=True"
     AEXTRA="--config.train.model.remat=True $AEXTRA"
   fi
-  mkdir -p "$W/ablate/results"
-  ls "$ARES"/*.json >/dev/null 2>&1 && cp -n "$ARES"/*.json "$W/ablate/results/"
+  carry_in ablate "$ARES"
   apids=()
   for v in ${AVARS//,/ }; do
     echo "[$(($(date +%s)-t0))s] ablate $v, its own process"
@@ -255,9 +257,10 @@ if has ablate && [ "$APAR" = 1 ]; then
   done
   wait "${apids[@]}"
   for v in ${AVARS//,/ }; do  # one file for all (a call brings back at most 8)
-    { echo "=== $v: the last lines"; tr '\r' '\n' < "$W/ablate_$v.out" | grep -v '^\s*$' | tail -n 12
+    last=$(tr '\r' '\n' < "$W/ablate_$v.out" | grep -v '^\s*$' | tail -n 12)
+    { echo "=== $v: the last lines"; echo "$last"
       echo "--- $v: start-up and logged steps"; steps_of "$W/ablate_$v.out"; } >> "$OUT/ablate_variants.log"
-    tr '\r' '\n' < "$W/ablate_$v.out" | grep -v '^\s*$' | tail -n 3
+    tail -n 3 <<< "$last"
   done
 fi
 # shellcheck disable=SC2086
